@@ -1,0 +1,128 @@
+"""Frozen configuration with the paper's defaults (Table 5, appendix C)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from typing import Any, Literal
+
+VARIANTS = ("q", "geq")
+# Paper Table 5: N = 11 for qGDP-Q, 101 for qGDP-GeQ.
+DEFAULT_NUM_QUANTILES = {"q": 11, "geq": 101}
+
+
+class ConfigError(ValueError):
+    """A configuration value is out of its valid range."""
+
+
+@dataclasses.dataclass(frozen=True)
+class QGDPConfig:
+    """All hyperparameters of qGDP. Defaults are the paper's (Table 5) unless noted.
+
+    ``num_quantiles=None`` picks the paper's N for the variant (11 for ``"q"``, 101 for ``"geq"``).
+    """
+
+    variant: Literal["q", "geq"] = "q"
+    num_quantiles: int | None = None
+    # IQL critic (eq. 7-9); expectile 0.7 locomotion, 0.9 antmaze.
+    expectile: float = 0.7
+    discount: float = 0.99
+    target_ema: float = 0.005
+    # Optimisation (Adam, one learning rate for all networks).
+    learning_rate: float = 3e-4
+    batch_size: int = 2560
+    critic_steps: int = 400_000
+    actor_steps: int = 400_000
+    # Steps fused into one jitted dispatch with lax.scan.
+    steps_per_dispatch: int = 1000
+    # Networks: 3 hidden layers x 256, Mish (C.1).
+    hidden_dim: int = 256
+    num_layers: int = 3
+    embed_dim: int = 16
+    # Diffusion: T = 5, variance-preserving schedule (Song et al. 2020) with DQL's b_min/b_max.
+    diffusion_steps: int = 5
+    beta_min: float = 0.1
+    beta_max: float = 10.0
+    # Classifier-free training: probability that a label is replaced by the null label.
+    # Not stated in the paper; 0.1 is within Ho & Salimans' recommended 0.1-0.2.
+    label_dropout: float = 0.1
+    # Sinusoidal embedding of the label is taken of label * label_scale (one 0.1-quantile
+    # step is one unit of the embedding's fastest frequency).
+    label_scale: float = 10.0
+    # Sampler. Defaults follow the DQL code qGDP builds on (x0 clipped to the action bounds,
+    # posterior variance); clip_denoised=False + sample_variance="beta" is eq. 15 literally.
+    clip_denoised: bool = True
+    sample_variance: Literal["posterior", "beta"] = "posterior"
+    max_action: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.num_quantiles is None:
+            if self.variant not in VARIANTS:
+                raise ConfigError(f"unknown variant {self.variant!r}; expected one of {VARIANTS}")
+            object.__setattr__(self, "num_quantiles", DEFAULT_NUM_QUANTILES[self.variant])
+        validate_config(self)
+
+    # --- serialisation -------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "QGDPConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ConfigError(f"unknown config keys: {sorted(unknown)}")
+        return cls(**d)
+
+    def replace(self, **changes: Any) -> "QGDPConfig":
+        return dataclasses.replace(self, **changes)
+
+
+def _positive(name: str, value: float) -> None:
+    if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+        raise ConfigError(f"{name} must be a finite number > 0, got {value!r}")
+
+
+def _positive_int(name: str, value: int) -> None:
+    if not (isinstance(value, int) and not isinstance(value, bool) and value > 0):
+        raise ConfigError(f"{name} must be an integer > 0, got {value!r}")
+
+
+def validate_config(c: QGDPConfig) -> None:
+    """Raise ``ConfigError`` with a one-line message for any out-of-range value."""
+    if c.variant not in VARIANTS:
+        raise ConfigError(f"unknown variant {c.variant!r}; expected one of {VARIANTS}")
+    if not isinstance(c.num_quantiles, int) or c.num_quantiles < 2:
+        raise ConfigError(f"num_quantiles must be an integer >= 2, got {c.num_quantiles!r}")
+    if not isinstance(c.diffusion_steps, int) or c.diffusion_steps < 1:
+        raise ConfigError(f"diffusion_steps (T) must be an integer >= 1, got {c.diffusion_steps!r}")
+    _positive("learning_rate", c.learning_rate)
+    _positive_int("batch_size", c.batch_size)
+    _positive_int("steps_per_dispatch", c.steps_per_dispatch)
+    _positive_int("hidden_dim", c.hidden_dim)
+    _positive_int("num_layers", c.num_layers)
+    _positive_int("embed_dim", c.embed_dim)
+    if c.embed_dim % 2:
+        raise ConfigError(f"embed_dim must be even (sin/cos halves), got {c.embed_dim}")
+    for name in ("critic_steps", "actor_steps"):
+        v = getattr(c, name)
+        if not (isinstance(v, int) and v >= 0):
+            raise ConfigError(f"{name} must be an integer >= 0, got {v!r}")
+    for name in ("expectile", "target_ema"):
+        v = getattr(c, name)
+        if not (0.0 < v < 1.0 or (name == "target_ema" and v == 1.0)):
+            raise ConfigError(f"{name} must lie in (0, 1), got {v!r}")
+    if not 0.0 <= c.discount <= 1.0:
+        raise ConfigError(f"discount must lie in [0, 1], got {c.discount!r}")
+    if not 0.0 <= c.label_dropout < 1.0:
+        raise ConfigError(f"label_dropout must lie in [0, 1), got {c.label_dropout!r}")
+    if not 0.0 < c.beta_min < c.beta_max:
+        raise ConfigError(f"need 0 < beta_min < beta_max, got {c.beta_min!r}, {c.beta_max!r}")
+    _positive("label_scale", c.label_scale)
+    _positive("max_action", c.max_action)
+    if c.sample_variance not in ("posterior", "beta"):
+        raise ConfigError(f"sample_variance must be 'posterior' or 'beta', got {c.sample_variance!r}")

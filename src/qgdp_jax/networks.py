@@ -1,0 +1,106 @@
+"""Networks of appendix C.1: 3 x 256 Mish MLPs, sinusoidal embeddings, a vmapped Q ensemble,
+a non-crossing quantile head and the conditional noise-prediction network eps_theta(a^i | s, y, i)."""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+
+def mish(x: jax.Array) -> jax.Array:
+    """Mish activation x * tanh(softplus(x)) (Misra 2019), as in the paper's MLPs."""
+    return x * jnp.tanh(jax.nn.softplus(x))
+
+
+def sinusoidal_embedding(x: jax.Array, dim: int, max_period: float = 10_000.0) -> jax.Array:
+    """Transformer-style sinusoidal embedding (DQL's SinusoidalPosEmb).
+
+    x: (...,) float or int -> (..., dim) with [sin(x w_k), cos(x w_k)], w_k = max_period^(-k/(dim/2-1)).
+    The lowest frequencies are near-linear in x, which is what lets a label q > 1 extrapolate.
+    """
+    half = dim // 2
+    freqs = jnp.exp(-math.log(max_period) * jnp.arange(half, dtype=jnp.float32) / max(half - 1, 1))
+    args = jnp.asarray(x, jnp.float32)[..., None] * freqs
+    return jnp.concatenate([jnp.sin(args), jnp.cos(args)], axis=-1)
+
+
+class MLP(nn.Module):
+    """``num_layers`` hidden Dense layers of width ``hidden_dim`` with Mish, then a linear output."""
+
+    hidden_dim: int = 256
+    num_layers: int = 3
+    out_dim: int = 1
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        for _ in range(self.num_layers):
+            x = mish(nn.Dense(self.hidden_dim)(x))
+        return nn.Dense(self.out_dim)(x)
+
+
+class QuantileMLP(nn.Module):
+    """N quantiles of Q(s, a), a ~ behaviour policy, as a function of s.
+
+    Quantile crossing is prevented by construction: the head outputs a base value and N-1 raw
+    gaps; the quantiles are base + cumsum(softplus(gaps)), so v_1 < v_2 < ... < v_N always.
+    (B, S) -> (B, N).
+    """
+
+    num_quantiles: int
+    hidden_dim: int = 256
+    num_layers: int = 3
+
+    @nn.compact
+    def __call__(self, s: jax.Array) -> jax.Array:
+        raw = MLP(self.hidden_dim, self.num_layers, self.num_quantiles)(s)
+        base, gaps = raw[..., :1], jax.nn.softplus(raw[..., 1:])
+        return jnp.concatenate([base, base + jnp.cumsum(gaps, axis=-1)], axis=-1)
+
+
+class EpsNet(nn.Module):
+    """Conditional noise predictor eps_theta(a^i | s, y, i) (eq. 14).
+
+    Inputs: noisy action (B, A), step i (B,) int in [0, T), label y (B,) float in quantile
+    units, is_null (B,) bool (classifier-free null label), state (B, S). Output: (B, A).
+    The null label is a learned embedding vector that replaces the label embedding.
+    """
+
+    action_dim: int
+    hidden_dim: int = 256
+    num_layers: int = 3
+    embed_dim: int = 16
+    label_scale: float = 10.0
+
+    @nn.compact
+    def __call__(self, a_t, t, label, is_null, s):
+        t_emb = sinusoidal_embedding(t, self.embed_dim)
+        t_emb = nn.Dense(self.embed_dim)(mish(nn.Dense(2 * self.embed_dim)(t_emb)))
+        y_emb = sinusoidal_embedding(label * self.label_scale, self.embed_dim)
+        y_emb = nn.Dense(self.embed_dim)(mish(nn.Dense(2 * self.embed_dim)(y_emb)))
+        null = self.param("null_embedding", nn.initializers.normal(1.0), (self.embed_dim,))
+        y_emb = jnp.where(is_null[..., None], null, y_emb)
+        h = jnp.concatenate([a_t, t_emb, y_emb, s], axis=-1)
+        return MLP(self.hidden_dim, self.num_layers, self.action_dim)(h)
+
+
+def init_ensemble(module: nn.Module, key: jax.Array, size: int, *example: jax.Array):
+    """Initialise ``size`` independent copies of ``module``; params gain a leading axis."""
+    return jax.vmap(lambda k: module.init(k, *example)["params"])(jax.random.split(key, size))
+
+
+def apply_ensemble(module: nn.Module, params, *inputs: jax.Array) -> jax.Array:
+    """Apply stacked params (leading axis E) to shared inputs: (..., out) -> (E, ..., out)."""
+    return jax.vmap(lambda p: module.apply({"params": p}, *inputs))(params)
+
+
+def critic_input(s: jax.Array, a: jax.Array) -> jax.Array:
+    return jnp.concatenate([s, a], axis=-1)
+
+
+def stack_trees(trees: Sequence):
+    """Concatenate pytrees of stacked params along their leading (ensemble) axis."""
+    return jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=0), *trees)
