@@ -1,0 +1,99 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from brax.envs.base import State
+
+from qgdp_jax import envs
+
+
+def test_parse_task_and_errors():
+    assert envs.parse_task("walker2d-medium-replay") == ("walker2d", "medium-replay")
+    assert envs.parse_task("hopper-medium-expert-v2") == ("hopper", "medium-expert")
+    assert envs.parse_task("halfcheetah-random") == ("halfcheetah", "random")
+    for bad in ("humanoid-medium", "hopper-mediocre", "hopper", ""):
+        with pytest.raises(envs.EnvError) as e:
+            envs.parse_task(bad)
+        assert "\n" not in str(e.value)
+    with pytest.raises(envs.EnvError):
+        envs.make_env("humanoid")
+    with pytest.raises(envs.EnvError):
+        envs.env_spec("pendulum")
+
+
+def test_env_spec_cheap():
+    assert envs.env_spec("hopper") == (11, 3)
+    assert envs.env_spec("walker2d").action_dim == 6
+
+
+def test_normalized_score_d4rl_constants():
+    lo, hi = envs.reference_scores("hopper", "d4rl")
+    assert envs.normalized_score("hopper", lo, "d4rl") == pytest.approx(0.0)
+    assert envs.normalized_score("hopper", hi, "d4rl") == pytest.approx(100.0)
+    out = envs.normalized_score("hopper", [lo, (lo + hi) / 2], "d4rl")
+    np.testing.assert_allclose(out, [0.0, 50.0])
+    with pytest.raises(envs.EnvError):
+        envs.normalized_score("hopper", 1.0, "gym")
+
+
+def test_normalized_score_mjx_reference():
+    for name in ("hopper", "walker2d", "halfcheetah"):
+        try:
+            lo, hi = envs.reference_scores(name)
+        except envs.EnvError:
+            continue  # not measured yet: the error must be a clear EnvError
+        assert hi > lo
+        assert envs.normalized_score(name, hi) == pytest.approx(100.0)
+
+
+class _FakeEnv:
+    """Terminates (truly) when the step counter reaches `die_at`."""
+
+    def __init__(self, die_at):
+        self.die_at = die_at
+
+    def reset(self, rng):
+        return State(pipeline_state=None, obs=jnp.zeros(2), reward=jnp.zeros(()),
+                     done=jnp.zeros(()), metrics={}, info={"t": jnp.zeros(())})
+
+    def step(self, state, action):
+        t = state.info["t"] + 1
+        state.info["t"] = t
+        return state.replace(reward=jnp.ones(()), done=(t >= self.die_at).astype(jnp.float32))
+
+
+def _run(env, n):
+    s = env.reset(jax.random.PRNGKey(0))
+    out = []
+    for _ in range(n):
+        s = env.step(s, jnp.zeros(1))
+        out.append((float(s.done), float(s.info["terminal"]), float(s.info["truncation"])))
+    return out
+
+
+def test_timelimit_truncation_not_terminal():
+    out = _run(envs.TimeLimit(_FakeEnv(die_at=100), episode_length=4), 4)
+    assert out[:3] == [(0.0, 0.0, 0.0)] * 3
+    assert out[3] == (1.0, 0.0, 1.0)  # time-limit cut: done, not terminal
+
+
+def test_timelimit_true_terminal_beats_timeout():
+    out = _run(envs.TimeLimit(_FakeEnv(die_at=2), episode_length=5), 2)
+    assert out[1] == (1.0, 1.0, 0.0)
+    out = _run(envs.TimeLimit(_FakeEnv(die_at=3), episode_length=3), 3)
+    assert out[2] == (1.0, 1.0, 0.0)  # terminal on the limit step counts as terminal
+
+
+@pytest.mark.slow
+def test_mjx_halfcheetah_timeout_at_limit():
+    env = envs.make_env("halfcheetah", episode_length=3)
+    reset, step = jax.jit(env.reset), jax.jit(env.step)
+    s = reset(jax.random.PRNGKey(0))
+    assert s.obs.shape == (envs.env_spec("halfcheetah").obs_dim,)
+    a = jnp.zeros(envs.env_spec("halfcheetah").action_dim)
+    flags = []
+    for _ in range(3):
+        s = step(s, a)
+        flags.append((float(s.done), float(s.info["terminal"]), float(s.info["truncation"])))
+    assert flags == [(0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (1.0, 0.0, 1.0)]
+    assert np.isfinite(float(s.reward))
