@@ -99,10 +99,8 @@ class TimeLimit:
     def reset(self, rng):
         import jax.numpy as jnp
         state = self.env.reset(rng)
-        zero = jnp.zeros(rng.shape[:-1])
-        state.info["steps"] = zero
-        state.info["truncation"] = zero
-        state.info["terminal"] = zero
+        for k in ("steps", "truncation", "terminal"):
+            state.info[k] = jnp.zeros(rng.shape[:-1])
         return state
 
     def step(self, state, action):
