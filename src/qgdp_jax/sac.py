@@ -1,0 +1,269 @@
+"""Compact pure-JAX SAC (Haarnoja et al. 2018) over vmapped brax MJX envs, for behaviour policies.
+
+Everything between host syncs is one jitted ``lax.scan``: each iteration steps ``num_envs`` envs
+once with the stochastic policy, writes the transitions into a device-resident ring buffer and
+runs ``updates_per_iter`` SAC updates (twin Q, Polyak targets, learned temperature with target
+entropy -|A|). Bootstrapping stops only on true terminals (``info['terminal']``), never on
+time-limit cuts. Finished envs are reset in place (a fresh ``reset`` with its own key).
+
+The actor is a tanh-squashed Gaussian MLP; ``policy_apply(params, obs, key)`` samples actions
+(the behaviour policy used for datasets), ``key=None`` gives the deterministic mean action.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+
+
+class Actor(nn.Module):
+    action_dim: int
+    hidden: tuple = (256, 256)
+
+    @nn.compact
+    def __call__(self, obs):
+        x = obs
+        for h in self.hidden:
+            x = nn.relu(nn.Dense(h)(x))
+        out = nn.Dense(2 * self.action_dim)(x)
+        mean, log_std = jnp.split(out, 2, axis=-1)
+        return mean, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
+
+
+class Critic(nn.Module):
+    hidden: tuple = (256, 256)
+
+    @nn.compact
+    def __call__(self, obs, act):
+        def q(x):
+            for h in self.hidden:
+                x = nn.relu(nn.Dense(h)(x))
+            return nn.Dense(1)(x)[..., 0]
+        x = jnp.concatenate([obs, act], -1)
+        return jnp.stack([q(x), q(x)], 0)  # two independent heads (compact names them apart)
+
+
+def sample_tanh_gaussian(mean, log_std, key):
+    """Reparameterized tanh-Gaussian sample and its log-probability."""
+    std = jnp.exp(log_std)
+    u = mean + std * jax.random.normal(key, mean.shape)
+    a = jnp.tanh(u)
+    logp = (-0.5 * ((u - mean) / std) ** 2 - log_std - 0.5 * jnp.log(2 * jnp.pi)).sum(-1)
+    logp = logp - (2 * (jnp.log(2.0) - u - jax.nn.softplus(-2 * u))).sum(-1)
+    return a, logp
+
+
+def policy_apply(actor: Actor, params, obs, key=None):
+    """Behaviour action: a tanh-Gaussian sample, or tanh(mean) when ``key`` is None."""
+    mean, log_std = actor.apply(params, obs)
+    if key is None:
+        return jnp.tanh(mean)
+    return sample_tanh_gaussian(mean, log_std, key)[0]
+
+
+class SACConfig(NamedTuple):
+    num_envs: int = 128
+    updates_per_iter: int = 64
+    batch_size: int = 512
+    buffer_size: int = 1_000_000
+    warmup_steps: int = 10_000  # env steps of uniform-random actions before learning
+    discount: float = 0.99
+    tau: float = 0.005
+    lr: float = 3e-4
+    reward_scale: float = 1.0
+    hidden: tuple = (256, 256)
+
+
+class Buffer(NamedTuple):
+    obs: jax.Array
+    act: jax.Array
+    rew: jax.Array
+    nobs: jax.Array
+    term: jax.Array
+    ptr: jax.Array
+    size: jax.Array
+
+
+class TrainState(NamedTuple):
+    actor: Any
+    critic: Any
+    target: Any
+    log_alpha: jax.Array
+    actor_opt: Any
+    critic_opt: Any
+    alpha_opt: Any
+    env_state: Any
+    ep_return: jax.Array
+    buffer: Buffer
+    key: jax.Array
+    env_steps: jax.Array
+
+
+def make_sac(env, obs_dim: int, action_dim: int, cfg: SACConfig = SACConfig()):
+    """Returns ``(init(key) -> TrainState, train_chunk(state, n_iters) -> (state, metrics), actor)``.
+
+    ``train_chunk`` is jitted with ``n_iters`` static; metrics hold per-chunk sums/counts of
+    finished training episodes' returns and the last losses."""
+    actor = Actor(action_dim, cfg.hidden)
+    critic = Critic(cfg.hidden)
+    a_tx = optax.adam(cfg.lr)
+    c_tx = optax.adam(cfg.lr)
+    t_tx = optax.adam(cfg.lr)
+    target_entropy = -float(action_dim)
+    n = cfg.num_envs
+    v_reset, v_step = jax.vmap(env.reset), jax.vmap(env.step)
+
+    def init(key):
+        k1, k2, k3, k4 = jax.random.split(key, 4)
+        o = jnp.zeros((1, obs_dim))
+        ap = actor.init(k1, o)
+        cp = critic.init(k2, o, jnp.zeros((1, action_dim)))
+        log_alpha = jnp.zeros(())
+        env_state = v_reset(jax.random.split(k3, n))
+        c = cfg.buffer_size
+        buf = Buffer(jnp.zeros((c, obs_dim)), jnp.zeros((c, action_dim)), jnp.zeros(c),
+                     jnp.zeros((c, obs_dim)), jnp.zeros(c), jnp.zeros((), jnp.int32),
+                     jnp.zeros((), jnp.int32))
+        ts = TrainState(ap, cp, cp, log_alpha, a_tx.init(ap), c_tx.init(cp),
+                        t_tx.init(log_alpha), env_state, jnp.zeros(n), buf, k4,
+                        jnp.zeros((), jnp.int32))
+        return jax.tree.map(jnp.copy, ts)  # distinct buffers: train_chunk donates its input
+
+    def update(ts: TrainState, key):
+        kb, kn, kp = jax.random.split(key, 3)
+        b = ts.buffer
+        idx = jax.random.randint(kb, (cfg.batch_size,), 0, jnp.maximum(b.size, 1))
+        o, a, r, o2, d = b.obs[idx], b.act[idx], b.rew[idx], b.nobs[idx], b.term[idx]
+        alpha = jnp.exp(ts.log_alpha)
+        m2, ls2 = actor.apply(ts.actor, o2)
+        a2, logp2 = sample_tanh_gaussian(m2, ls2, kn)
+        q2 = critic.apply(ts.target, o2, a2).min(0) - alpha * logp2
+        y = jax.lax.stop_gradient(cfg.reward_scale * r + cfg.discount * (1.0 - d) * q2)
+
+        def c_loss(cp):
+            q = critic.apply(cp, o, a)
+            return ((q - y[None]) ** 2).mean(1).sum(), q.mean()
+
+        (cl, qm), cg = jax.value_and_grad(c_loss, has_aux=True)(ts.critic)
+        cu, c_opt = c_tx.update(cg, ts.critic_opt)
+        cp = optax.apply_updates(ts.critic, cu)
+
+        def a_loss(ap):
+            m, ls = actor.apply(ap, o)
+            an, logp = sample_tanh_gaussian(m, ls, kp)
+            q = critic.apply(cp, o, an).min(0)
+            return (alpha * logp - q).mean(), logp.mean()
+
+        (al, logp), ag = jax.value_and_grad(a_loss, has_aux=True)(ts.actor)
+        au, a_opt = a_tx.update(ag, ts.actor_opt)
+        ap = optax.apply_updates(ts.actor, au)
+
+        tl, tg = jax.value_and_grad(
+            lambda la: -(la * jax.lax.stop_gradient(logp + target_entropy)))(ts.log_alpha)
+        tu, t_opt = t_tx.update(tg, ts.alpha_opt)
+        la = optax.apply_updates(ts.log_alpha, tu)
+        tgt = jax.tree.map(lambda t, s: (1 - cfg.tau) * t + cfg.tau * s, ts.target, cp)
+        ts = ts._replace(actor=ap, critic=cp, target=tgt, log_alpha=la, actor_opt=a_opt,
+                         critic_opt=c_opt, alpha_opt=t_opt)
+        return ts, dict(critic_loss=cl, actor_loss=al, q=qm, alpha=alpha, entropy=-logp)
+
+    def iteration(ts: TrainState, _):
+        key, ka, kr, ku = jax.random.split(ts.key, 4)
+        s = ts.env_state
+        learned = policy_apply(actor, ts.actor, s.obs, ka)
+        uniform = jax.random.uniform(ka, learned.shape, minval=-1.0, maxval=1.0)
+        act = jnp.where(ts.env_steps < cfg.warmup_steps, uniform, learned)
+        s2 = v_step(s, act)
+        term = s2.info["terminal"]
+        b = ts.buffer
+        pos = (b.ptr + jnp.arange(n)) % cfg.buffer_size
+        b = Buffer(b.obs.at[pos].set(s.obs), b.act.at[pos].set(act), b.rew.at[pos].set(s2.reward),
+                   b.nobs.at[pos].set(s2.obs), b.term.at[pos].set(term),
+                   (b.ptr + n) % cfg.buffer_size, jnp.minimum(b.size + n, cfg.buffer_size))
+        ep_ret = ts.ep_return + s2.reward
+        done = s2.done > 0
+        fin_sum = jnp.where(done, ep_ret, 0.0).sum()
+        fin_cnt = done.sum()
+        fresh = v_reset(jax.random.split(kr, n))
+        s3 = jax.tree.map(lambda f, x: jnp.where(done.reshape(done.shape + (1,) * (x.ndim - 1)),
+                                                 f, x), fresh, s2)
+        ts = ts._replace(env_state=s3, ep_return=jnp.where(done, 0.0, ep_ret), buffer=b, key=key,
+                         env_steps=ts.env_steps + n)
+
+        def learn(ts):
+            ts, m = jax.lax.scan(update, ts, jax.random.split(ku, cfg.updates_per_iter))
+            return ts, jax.tree.map(lambda x: x[-1], m)
+
+        def skip(ts):
+            z = jnp.zeros(())
+            return ts, dict(critic_loss=z, actor_loss=z, q=z, alpha=jnp.exp(ts.log_alpha), entropy=z)
+
+        ts, m = jax.lax.cond(ts.env_steps >= cfg.warmup_steps, learn, skip, ts)
+        m.update(ret_sum=fin_sum, ret_cnt=fin_cnt)
+        return ts, m
+
+    def train_chunk(ts, n_iters):
+        ts, m = jax.lax.scan(iteration, ts, None, length=n_iters)
+        out = jax.tree.map(lambda x: x[-1], m)
+        out["ret_sum"], out["ret_cnt"] = m["ret_sum"].sum(), m["ret_cnt"].sum()
+        return ts, out
+
+    return init, jax.jit(train_chunk, static_argnums=1, donate_argnums=0), actor
+
+
+def make_evaluator(env, actor: Actor, num_episodes: int, episode_length: int,
+                   deterministic: bool = False):
+    """``evaluate(params, key) -> (num_episodes,)`` returns of the first episode in each of
+    ``num_episodes`` parallel envs (stochastic behaviour policy unless ``deterministic``)."""
+    v_reset, v_step = jax.vmap(env.reset), jax.vmap(env.step)
+
+    def evaluate(params, key):
+        k0, k1 = jax.random.split(key)
+        s = v_reset(jax.random.split(k0, num_episodes))
+
+        def body(carry, k):
+            s, ret, alive = carry
+            a = policy_apply(actor, params, s.obs, None if deterministic else k)
+            s = v_step(s, a)
+            ret = ret + alive * s.reward
+            alive = alive * (1.0 - s.done)
+            return (s, ret, alive), None
+
+        init = (s, jnp.zeros(num_episodes), jnp.ones(num_episodes))
+        (s, ret, _), _ = jax.lax.scan(body, init, jax.random.split(k1, episode_length))
+        return ret
+
+    return jax.jit(evaluate)
+
+
+def params_to_numpy(params, dtype=np.float16) -> dict:
+    """Flatten actor params to ``{'Dense_0/kernel': array, ...}`` in ``dtype`` (for .npz)."""
+    flat = {}
+    for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]:
+        name = "/".join(str(getattr(p, "key", p)) for p in path)
+        flat[name] = np.asarray(leaf, dtype)
+    return flat
+
+
+def params_from_numpy(flat: dict, like=None):
+    """Inverse of ``params_to_numpy`` (float32); builds the nested flax dict."""
+    tree: dict = {}
+    for name, v in flat.items():
+        d = tree
+        *parents, last = name.split("/")
+        for p in parents:
+            d = d.setdefault(p, {})
+        d[last] = jnp.asarray(np.asarray(v, np.float32))
+    return tree
+
+
+def round_params(params, dtype=jnp.float16):
+    """Round params through ``dtype`` (the committed artefacts store float16)."""
+    return jax.tree.map(lambda x: x.astype(dtype).astype(jnp.float32), params)
