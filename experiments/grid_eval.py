@@ -1,0 +1,292 @@
+"""Score a checkpoint on a whole (q, lambda) grid x episodes in one compiled MJX rollout.
+
+    python -m experiments.grid_eval --checkpoint DIR [--q 0.5,0.7 --guidance 0.3,1 --episodes 10
+                                    --report-episodes 10 --seed 0 --steps 1000 --out DIR]
+
+Default grid: the paper's 10 q x 7 lambda (Table 5 / Figure 4). Every pair is rolled out on
+``--episodes`` selection episodes plus ``--report-episodes`` fresh episodes (other seeds), all in
+one call. Writes OUT/grid.json, OUT/heatmap.png, OUT/score_vs_q.png and prints a table with the
+oracle pair (chosen and scored on the selection episodes, as the paper reports), the held-out pair
+(chosen on the selection episodes, scored on the fresh ones), for the full grid and for Table 3's
+small grid. Bad input: a one-line message on stderr and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+
+class _UsageError(Exception):
+    pass
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m experiments.grid_eval", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", required=True, help="checkpoint directory (qgdp_jax.checkpoint)")
+    p.add_argument("--step", type=int, default=None, help="checkpoint step (default: newest)")
+    p.add_argument("--task", default=None,
+                   help="task, e.g. walker2d-medium-replay (default: the checkpoint's extra.task)")
+    p.add_argument("--q", default=None, help="comma-separated q values (default: paper's 10)")
+    p.add_argument("--guidance", default=None,
+                   help="comma-separated guidance lambda values (default: paper's 7)")
+    p.add_argument("--episodes", type=int, default=10, help="selection episodes per pair")
+    p.add_argument("--report-episodes", type=int, default=None,
+                   help="fresh episodes per pair for the held-out score (default: --episodes; "
+                        "0 = no held-out selection)")
+    p.add_argument("--steps", type=int, default=1000, help="env steps per episode (D4RL: 1000)")
+    p.add_argument("--seed", type=int, default=0, help="evaluation seed")
+    p.add_argument("--reference", choices=("auto", "mjx", "d4rl"), default="auto",
+                   help="normalization references (auto: MJX if measured, else D4RL's)")
+    p.add_argument("--out", default=None, help="output directory (default runs/grid_eval/TASK)")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNGs")
+    return p
+
+
+class _ArgParser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2 (argparse's own behaviour, minus the usage)
+        raise _UsageError(message)
+
+
+def _scorer(env_name: str, reference: str):
+    from qgdp_jax import envs
+    if reference in ("auto", "mjx"):
+        try:
+            envs.reference_scores(env_name, "mjx")
+            return (lambda r: envs.normalized_score(env_name, r, "mjx")), "mjx", None
+        except envs.EnvError as e:
+            if reference == "mjx":
+                raise
+            note = (f"{e}; fell back to D4RL's REF_MIN/REF_MAX scores, which are Gymnasium "
+                    "MuJoCo returns and NOT comparable with these MJX returns")
+    else:
+        note = "D4RL references requested; not comparable with MJX returns"
+    return (lambda r: envs.normalized_score(env_name, r, "d4rl")), "d4rl", note
+
+
+def _table(qs_axis, lams_axis, mean, std) -> str:
+    head = "q \\ lambda".ljust(11) + "".join(f"{l:>14g}" for l in lams_axis)
+    rows = [head]
+    for i, q in enumerate(qs_axis):
+        cells = "".join(f"{mean[i, j]:>8.1f}±{std[i, j]:<5.1f}" for j in range(len(lams_axis)))
+        rows.append(f"{q:<11g}" + cells)
+    return "\n".join(rows)
+
+
+def _plots(out_dir, qs_axis, lams_axis, mean, std, title, oracle):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, ax = plt.subplots(figsize=(1.0 + 0.8 * len(qs_axis), 1.2 + 0.6 * len(lams_axis)))
+    im = ax.imshow(mean.T, origin="lower", aspect="auto", cmap="viridis")
+    ax.set_xticks(range(len(qs_axis)), [f"{q:g}" for q in qs_axis])
+    ax.set_yticks(range(len(lams_axis)), [f"{l:g}" for l in lams_axis])
+    ax.set_xlabel("quantile label q")
+    ax.set_ylabel("guidance λ")
+    for i in range(len(qs_axis)):
+        for j in range(len(lams_axis)):
+            ax.text(i, j, f"{mean[i, j]:.0f}", ha="center", va="center", fontsize=7,
+                    color="w" if mean[i, j] < np.nanmean(mean) else "k")
+    if oracle is not None:
+        i, j = oracle
+        ax.add_patch(plt.Rectangle((i - 0.5, j - 0.5), 1, 1, fill=False, ec="red", lw=2))
+    fig.colorbar(im, ax=ax, label="normalized score")
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(os.path.join(out_dir, "heatmap.png"), dpi=120)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for j, lam in enumerate(lams_axis):
+        ax.errorbar(qs_axis, mean[:, j], yerr=std[:, j], marker="o", ms=3, capsize=2,
+                    label=f"λ={lam:g}")
+    ax.set_xlabel("quantile label q")
+    ax.set_ylabel("normalized score (mean ± std over episodes)")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(os.path.join(out_dir, "score_vs_q.png"), dpi=120)
+    plt.close(fig)
+
+
+def run(args) -> dict:
+    import numpy as np
+
+    from qgdp_jax import evaluation as ev
+
+    # ---- cheap validation first (no JAX compile, no checkpoint restore) ----
+    q_axis = ev.PAPER_Q if args.q is None else ev.parse_floats(args.q, "q")
+    l_axis = ev.PAPER_GUIDANCE if args.guidance is None else ev.parse_floats(args.guidance,
+                                                                              "guidance")
+    q_axis, l_axis = ev.validate_grid(q_axis, l_axis)
+    n_sel = args.episodes
+    n_rep = n_sel if args.report_episodes is None else args.report_episodes
+    if n_sel < 1:
+        raise ev.EvaluationError(f"--episodes must be >= 1, got {n_sel}")
+    if n_rep < 0:
+        raise ev.EvaluationError(f"--report-episodes must be >= 0, got {n_rep}")
+    if args.steps < 1:
+        raise ev.EvaluationError(f"--steps must be >= 1, got {args.steps}")
+
+    from qgdp_jax import checkpoint as ckpt
+    from qgdp_jax import envs
+
+    meta = ckpt.read_meta(args.checkpoint, args.step)
+    task = args.task or (meta.get("extra") or {}).get("task")
+    if not task:
+        raise ev.EvaluationError("the checkpoint names no task (meta extra.task); pass --task")
+    env_name, kind = envs.parse_task(task)
+    ev.check_dims(meta, env_name, envs.env_spec(env_name))
+    score, reference, ref_note = _scorer(env_name, args.reference)
+
+    import jax
+    import jax.numpy as jnp
+
+    from qgdp_jax.agent import make_agent
+
+    state, config, meta = ckpt.restore(args.checkpoint, args.step)
+    agent = make_agent(config, meta["obs_dim"], meta["action_dim"])
+    env = envs.make_env(env_name, episode_length=max(args.steps, 1))
+    evaluator = ev.make_grid_evaluator(agent, env, args.steps)
+    qs, lams = ev.grid_pairs(q_axis, l_axis)
+    n_pairs = len(qs)
+    base = jax.random.key(args.seed)
+    ep = jax.random.split(jax.random.fold_in(base, 0), n_sel)
+    if n_rep:
+        ep = jnp.concatenate([ep, jax.random.split(jax.random.fold_in(base, 1), n_rep)])
+    keys = jnp.broadcast_to(ep[None], (n_pairs, n_sel + n_rep))
+    seeds = ev.seed_params(state.actor.params, meta.get("num_seeds"))
+    n_env = n_pairs * (n_sel + n_rep)
+    print(f"[grid_eval] {task}: {len(q_axis)} q x {len(l_axis)} λ = {n_pairs} pairs x "
+          f"({n_sel} + {n_rep}) episodes x {args.steps} steps = {n_env} envs on "
+          f"{evaluator.num_devices} {jax.devices()[0].platform} device(s), {len(seeds)} seed(s)",
+          flush=True)
+
+    t0 = time.perf_counter()
+    args0 = evaluator.prepare(seeds[0], qs, lams, keys)
+    exe = evaluator.compile(args0)
+    compile_s = time.perf_counter() - t0
+    print(f"[grid_eval] compiled in {compile_s:.1f} s", flush=True)
+
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover
+        tqdm = lambda x, **k: x  # noqa: E731
+    returns, lengths, run_s = [], [], []
+    for i, params in enumerate(tqdm(seeds, desc="seeds", disable=len(seeds) == 1)):
+        a = args0 if i == 0 else evaluator.prepare(params, qs, lams, keys)
+        t1 = time.perf_counter()
+        out = exe(*a[:4])
+        jax.block_until_ready(out)
+        run_s.append(time.perf_counter() - t1)
+        res = evaluator.finish(out, a)
+        returns.append(res.returns)
+        lengths.append(res.lengths)
+        print(f"[grid_eval] seed {i}: {n_env} episodes in {run_s[-1]:.2f} s "
+              f"({n_env * args.steps / run_s[-1]:.0f} env-steps/s)", flush=True)
+    returns = np.stack(returns)  # (seeds, P, E_sel + E_rep)
+    lengths = np.stack(lengths)
+    scores = np.asarray(score(returns), np.float64)
+
+    def pooled(x):  # (seeds, P, E) -> (P, seeds * E)
+        return np.concatenate(list(x), axis=1)
+
+    sel, rep = scores[:, :, :n_sel], (scores[:, :, n_sel:] if n_rep else None)
+    sel_p, rep_p = pooled(sel), (pooled(rep) if n_rep else None)
+    small = ev.subset_mask(qs, lams, ev.SMALL_Q, ev.SMALL_GUIDANCE)
+    selection = {"full_grid": ev.selection_report(qs, lams, sel_p, rep_p),
+                 "small_grid_table3": ev.selection_report(qs, lams, sel_p, rep_p, small)}
+    per_seed = []
+    for s in range(len(seeds)):
+        per_seed.append({"seed_index": s, "full_grid": ev.selection_report(
+            qs, lams, sel[s], rep[s] if n_rep else None), "run_s": run_s[s]})
+
+    mean_sel, std_sel = ev.pair_stats(sel_p)
+    pairs = []
+    for p in range(n_pairs):
+        row = {"q": float(qs[p]), "guidance": float(lams[p]),
+               "select": {"mean": float(mean_sel[p]), "std": float(std_sel[p]),
+                          "scores": sel[:, p].tolist(), "returns": returns[:, p, :n_sel].tolist(),
+                          "lengths": lengths[:, p, :n_sel].tolist()}}
+        if n_rep:
+            m, s = ev.pair_stats(rep_p[p])
+            row["report"] = {"mean": float(m), "std": float(s), "scores": rep[:, p].tolist(),
+                             "returns": returns[:, p, n_sel:].tolist(),
+                             "lengths": lengths[:, p, n_sel:].tolist()}
+        pairs.append(row)
+
+    result = {
+        "task": task, "env": env_name, "checkpoint": os.path.abspath(args.checkpoint),
+        "checkpoint_step": meta.get("step"), "num_seeds": meta.get("num_seeds"),
+        "grid": {"q": q_axis.tolist(), "guidance": l_axis.tolist(), "pair_order": "q-major"},
+        "episodes": n_sel, "report_episodes": n_rep, "steps": args.steps, "seed": args.seed,
+        "reference": reference, "reference_note": ref_note,
+        "devices": [str(d) for d in jax.devices()], "batch_envs": n_env,
+        "compile_s": compile_s, "run_s": run_s,
+        "selection": selection, "per_seed": per_seed, "pairs": pairs,
+    }
+
+    out_dir = args.out or os.path.join("runs", "grid_eval", task)
+    os.makedirs(out_dir, exist_ok=True)
+    with open(os.path.join(out_dir, "grid.json"), "w") as f:
+        json.dump(result, f, indent=1)
+
+    nq, nl = len(q_axis), len(l_axis)
+    mean_g, std_g = mean_sel.reshape(nq, nl), std_sel.reshape(nq, nl)
+    print(f"\nnormalized score ({reference} references), mean ± std over {sel_p.shape[1]} "
+          f"selection episodes:")
+    print(_table(q_axis, l_axis, mean_g, std_g))
+    if ref_note:
+        print(f"note: {ref_note}")
+    for name, rep_ in selection.items():
+        if rep_ is None:
+            print(f"{name}: no pairs of the grid")
+            continue
+        o = rep_["oracle"]
+        line = (f"{name} ({rep_['num_pairs']} pairs): oracle q={o['q']:g} λ={o['guidance']:g} "
+                f"{o['mean']:.1f}±{o['std']:.1f}")
+        if "held_out" in rep_:
+            h = rep_["held_out"]
+            line += (f" | held-out q={h['q']:g} λ={h['guidance']:g} {h['mean']:.1f}±{h['std']:.1f}"
+                     f" (selected at {h['select_mean']:.1f})")
+        print(line)
+    print(f"compile {compile_s:.1f} s, run {sum(run_s):.2f} s; wrote {out_dir}/grid.json")
+
+    if not args.no_plots:
+        o = selection["full_grid"]["oracle"]
+        oi = (int(np.argmin(np.abs(q_axis - o["q"]))), int(np.argmin(np.abs(l_axis - o["guidance"]))))
+        _plots(out_dir, q_axis, l_axis, mean_g, std_g,
+               f"{task} ({reference} refs), {sel_p.shape[1]} episodes/pair", oi)
+    return result
+
+
+def main(argv=None) -> int:
+    parser = _parser()
+    parser.__class__ = _ArgParser
+    try:
+        args = parser.parse_args(argv)
+        run(args)
+    except _UsageError as e:
+        print(f"grid_eval: error: {e}", file=sys.stderr)
+        return 2
+    except Exception as e:  # one-line message for the known input errors, no traceback
+        from qgdp_jax.checkpoint import CheckpointError
+        from qgdp_jax.config import ConfigError
+        from qgdp_jax.evaluation import EvaluationError
+        from qgdp_jax.envs import EnvError
+        if isinstance(e, (EvaluationError, CheckpointError, ConfigError, EnvError)):
+            print(f"grid_eval: error: {str(e).splitlines()[0] if str(e) else type(e).__name__}",
+                  file=sys.stderr)
+            return 2
+        raise
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

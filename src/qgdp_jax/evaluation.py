@@ -1,0 +1,334 @@
+"""Grid evaluation: a whole (q, lambda) grid x episodes scored in ONE compiled MJX rollout.
+
+    evaluator = make_grid_evaluator(agent, env, num_steps=1000)
+    qs, lams = grid_pairs(PAPER_Q, PAPER_GUIDANCE)               # (P,), (P,), q-major
+    keys = episode_keys(jax.random.key(0), len(qs), 10)         # (P, E), same seeds for every pair
+    result = evaluator(eps_params, qs, lams, keys)              # Rollout(returns, lengths), (P, E)
+
+The P*E (pair, episode) rollouts are flattened into one batch axis of envs, padded to a multiple
+of ``len(jax.devices())`` and split over a 1-D device mesh with ``shard_map`` (every device rolls
+its own envs; no communication). One ``lax.scan`` over ``num_steps`` steps: each step draws one
+action per env from the guided reverse chain at that env's own (q, lambda) (the diffusion
+sampler runs inside the scan), steps the env, and accumulates ``reward * alive``. Nothing resets:
+an env that is done keeps being stepped but its rewards are masked (``alive = alive & ~done``),
+so the batch shape never changes. Only returns and lengths are carried: memory is the env states
+of one step, whatever ``num_steps`` is.
+
+Randomness per env comes from its own key alone (``reset_key, action_key = split(key)``, the
+action key of step t is ``fold_in(action_key, t)``), so an env's result does not depend on the
+batch it runs in, on padding or on the number of devices.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Callable, NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import PartitionSpec as P
+
+from qgdp_jax import devices as dev
+
+# Paper Table 5 / Figure 4: the full grid (10 q x 7 lambda) and Table 3's small grid.
+PAPER_Q = (0.5, 0.7, 0.8, 0.9, 1.0, 1.1, 1.2, 1.3, 1.5, 2.0)
+PAPER_GUIDANCE = (0.03, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0)
+SMALL_Q = (0.5, 0.7, 0.9, 1.0, 1.1, 1.3, 1.5)
+SMALL_GUIDANCE = (0.3, 1.0)
+
+
+class EvaluationError(ValueError):
+    """Bad grid, bad keys or a checkpoint that does not fit the task (one-line message)."""
+
+
+class Rollout(NamedTuple):
+    """returns: undiscounted episode returns; lengths: steps until done (<= num_steps)."""
+
+    returns: Any
+    lengths: Any
+
+
+# ----------------------------------------------------------------------------- grids and keys
+
+def _as_1d(name: str, values) -> np.ndarray:
+    try:
+        a = np.asarray(values, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise EvaluationError(f"{name} grid must be numbers, got {values!r}") from None
+    if a.size == 0:
+        raise EvaluationError(f"{name} grid is empty")
+    bad = a[~np.isfinite(a)]
+    if bad.size:
+        raise EvaluationError(f"{name} grid has non-finite values: {bad.tolist()}")
+    if np.unique(a).size != a.size:
+        raise EvaluationError(f"{name} grid has duplicate values: {a.tolist()}")
+    return a
+
+
+def validate_grid(qs, lams) -> tuple[np.ndarray, np.ndarray]:
+    """Check the grid axes (q values, guidance values). Returns them as float64 arrays.
+
+    Raises ``EvaluationError`` (one line) for an empty axis, NaN/inf, duplicates, negative q or
+    negative guidance lambda."""
+    q = _as_1d("q", qs)
+    lam = _as_1d("guidance", lams)
+    if np.any(q < 0):
+        raise EvaluationError(f"q values must be >= 0, got {q[q < 0].tolist()}")
+    if np.any(lam < 0):
+        raise EvaluationError(f"guidance (lambda) values must be >= 0, got {lam[lam < 0].tolist()}")
+    return q, lam
+
+
+def grid_pairs(qs, lams) -> tuple[np.ndarray, np.ndarray]:
+    """All (q, lambda) pairs, q-major: pair p = i_q * len(lams) + i_lam. Validates the grid."""
+    q, lam = validate_grid(qs, lams)
+    qq, ll = np.meshgrid(q, lam, indexing="ij")
+    return qq.reshape(-1).astype(np.float32), ll.reshape(-1).astype(np.float32)
+
+
+def parse_floats(text: str, name: str) -> list[float]:
+    """``"0.5,0.7, 1"`` -> [0.5, 0.7, 1.0] with a one-line EvaluationError otherwise."""
+    parts = [p.strip() for p in str(text).split(",") if p.strip()]
+    if not parts:
+        raise EvaluationError(f"{name} grid is empty")
+    try:
+        return [float(p) for p in parts]
+    except ValueError:
+        raise EvaluationError(f"{name} grid must be comma-separated numbers, got {text!r}") from None
+
+
+def episode_keys(key: jax.Array, num_pairs: int, num_episodes: int) -> jax.Array:
+    """(num_pairs, num_episodes) keys; episode e gets the same key for every pair (common random
+    numbers: all pairs start from the same initial states), different keys across episodes."""
+    if num_pairs < 1 or num_episodes < 1:
+        raise EvaluationError(f"need >= 1 pair and episode, got {num_pairs}, {num_episodes}")
+    key = _typed_keys(key)
+    ep = jax.random.split(key, num_episodes)
+    return jnp.broadcast_to(ep[None], (num_pairs, num_episodes))
+
+
+def _typed_keys(keys) -> jax.Array:
+    keys = jnp.asarray(keys) if not isinstance(keys, jax.Array) else keys
+    if jax.dtypes.issubdtype(keys.dtype, jax.dtypes.prng_key):
+        return keys
+    if keys.dtype == jnp.uint32 and keys.ndim >= 1 and keys.shape[-1] == 2:
+        return jax.random.wrap_key_data(keys)
+    raise EvaluationError(f"keys must be jax PRNG keys, got dtype {keys.dtype} shape {keys.shape}")
+
+
+def env_keys(key: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(reset_key, action_key) of one env; step t's action key is fold_in(action_key, t)."""
+    k_reset, k_act = jax.random.split(key)
+    return k_reset, k_act
+
+
+# ----------------------------------------------------------------------------- rollout
+
+def make_rollout(env, num_steps: int, act: Callable) -> Callable:
+    """Pure ``rollout(params, q (B,), lam (B,), keys (B,)) -> Rollout((B,), (B,))``.
+
+    ``act(params, obs (S,), q, lam, key) -> action (A,)`` is the per-env policy. Done envs keep
+    being stepped; their rewards are masked."""
+    if not (isinstance(num_steps, int) and num_steps >= 1):
+        raise EvaluationError(f"num_steps must be an integer >= 1, got {num_steps!r}")
+
+    def one(params, q, lam, key):
+        k_reset, k_act = env_keys(key)
+        state = env.reset(k_reset)
+
+        def body(carry, t):
+            state, ret, length, alive = carry
+            action = act(params, state.obs, q, lam, jax.random.fold_in(k_act, t))
+            state = env.step(state, action)
+            ret = ret + jnp.where(alive, state.reward, 0.0)
+            length = length + alive.astype(jnp.int32)
+            alive = alive & (state.done == 0)
+            return (state, ret, length, alive), None
+
+        init = (state, jnp.zeros((), jnp.float32), jnp.zeros((), jnp.int32), jnp.ones((), bool))
+        (_, ret, length, _), _ = jax.lax.scan(body, init, jnp.arange(num_steps))
+        return Rollout(ret, length)
+
+    return jax.vmap(one, in_axes=(None, 0, 0, 0))
+
+
+def policy_action(agent) -> Callable:
+    """The qGDP policy as a per-env ``act``: one guided reverse chain for a single state."""
+    def act(eps_params, obs, q, lam, key):
+        return agent.sample(eps_params, obs[None].astype(jnp.float32), q, lam, key)[0]
+    return act
+
+
+def random_action(action_dim: int, max_action: float = 1.0) -> Callable:
+    """Uniform random actions (the env-only physics floor; params are ignored)."""
+    def act(params, obs, q, lam, key):
+        del params, obs, q, lam
+        return jax.random.uniform(key, (action_dim,), minval=-max_action, maxval=max_action)
+    return act
+
+
+class GridEvaluator:
+    """``evaluator(params, qs (P,), lams (P,), keys (P, E)) -> Rollout((P, E) numpy arrays)``.
+
+    The jitted, sharded flat rollout is ``self.rollout``; ``prepare`` builds its (padded, placed)
+    arguments and ``compile`` AOT-compiles it for them, so compile and run time can be measured
+    apart:  ``args = ev.prepare(...); exe = ev.compile(args); out = ev.finish(exe(*args), args)``.
+    """
+
+    def __init__(self, env, num_steps: int, act: Callable, mesh=None):
+        self.env = env
+        self.num_steps = int(num_steps)
+        self.mesh = dev.batch_mesh() if mesh is None else mesh
+        self.num_devices = int(self.mesh.devices.size)
+        flat = make_rollout(env, num_steps, act)
+        spec = P(dev.AXIS)
+        self.flat = flat
+        self.rollout = jax.jit(jax.shard_map(
+            flat, mesh=self.mesh, in_specs=(P(), spec, spec, spec),
+            out_specs=Rollout(spec, spec), check_vma=False))
+
+    def prepare(self, params, qs, lams, keys):
+        keys = _typed_keys(keys)
+        qs = jnp.asarray(qs, jnp.float32).reshape(-1)
+        lams = jnp.asarray(lams, jnp.float32).reshape(-1)
+        if keys.ndim != 2:
+            raise EvaluationError(f"keys must have shape (pairs, episodes), got {keys.shape}")
+        n_pairs, n_eps = keys.shape
+        if qs.shape[0] != n_pairs or lams.shape[0] != n_pairs:
+            raise EvaluationError(f"qs {qs.shape}, lams {lams.shape} and keys {keys.shape} "
+                                  "disagree on the number of pairs")
+        if not (bool(jnp.all(jnp.isfinite(qs))) and bool(jnp.all(jnp.isfinite(lams)))):
+            raise EvaluationError("q and guidance values must be finite")
+        if bool(jnp.any(lams < 0)):
+            raise EvaluationError("guidance (lambda) values must be >= 0")
+        b = n_pairs * n_eps
+        q_flat = jnp.repeat(qs, n_eps)
+        l_flat = jnp.repeat(lams, n_eps)
+        k_flat = keys.reshape(b)
+        size = dev.padded_size(b, self.num_devices)
+        q_flat, l_flat, k_flat = dev.pad_leading((q_flat, l_flat, k_flat), size)
+        q_flat, l_flat, k_flat = dev.shard_leading((q_flat, l_flat, k_flat), self.mesh)
+        params = dev.replicate(params, self.mesh) if params is not None else params
+        return _Args(params, q_flat, l_flat, k_flat, (n_pairs, n_eps))
+
+    def compile(self, args: "_Args"):
+        return self.rollout.lower(*args[:4]).compile()
+
+    def finish(self, out: Rollout, args: "_Args") -> Rollout:
+        n_pairs, n_eps = args.shape
+        b = n_pairs * n_eps
+        ret = np.asarray(out.returns)[:b].reshape(n_pairs, n_eps)
+        length = np.asarray(out.lengths)[:b].reshape(n_pairs, n_eps)
+        return Rollout(ret, length)
+
+    def __call__(self, params, qs, lams, keys) -> Rollout:
+        args = self.prepare(params, qs, lams, keys)
+        return self.finish(self.rollout(*args[:4]), args)
+
+
+class _Args(NamedTuple):
+    params: Any
+    qs: jax.Array
+    lams: jax.Array
+    keys: jax.Array
+    shape: tuple[int, int]
+
+
+def make_grid_evaluator(agent, env, num_steps: int = 1000, mesh=None) -> GridEvaluator:
+    """Evaluator of ``agent``'s guided policy in ``env`` (a brax-API env, no auto-reset)."""
+    return GridEvaluator(env, num_steps, policy_action(agent), mesh)
+
+
+def make_env_rollout(env, action_dim: int, num_steps: int = 1000, mesh=None,
+                     max_action: float = 1.0) -> GridEvaluator:
+    """The same batched rollout with random actions and no sampling (physics floor)."""
+    return GridEvaluator(env, num_steps, random_action(action_dim, max_action), mesh)
+
+
+# ----------------------------------------------------------------------------- checkpoints
+
+def check_dims(meta: dict, env_name: str, spec) -> None:
+    """Raise EvaluationError if the checkpoint's obs/action dims differ from the env's."""
+    got = (int(meta["obs_dim"]), int(meta["action_dim"]))
+    want = (int(spec[0]), int(spec[1]))
+    if got != want:
+        raise EvaluationError(
+            f"checkpoint dims (obs {got[0]}, action {got[1]}) do not match env {env_name!r} "
+            f"(obs {want[0]}, action {want[1]})")
+
+
+def seed_params(eps_params, num_seeds: int | None) -> list:
+    """Per-seed actor params: [params] without a seed axis, else one tree per seed."""
+    if not num_seeds:
+        return [eps_params]
+    return [jax.tree.map(lambda x, i=i: x[i], eps_params) for i in range(int(num_seeds))]
+
+
+# ----------------------------------------------------------------------------- selection
+
+def pair_stats(scores) -> tuple[np.ndarray, np.ndarray]:
+    """Per-pair mean and std (population, ddof=0) over the last (episode) axis."""
+    s = np.asarray(scores, np.float64)
+    return s.mean(axis=-1), s.std(axis=-1)
+
+
+def oracle_pair(scores) -> int:
+    """Index of the pair with the best mean score (first on ties): what the paper reports,
+    chosen and scored on the same episodes."""
+    s = np.asarray(scores, np.float64)
+    if s.ndim != 2 or s.size == 0:
+        raise EvaluationError(f"scores must be (pairs, episodes), got shape {s.shape}")
+    return int(np.argmax(s.mean(axis=1)))
+
+
+def held_out_pair(scores_select, scores_report) -> dict:
+    """Choose the pair on ``scores_select`` (P, E1), score it on fresh episodes ``scores_report``
+    (P, E2). Returns {index, select_mean, report_mean, report_std}."""
+    sel = np.asarray(scores_select, np.float64)
+    rep = np.asarray(scores_report, np.float64)
+    if sel.ndim != 2 or rep.ndim != 2 or sel.shape[0] != rep.shape[0]:
+        raise EvaluationError(f"selection {sel.shape} and report {rep.shape} scores must be "
+                              "(pairs, episodes) over the same pairs")
+    i = oracle_pair(sel)
+    return {"index": i, "select_mean": float(sel[i].mean()), "report_mean": float(rep[i].mean()),
+            "report_std": float(rep[i].std())}
+
+
+def subset_mask(qs, lams, sub_q: Sequence[float], sub_lam: Sequence[float]) -> np.ndarray:
+    """(P,) bool: pairs whose q is in ``sub_q`` and lambda in ``sub_lam`` (float tolerance)."""
+    qs, lams = np.asarray(qs, np.float64), np.asarray(lams, np.float64)
+    in_q = np.isclose(qs[:, None], np.asarray(sub_q)[None], rtol=1e-5, atol=1e-6).any(1)
+    in_l = np.isclose(lams[:, None], np.asarray(sub_lam)[None], rtol=1e-5, atol=1e-6).any(1)
+    return in_q & in_l
+
+
+def selection_report(qs, lams, scores_select, scores_report=None, mask=None) -> dict | None:
+    """Oracle vs held-out selection over the pairs in ``mask`` (all by default).
+
+    oracle: best mean on the selection episodes, scored on them (the paper's protocol).
+    held_out: chosen on the selection episodes, scored on the fresh report episodes.
+    oracle_on_report: best mean on the report episodes, scored on them (for comparison)."""
+    qs, lams = np.asarray(qs), np.asarray(lams)
+    sel = np.asarray(scores_select, np.float64)
+    idx = np.arange(sel.shape[0]) if mask is None else np.flatnonzero(mask)
+    if idx.size == 0:
+        return None
+
+    def pair(i, s):
+        return {"q": float(qs[i]), "guidance": float(lams[i]), "mean": float(s[i].mean()),
+                "std": float(s[i].std()), "episodes": int(s.shape[1])}
+
+    o = idx[oracle_pair(sel[idx])]
+    out = {"num_pairs": int(idx.size), "oracle": pair(o, sel)}
+    if scores_report is not None:
+        rep = np.asarray(scores_report, np.float64)
+        h = held_out_pair(sel[idx], rep[idx])
+        hi = idx[h["index"]]
+        out["held_out"] = {**pair(hi, rep), "select_mean": h["select_mean"]}
+        out["oracle_on_report"] = pair(idx[oracle_pair(rep[idx])], rep)
+    return out
+
+
+def finite_or_none(x: float) -> float | None:
+    return float(x) if math.isfinite(float(x)) else None

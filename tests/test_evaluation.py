@@ -1,0 +1,319 @@
+"""Grid evaluation: validation, selection, masking against a Python loop (fake env, cheap), and
+the MJX hopper grid in one call vs a per-pair loop, sharded over 2 forced host devices (the CLI
+in a subprocess, started at fixture time so its compile overlaps this process's)."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from brax.envs.base import State
+
+from qgdp_jax import QGDPConfig, make_agent
+from qgdp_jax import evaluation as ev
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TINY = QGDPConfig(hidden_dim=16, num_layers=2)
+
+
+# ----------------------------------------------------------------------------- grids
+
+@pytest.mark.parametrize("qs,lams,msg", [
+    ([], [1.0], "q grid is empty"),
+    ([0.5], [], "guidance grid is empty"),
+    ([0.5, float("nan")], [1.0], "non-finite"),
+    ([0.5], [1.0, float("inf")], "non-finite"),
+    ([0.5], [-0.3, 1.0], "guidance (lambda) values must be >= 0"),
+    ([-1.0], [1.0], "q values must be >= 0"),
+    ([0.5, 0.5], [1.0], "duplicate"),
+    (["a"], [1.0], "must be numbers"),
+])
+def test_validate_grid_errors(qs, lams, msg):
+    with pytest.raises(ev.EvaluationError) as e:
+        ev.validate_grid(qs, lams)
+    assert msg in str(e.value) and "\n" not in str(e.value)
+
+
+def test_grid_pairs_q_major_and_paper_grids():
+    qs, lams = ev.grid_pairs([0.5, 1.0, 2.0], [0.3, 1.0])
+    np.testing.assert_allclose(qs, [0.5, 0.5, 1.0, 1.0, 2.0, 2.0])
+    np.testing.assert_allclose(lams, [0.3, 1.0] * 3)
+    qs, lams = ev.grid_pairs(ev.PAPER_Q, ev.PAPER_GUIDANCE)
+    assert qs.shape == (70,)
+    assert ev.subset_mask(qs, lams, ev.SMALL_Q, ev.SMALL_GUIDANCE).sum() == 14
+    assert ev.parse_floats("0.5, 1,2", "q") == [0.5, 1.0, 2.0]
+    with pytest.raises(ev.EvaluationError):
+        ev.parse_floats(" , ", "q")
+    with pytest.raises(ev.EvaluationError):
+        ev.parse_floats("0.5,x", "q")
+
+
+def test_selection_oracle_vs_held_out():
+    sel = np.array([[10.0, 12.0], [50.0, 0.0], [30.0, 31.0]])   # means 11, 25, 30.5
+    rep = np.array([[11.0, 11.0], [60.0, 60.0], [20.0, 22.0]])  # means 11, 60, 21
+    assert ev.oracle_pair(sel) == 2
+    h = ev.held_out_pair(sel, rep)
+    assert h == {"index": 2, "select_mean": 30.5, "report_mean": 21.0, "report_std": 1.0}
+    qs, lams = np.array([0.5, 1.0, 1.5]), np.array([1.0, 1.0, 0.3])
+    r = ev.selection_report(qs, lams, sel, rep)
+    assert r["oracle"]["q"] == 1.5 and r["oracle"]["mean"] == 30.5
+    assert r["held_out"]["q"] == 1.5 and r["held_out"]["mean"] == 21.0
+    assert r["oracle_on_report"]["q"] == 1.0 and r["oracle_on_report"]["mean"] == 60.0
+    r = ev.selection_report(qs, lams, sel, rep, mask=np.array([True, True, False]))
+    assert r["num_pairs"] == 2 and r["oracle"]["q"] == 1.0
+    assert ev.selection_report(qs, lams, sel, rep, mask=np.zeros(3, bool)) is None
+    with pytest.raises(ev.EvaluationError):
+        ev.held_out_pair(sel, rep[:2])
+
+
+def test_check_dims():
+    ev.check_dims({"obs_dim": 11, "action_dim": 3}, "hopper", (11, 3))
+    with pytest.raises(ev.EvaluationError) as e:
+        ev.check_dims({"obs_dim": 17, "action_dim": 6}, "hopper", (11, 3))
+    assert "do not match" in str(e.value) and "\n" not in str(e.value)
+
+
+# ----------------------------------------------------------------------------- fake env
+
+class FakeEnv:
+    """Action-dependent dynamics; dies at a per-episode step drawn at reset; after death its
+    reward is NaN, so any unmasked accumulation shows."""
+
+    obs_dim, action_dim = 3, 2
+
+    def reset(self, rng):
+        k1, k2 = jax.random.split(rng)
+        return State(pipeline_state=None, obs=jax.random.uniform(k1, (3,)), reward=jnp.zeros(()),
+                     done=jnp.zeros(()), metrics={},
+                     info={"t": jnp.zeros(()), "die": jax.random.randint(k2, (), 3, 15) * 1.0})
+
+    def step(self, state, action):
+        t = state.info["t"] + 1
+        obs = 0.9 * state.obs + jnp.array([action[0], action[1], action[0] * action[1]])
+        reward = jnp.where(t > state.info["die"], jnp.nan, obs[0] + 1.0)
+        info = {"t": t, "die": state.info["die"]}
+        return state.replace(obs=obs, reward=reward, done=(t >= state.info["die"]) * 1.0,
+                             info=info)
+
+
+def python_loop(agent, env, params, qs, lams, keys, num_steps):
+    """Reference: one env at a time, step by step, same key scheme as the evaluator."""
+    sample = jax.jit(agent.sample)
+    reset, step = jax.jit(env.reset), jax.jit(env.step)
+    n_p, n_e = keys.shape
+    ret, length = np.zeros((n_p, n_e)), np.zeros((n_p, n_e), int)
+    for p in range(n_p):
+        for e in range(n_e):
+            k_reset, k_act = ev.env_keys(keys[p, e])
+            s = reset(k_reset)
+            alive = True
+            for t in range(num_steps):
+                a = sample(params, s.obs[None], qs[p], lams[p], jax.random.fold_in(k_act, t))[0]
+                s = step(s, a)
+                if alive:
+                    ret[p, e] += float(s.reward)
+                    length[p, e] += 1
+                    alive = not bool(s.done)
+    return ret, length
+
+
+@pytest.fixture(scope="module")
+def fake_setup():
+    env = FakeEnv()
+    agent = make_agent(TINY, env.obs_dim, env.action_dim)
+    params = agent.init(jax.random.key(0)).actor.params
+    qs, lams = ev.grid_pairs([0.5, 1.5], [0.3, 3.0])
+    keys = ev.episode_keys(jax.random.key(7), len(qs), 3)
+    return env, agent, params, qs, lams, keys
+
+
+def test_fake_env_grid_equals_python_loop(fake_setup):
+    env, agent, params, qs, lams, keys = fake_setup
+    evaluator = ev.make_grid_evaluator(agent, env, num_steps=12)
+    out = evaluator(params, qs, lams, keys)
+    assert out.returns.shape == (4, 3) and out.lengths.shape == (4, 3)
+    assert np.all(np.isfinite(out.returns))
+    ref_ret, ref_len = python_loop(agent, env, params, qs, lams, keys, 12)
+    np.testing.assert_array_equal(out.lengths, ref_len)
+    np.testing.assert_allclose(out.returns, ref_ret, rtol=1e-5, atol=1e-5)
+    assert out.lengths.min() < 12 and out.lengths.max() == 12  # some died, some were cut
+    # q and lambda matter (pairs differ on the same episode keys)
+    assert not np.allclose(out.returns[0], out.returns[3])
+
+
+def test_raw_uint32_keys_and_bad_shapes(fake_setup):
+    env, agent, params, qs, lams, keys = fake_setup
+    evaluator = ev.make_grid_evaluator(agent, env, num_steps=4)
+    a = evaluator(params, qs, lams, keys)
+    b = evaluator(params, qs, lams, jax.random.key_data(keys))
+    np.testing.assert_array_equal(a.returns, b.returns)
+    with pytest.raises(ev.EvaluationError):
+        evaluator(params, qs[:2], lams, keys)
+    with pytest.raises(ev.EvaluationError):
+        evaluator(params, qs, -lams, keys)
+    with pytest.raises(ev.EvaluationError):
+        evaluator(params, qs, lams, keys[0])
+    with pytest.raises(ev.EvaluationError):
+        ev.make_grid_evaluator(agent, env, num_steps=0)
+
+
+_SHARDED_FAKE = textwrap.dedent("""
+    import json, sys, jax, numpy as np
+    sys.path.insert(0, {tests!r})
+    from test_evaluation import FakeEnv, TINY
+    from qgdp_jax import make_agent, evaluation as ev
+    assert len(jax.devices()) == 2, jax.devices()
+    env = FakeEnv(); agent = make_agent(TINY, 3, 2)
+    params = agent.init(jax.random.key(0)).actor.params
+    qs, lams = ev.grid_pairs([0.5, 1.5, 2.0], [0.3])   # 3 pairs x 1 episode: padded to 4
+    keys = ev.episode_keys(jax.random.key(7), 3, 1)
+    evaluator = ev.make_grid_evaluator(agent, env, num_steps=12)
+    assert evaluator.num_devices == 2
+    args = evaluator.prepare(params, qs, lams, keys)
+    assert args.keys.shape == (4,) and len(args.keys.sharding.device_set) == 2
+    out = evaluator(params, qs, lams, keys)
+    print(json.dumps({{"returns": out.returns.tolist(), "lengths": out.lengths.tolist()}}))
+""")
+
+
+def _two_device_env():
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2")
+    env["JAX_PLATFORMS"] = "cpu"
+    return env
+
+
+def test_fake_env_sharded_two_devices_with_padding(fake_setup):
+    env, agent, params, _, _, _ = fake_setup
+    code = _SHARDED_FAKE.format(tests=os.path.join(ROOT, "tests"))
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          env=_two_device_env(), cwd=ROOT, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    got = json.loads(proc.stdout.strip().splitlines()[-1])
+    qs, lams = ev.grid_pairs([0.5, 1.5, 2.0], [0.3])
+    keys = ev.episode_keys(jax.random.key(7), 3, 1)
+    want = ev.make_grid_evaluator(agent, env, num_steps=12)(params, qs, lams, keys)
+    np.testing.assert_array_equal(np.asarray(got["lengths"]), want.lengths)
+    np.testing.assert_allclose(np.asarray(got["returns"]), want.returns, rtol=1e-5, atol=1e-5)
+
+
+# ----------------------------------------------------------------------------- MJX hopper
+
+SEED = 3
+GRID_Q, GRID_L = "0.5,1.5", "0.3,3"
+STEPS, N_SEL, N_REP = 20, 2, 2
+
+
+@pytest.fixture(scope="module")
+def hopper(tmp_path_factory):
+    """Tiny untrained agent on hopper, saved as a checkpoint; the CLI is started on it at once
+    (2 forced host devices) and the in-process evaluator is compiled once for the same keys."""
+    from qgdp_jax import checkpoint, envs
+
+    tmp = tmp_path_factory.mktemp("grid")
+    agent = make_agent(TINY, 11, 3)
+    state = agent.init(jax.random.key(0))
+    ckpt_dir = str(tmp / "ckpt")
+    checkpoint.save(ckpt_dir, 1, state, TINY, obs_dim=11, action_dim=3,
+                    extra={"task": "hopper-medium"})
+    out_dir = str(tmp / "out")
+    cli = subprocess.Popen(
+        [sys.executable, "-m", "experiments.grid_eval", "--checkpoint", ckpt_dir, "--q", GRID_Q,
+         "--guidance", GRID_L, "--episodes", str(N_SEL), "--report-episodes", str(N_REP),
+         "--steps", str(STEPS), "--seed", str(SEED), "--out", out_dir],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_two_device_env(),
+        cwd=ROOT)
+
+    env = envs.make_env("hopper")
+    evaluator = ev.make_grid_evaluator(agent, env, STEPS)
+    qs, lams = ev.grid_pairs([0.5, 1.5], [0.3, 3.0])
+    base = jax.random.key(SEED)  # the CLI's key scheme: selection seeds, then fresh seeds
+    ep = jnp.concatenate([jax.random.split(jax.random.fold_in(base, 0), N_SEL),
+                          jax.random.split(jax.random.fold_in(base, 1), N_REP)])
+    keys = jnp.broadcast_to(ep[None], (len(qs), N_SEL + N_REP))
+    args = evaluator.prepare(state.actor.params, qs, lams, keys)
+    exe = evaluator.compile(args)
+    grid = evaluator.finish(exe(*args[:4]), args)
+    yield dict(agent=agent, state=state, evaluator=evaluator, exe=exe, qs=qs, lams=lams,
+               keys=keys, grid=grid, cli=cli, out_dir=out_dir, tmp=tmp, ckpt=ckpt_dir)
+    if cli.poll() is None:
+        cli.kill()
+
+
+def test_hopper_grid_one_call_equals_per_pair_loop(hopper):
+    """The 2 q x 2 lambda x (2 + 2) episodes x 20 steps grid in one call equals a Python loop over
+    pairs, each pair's episodes run alone on the same keys (every row of the batch set to that
+    pair, so no other pair shares the call; same compiled rollout, no second MJX compile)."""
+    h = hopper
+    grid, ev_ = h["grid"], h["evaluator"]
+    assert grid.returns.shape == (4, N_SEL + N_REP)
+    assert np.all(np.isfinite(grid.returns))
+    assert np.all((grid.lengths >= 1) & (grid.lengths <= STEPS))
+    for p in range(len(h["qs"])):
+        qs = np.full_like(h["qs"], h["qs"][p])
+        lams = np.full_like(h["lams"], h["lams"][p])
+        args = ev_.prepare(h["state"].actor.params, qs, lams, h["keys"])
+        alone = ev_.finish(h["exe"](*args[:4]), args)
+        for row in range(len(qs)):
+            np.testing.assert_array_equal(alone.lengths[row], grid.lengths[p])
+            np.testing.assert_allclose(alone.returns[row], grid.returns[p], rtol=1e-5, atol=1e-4)
+
+
+def test_hopper_cli_sharded_equals_in_process(hopper):
+    h = hopper
+    try:
+        stdout, stderr = h["cli"].communicate(timeout=600)
+    except subprocess.TimeoutExpired:
+        h["cli"].kill()
+        pytest.fail("grid_eval CLI timed out")
+    assert h["cli"].returncode == 0, stderr[-3000:]
+    with open(os.path.join(h["out_dir"], "grid.json")) as f:
+        res = json.load(f)
+    assert len(res["devices"]) == 2
+    assert [p["q"] for p in res["pairs"]] == pytest.approx(h["qs"].tolist())
+    got_sel = np.array([p["select"]["returns"][0] for p in res["pairs"]])
+    got_rep = np.array([p["report"]["returns"][0] for p in res["pairs"]])
+    got = np.concatenate([got_sel, got_rep], axis=1)
+    np.testing.assert_allclose(got, h["grid"].returns, rtol=1e-5, atol=1e-4)
+    got_len = np.concatenate([np.array([p["select"]["lengths"][0] for p in res["pairs"]]),
+                              np.array([p["report"]["lengths"][0] for p in res["pairs"]])], 1)
+    np.testing.assert_array_equal(got_len, h["grid"].lengths)
+    sel = res["selection"]
+    assert set(sel["full_grid"]) >= {"oracle", "held_out", "oracle_on_report"}
+    assert sel["small_grid_table3"]["num_pairs"] == 1   # only (0.5, 0.3) is in Table 3's grid
+    assert res["compile_s"] > 0 and len(res["run_s"]) == 1
+    for name in ("heatmap.png", "score_vs_q.png"):
+        assert os.path.getsize(os.path.join(h["out_dir"], name)) > 1000
+    assert "oracle" in stdout and "held-out" in stdout
+
+
+def _cli(argv):
+    from experiments import grid_eval
+    return grid_eval.main(argv)
+
+
+def test_cli_dim_mismatch_and_bad_grid(hopper, capsys, tmp_path):
+    from qgdp_jax import checkpoint
+    agent = make_agent(TINY, 17, 6)  # walker2d-sized checkpoint labelled as a hopper task
+    bad = str(tmp_path / "bad")
+    checkpoint.save(bad, 1, agent.init(jax.random.key(0)), TINY, obs_dim=17, action_dim=6,
+                    extra={"task": "hopper-medium"})
+    cases = [
+        (["--checkpoint", bad], "do not match"),
+        (["--checkpoint", hopper["ckpt"], "--q", ""], "q grid is empty"),
+        (["--checkpoint", hopper["ckpt"], "--q", "0.5,nan"], "non-finite"),
+        (["--checkpoint", hopper["ckpt"], "--guidance=-1,1"], "must be >= 0"),
+        (["--checkpoint", hopper["ckpt"], "--episodes", "0"], "--episodes"),
+        (["--checkpoint", hopper["ckpt"], "--task", "humanoid-medium"], "unknown task"),
+        (["--checkpoint", str(tmp_path / "nowhere")], "no checkpoint"),
+        (["--checkpoint", hopper["ckpt"], "--episodes", "x"], "invalid int"),
+    ]
+    for argv, msg in cases:
+        assert _cli(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert msg in err and err.count("\n") == 1 and "Traceback" not in err, (argv, err)
