@@ -53,7 +53,7 @@ def reverse_step(sched: Schedule, a_t, t_index: int | jax.Array, eps, noise, *,
     else:
         mean = (a_t - beta / jnp.sqrt(1.0 - abar) * eps) / jnp.sqrt(alpha)
     var = sched.posterior_variance[t_index] if sample_variance == "posterior" else beta
-    nonzero = (t_index > 0).astype(a_t.dtype)
+    nonzero = (jnp.asarray(t_index) > 0).astype(a_t.dtype)
     return mean + nonzero * jnp.sqrt(var) * noise
 
 

@@ -1,0 +1,43 @@
+# qgdp-jax: every target creates and uses a local virtual environment (.venv) on first use.
+PYTHON ?= python3
+VENV   ?= .venv
+BIN    := $(VENV)/bin
+PY     := $(BIN)/python
+
+# make train defaults: a reduced CPU profile on a dataset the project generates itself.
+TASK    ?= hopper-medium-replay
+VARIANT ?= q
+SEEDS   ?= 1
+PROFILE ?= cpu
+ARGS    ?=
+
+.PHONY: install test train bench toy grid-eval datasets clean
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q -e '.[dev]'
+	touch $@
+
+install: $(VENV)/.installed
+
+test: install
+	$(PY) -m pytest -q
+
+train: install
+	$(PY) -m experiments.train --task $(TASK) --variant $(VARIANT) --seeds $(SEEDS) --profile $(PROFILE) $(ARGS)
+
+bench: install
+	$(PY) -m experiments.bench $(ARGS)
+
+toy: install
+	$(PY) -m experiments.toy --out runs/toy $(ARGS)
+
+grid-eval: install
+	$(PY) -m experiments.grid_eval $(ARGS)
+
+datasets: install
+	$(PY) -m experiments.datasets build $(TASK) $(ARGS)
+
+clean:
+	rm -rf $(VENV) .pytest_cache

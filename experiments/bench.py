@@ -1,0 +1,125 @@
+"""Benchmark: ms per critic-phase step and per actor step at batch 2560, inside a lax.scan of
+>= 1000 steps, compile excluded (the first call compiles; the timed calls reuse it).
+
+    python -m experiments.bench [--steps 1000] [--repeats 3] [--out docs/results/bench.json]
+
+Besides the full steps it times parts (batch sampling alone, a step on a fixed batch, the
+label pass over the dataset) so that it is visible where the time goes. Synthetic data with
+walker2d's dims (obs 17, action 6), 1M transitions, device-resident.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def _timeit(fn, *args, repeats: int):
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    compile_s = time.perf_counter() - t0
+    runs = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        runs.append(time.perf_counter() - t0)
+    return compile_s, min(runs), runs
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--steps", type=int, default=1000, help="steps per scan (>= 1000 for the record)")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--batch", type=int, default=2560)
+    p.add_argument("--transitions", type=int, default=1_000_000)
+    p.add_argument("--variants", default="q,geq")
+    p.add_argument("--out", default=None, help="write the JSON record here")
+    args = p.parse_args(argv)
+
+    from qgdp_jax import QGDPConfig, make_agent, make_dataset
+    from qgdp_jax.agent import ActorBatch
+    from qgdp_jax.data import sample_batch
+
+    obs_dim, act_dim, n = 17, 6, args.transitions
+    rng = np.random.default_rng(0)
+    ds = make_dataset(rng.normal(size=(n, obs_dim)), rng.uniform(-1, 1, (n, act_dim)),
+                      rng.normal(size=n), rng.normal(size=(n, obs_dim)),
+                      (rng.uniform(size=n) < 0.001).astype(np.float32))
+    dev = jax.devices()[0]
+    record = {
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "device": getattr(dev, "device_kind", str(dev)), "platform": dev.platform,
+        "jax": jax.__version__, "python": platform.python_version(),
+        "batch_size": args.batch, "steps_per_scan": args.steps, "repeats": args.repeats,
+        "transitions": n, "obs_dim": obs_dim, "action_dim": act_dim, "results": {},
+        "command": "python -m experiments.bench " + " ".join(argv or os.sys.argv[1:]),
+    }
+    for variant in args.variants.split(","):
+        cfg = QGDPConfig(variant=variant, batch_size=args.batch)
+        agent = make_agent(cfg, obs_dim, act_dim)
+        state = agent.init(jax.random.key(0))
+        key = jax.random.key(1)
+        steps = args.steps
+        res = {"num_quantiles": cfg.num_quantiles}
+
+        critic = jax.jit(lambda s, k: agent.critic_scan(s, ds, k, steps))
+        c_s, best, runs = _timeit(critic, state, key, repeats=args.repeats)
+        res["critic_step_ms"] = 1e3 * best / steps
+        res["critic_compile_s"] = c_s
+
+        batch = sample_batch(jax.random.key(2), ds, args.batch)
+
+        def fixed_critic(s):
+            return jax.lax.scan(lambda st, _: agent.critic_step(st, batch), s, None, length=steps)
+
+        _, best, _ = _timeit(jax.jit(fixed_critic), state, repeats=args.repeats)
+        res["critic_step_fixed_batch_ms"] = 1e3 * best / steps
+
+        def sampling_only(k):
+            def body(acc, kk):
+                b = sample_batch(kk, ds, args.batch)
+                return acc + b.rewards.sum() + b.observations[0, 0], None
+            return jax.lax.scan(body, 0.0, jax.random.split(k, steps))[0]
+
+        _, best, _ = _timeit(jax.jit(sampling_only), key, repeats=args.repeats)
+        res["batch_sampling_ms"] = 1e3 * best / steps
+
+        labels = jax.jit(lambda s: agent.label_counts(s, ds))
+        _, best, _ = _timeit(labels, state, repeats=args.repeats)
+        res["label_pass_s"] = best
+
+        counts = labels(state)
+        actor = jax.jit(lambda s, k: agent.actor_scan(s, ds, counts, k, steps))
+        c_s, best, _ = _timeit(actor, state, key, repeats=args.repeats)
+        res["actor_step_ms"] = 1e3 * best / steps
+        res["actor_compile_s"] = c_s
+
+        ab = ActorBatch(batch.observations, batch.actions, counts[: args.batch])
+
+        def fixed_actor(s, k):
+            return jax.lax.scan(lambda st, kk: agent.actor_step(st, ab, kk), s,
+                                jax.random.split(k, steps))
+
+        _, best, _ = _timeit(jax.jit(fixed_actor), state, key, repeats=args.repeats)
+        res["actor_step_fixed_batch_ms"] = 1e3 * best / steps
+        res["projected_paper_profile_s"] = (res["critic_step_ms"] * cfg.critic_steps
+                                            + res["actor_step_ms"] * cfg.actor_steps) / 1e3
+        record["results"][variant] = res
+        print(json.dumps({variant: res}), flush=True)
+    if args.out:
+        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+        with open(args.out, "w") as f:
+            json.dump(record, f, indent=2)
+    return record
+
+
+if __name__ == "__main__":
+    main()
