@@ -1,0 +1,199 @@
+"""End-to-end qGDP training: dataset -> critic + quantile phase -> labels -> diffusion phase ->
+checkpoints -> grid evaluation -> a run folder with config, metrics, plots and report.md.
+
+    python -m experiments.train --task walker2d-medium-replay [--variant q|geq] [--seeds N]
+        [--profile paper|cpu|tiny] [--seed S] [--dataset generated|PATH.hdf5|minari:ID]
+        [--run-dir DIR]
+
+The run folder is runs/TASK/VARIANT/PROFILE-seedsN-seedS unless --run-dir is given, so rerunning
+the same command after an interrupt (Ctrl-C, kill -9) resumes from the newest checkpoint there and
+ends with the same final metrics as an uninterrupted run. Bad input gives one line on stderr and
+exit code 2; a non-finite loss stops with exit code 3 and keeps the earlier checkpoints.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m experiments.train", description=__doc__.split("\n")[0])
+    p.add_argument("--task", default="hopper-medium-replay", help="D4RL-style task name")
+    p.add_argument("--variant", default="q", help="q (qGDP-Q, eq. 12) or geq (qGDP-GeQ, eq. 13)")
+    p.add_argument("--seeds", type=int, default=1, help="seeds trained together (vmap)")
+    p.add_argument("--seed", type=int, default=0, help="base random seed")
+    p.add_argument("--profile", default="cpu", help="paper | cpu | tiny")
+    p.add_argument("--dataset", default="generated",
+                   help="'generated' (MJX-D4RL, built on first use), a D4RL .hdf5 path, or minari:ID")
+    p.add_argument("--data-seed", type=int, default=0, help="seed of the generated dataset")
+    p.add_argument("--run-dir", default=None, help="output folder (default runs/TASK/VARIANT/...)")
+    p.add_argument("--no-eval", action="store_true", help="skip the grid evaluation")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--stop-after", type=int, default=None, help=argparse.SUPPRESS)  # resume tests
+    p.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a QGDPConfig field, e.g. --override critic_steps=1000")
+    return p
+
+
+def _parse_override(items, cfg_fields):
+    out = {}
+    for item in items:
+        if "=" not in item:
+            raise ValueError(f"--override expects KEY=VALUE, got {item!r}")
+        k, v = item.split("=", 1)
+        if k not in cfg_fields:
+            raise ValueError(f"--override: unknown config field {k!r}")
+        out[k] = json.loads(v) if v not in ("q", "geq", "posterior", "beta") else v
+    return out
+
+
+def _load_data(args, env_name):
+    """(Dataset, episode_ends, source description, eval backend)."""
+    from qgdp_jax import d4rl_io, datasets, envs
+
+    spec = envs.env_spec(env_name)
+    if args.dataset == "generated":
+        ds, ends = datasets.load(args.task, seed=args.data_seed)
+        return ds, ends, f"generated MJX-D4RL dataset (seed {args.data_seed})", "brax"
+    if args.dataset.startswith("minari:"):
+        ds, ends = d4rl_io.load_minari(args.dataset[len("minari:"):], obs_dim=spec.obs_dim,
+                                       action_dim=spec.action_dim)
+        return ds, ends, args.dataset, "gym"
+    ds, ends = d4rl_io.load_d4rl(args.dataset, obs_dim=spec.obs_dim, action_dim=spec.action_dim)
+    return ds, ends, f"D4RL hdf5 {args.dataset}", "gym"
+
+
+def run(args) -> dict:
+    import dataclasses
+
+    from qgdp_jax import envs, training
+    from qgdp_jax.config import QGDPConfig
+    from qgdp_jax.data import normalize_rewards
+
+    env_name, kind = envs.parse_task(args.task)
+    profile = training.get_profile(args.profile)
+    if args.seeds < 1:
+        raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
+    overrides = dict(profile.config)
+    overrides.update(_parse_override(args.override, {f.name for f in dataclasses.fields(QGDPConfig)}))
+    cfg = QGDPConfig(variant=args.variant, **overrides)
+
+    run_dir = args.run_dir or os.path.join(
+        "runs", args.task, args.variant, f"{profile.name}-seeds{args.seeds}-seed{args.seed}")
+    os.makedirs(run_dir, exist_ok=True)
+    if not os.access(run_dir, os.W_OK):
+        raise PermissionError(f"output directory {run_dir} is not writable")
+    ckpt_dir = os.path.abspath(os.path.join(run_dir, "checkpoints"))
+    training.check_resumable(ckpt_dir, cfg, args.seeds, args.seed)  # before anything is written
+    with open(os.path.join(run_dir, "config.json"), "w") as f:
+        json.dump({"task": args.task, "variant": args.variant, "seeds": args.seeds,
+                   "seed": args.seed, "profile": profile.name, "dataset": args.dataset,
+                   "config": cfg.to_dict()}, f, indent=2)
+
+    t0 = time.perf_counter()
+    ds, ends, source, backend = _load_data(args, env_name)
+    convention = "antmaze" if env_name.startswith("antmaze") else "locomotion"
+    ds = normalize_rewards(ds, convention, ends)
+    data_s = time.perf_counter() - t0
+    print(f"data: {source}: {ds.size} transitions, obs {ds.obs_dim}, action {ds.action_dim} "
+          f"({data_s:.1f} s)", flush=True)
+
+    result = training.train_seeds(
+        cfg, ds, num_seeds=args.seeds, seed=args.seed,
+        checkpoint_dir=ckpt_dir,
+        checkpoint_every=profile.checkpoint_every,
+        metrics_path=os.path.join(run_dir, "metrics.jsonl"),
+        extra_meta={"task": args.task, "backend": backend, "profile": profile.name},
+        progress=not args.no_progress, stop_after=args.stop_after)
+    if args.stop_after is not None and len(result.metrics_rows) < len(training.phase_chunks(cfg)):
+        print(f"stopped after {args.stop_after} dispatches (--stop-after)", flush=True)
+        return {"stopped": True}
+    training.plot_losses(result.metrics_rows, os.path.join(run_dir, "losses.png"))
+
+    summary = {"task": args.task, "variant": args.variant, "seeds": args.seeds, "seed": args.seed,
+               "profile": profile.name, "dataset": source, "transitions": ds.size,
+               "phase_seconds": result.phase_seconds, "steps_per_second": result.steps_per_second,
+               "resumed_from_dispatch": result.resumed_from,
+               "final": {ph: {k: v for k, v in r.items() if k not in ("per_seed",)}
+                         for ph in training.PHASES
+                         for r in [x for x in result.metrics_rows if x["phase"] == ph][-1:]}}
+    for ph in training.PHASES:
+        if ph in summary["final"]:
+            losses = {k: f"{v:.4g}" for k, v in summary["final"][ph].items() if k.endswith("loss")}
+            print(f"{ph} phase done: {losses}", flush=True)
+
+    if not args.no_eval:
+        from experiments import grid_eval
+        grid_dir = os.path.join(run_dir, "grid")
+        argv = ["--checkpoint", os.path.join(run_dir, "checkpoints"), "--task", args.task,
+                "--q", ",".join(map(str, profile.eval_q)),
+                "--guidance", ",".join(map(str, profile.eval_guidance)),
+                "--episodes", str(profile.eval_episodes), "--steps", str(profile.eval_steps),
+                "--seed", str(args.seed), "--out", grid_dir]
+        t_eval = time.perf_counter()
+        rc = grid_eval.main(argv)
+        if rc:
+            raise RuntimeError(f"grid evaluation failed (exit {rc})")
+        summary["eval_seconds"] = time.perf_counter() - t_eval
+        with open(os.path.join(grid_dir, "grid.json")) as f:
+            summary["grid"] = json.load(f)
+    with open(os.path.join(run_dir, "summary.json"), "w") as f:
+        json.dump(summary, f, indent=2, default=float)
+    _write_report(run_dir, summary, cfg)
+    print(f"run folder: {run_dir}", flush=True)
+    return summary
+
+
+def _write_report(run_dir, s, cfg) -> None:
+    lines = [f"# qGDP-{s['variant'].upper()} on {s['task']} ({s['profile']} profile)", "",
+             f"- dataset: {s['dataset']}, {s['transitions']} transitions",
+             f"- seeds: {s['seeds']} (base seed {s['seed']}), trained together with vmap",
+             f"- critic phase: {cfg.critic_steps} steps, actor phase: {cfg.actor_steps} steps, "
+             f"batch {cfg.batch_size}, N = {cfg.num_quantiles} quantiles",
+             f"- wall time (this invocation): critic {s['phase_seconds']['critic']:.1f} s, "
+             f"actor {s['phase_seconds']['actor']:.1f} s"
+             + (f", grid evaluation {s['eval_seconds']:.1f} s" if "eval_seconds" in s else ""),
+             "", "![losses](losses.png)", ""]
+    for ph, r in s["final"].items():
+        lines.append(f"- final {ph} metrics: " + ", ".join(
+            f"{k} {v:.4g}" for k, v in r.items() if isinstance(v, float)))
+    g = s.get("grid")
+    if g:
+        lines += ["", "## Grid evaluation", "", "![heatmap](grid/heatmap.png)", "",
+                  "![score vs q](grid/score_vs_q.png)", "",
+                  "```", json.dumps({k: g[k] for k in g if k in ("selection", "small_grid")},
+                                    indent=2, default=float)[:4000], "```"]
+    with open(os.path.join(run_dir, "report.md"), "w") as f:
+        f.write("\n".join(lines) + "\n")
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        from qgdp_jax.checkpoint import CheckpointError
+        from qgdp_jax.config import ConfigError
+        from qgdp_jax.d4rl_io import DatasetNotFoundError
+        from qgdp_jax.data import DataError
+        from qgdp_jax.envs import EnvError
+        from qgdp_jax.training import TrainingError
+        run(args)
+    except KeyboardInterrupt:
+        print("interrupted: rerun the same command to resume from the newest checkpoint",
+              file=sys.stderr)
+        return 130
+    except TrainingError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 3
+    except (ConfigError, DataError, EnvError, DatasetNotFoundError, CheckpointError,
+            PermissionError, ValueError, OSError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,258 @@
+"""The training driver behind ``make train``: seeds vmapped in one compiled program, phases run
+in jitted dispatches of ``steps_per_dispatch`` steps, orbax checkpoints at a fixed interval,
+exact resume, NaN detection, metrics as JSONL.
+
+Determinism: the key of dispatch c of phase p for seed i is fold_in(fold_in(key_i, p), c), and
+the labels are recomputed from the frozen critic, so a run resumed from any checkpoint ends
+with the same state and metrics as one that was never interrupted (same machine, same jax).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from qgdp_jax import checkpoint as ckpt
+from qgdp_jax.agent import AgentState, make_agent
+from qgdp_jax.config import QGDPConfig
+from qgdp_jax.data import Dataset
+from qgdp_jax.devices import batch_mesh, replicate, shard_leading
+
+PHASES = ("critic", "actor")
+
+
+class TrainingError(RuntimeError):
+    """Training cannot go on (e.g. a non-finite loss); the last good checkpoint is kept."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Profile:
+    """A named set of config overrides plus evaluation settings."""
+
+    name: str
+    config: dict
+    checkpoint_every: int  # dispatches between checkpoints
+    eval_q: tuple
+    eval_guidance: tuple
+    eval_episodes: int
+    eval_steps: int
+    description: str
+
+
+PAPER_Q = (0.5, 0.7, 0.8, 0.9, 1.0, 1.1, 1.2, 1.3, 1.5, 2.0)
+PAPER_GUIDANCE = (0.03, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0)
+SMALL_Q = (0.5, 0.7, 0.9, 1.0, 1.1, 1.3, 1.5)
+SMALL_GUIDANCE = (0.3, 1.0)
+
+PROFILES = {
+    "paper": Profile("paper", {}, 50, PAPER_Q, PAPER_GUIDANCE, 10, 1000,
+                     "Table 5: batch 2560, 4e5 critic + 4e5 actor steps; 10 q x 7 lambda grid, "
+                     "10 episodes of 1000 steps"),
+    "cpu": Profile("cpu", dict(batch_size=256, critic_steps=6000, actor_steps=6000,
+                               steps_per_dispatch=500), 4,
+                   SMALL_Q, SMALL_GUIDANCE, 2, 1000,
+                   "reduced CPU default: batch 256, 6000 + 6000 steps; Table 3 small grid "
+                   "(7 q x 2 lambda), 2 episodes of 1000 steps"),
+    "tiny": Profile("tiny", dict(batch_size=64, critic_steps=40, actor_steps=40,
+                                 steps_per_dispatch=10, hidden_dim=32), 2,
+                    (0.5, 1.0), (0.3, 1.0), 2, 20, "smoke test: seconds on CPU"),
+}
+
+
+def get_profile(name: str) -> Profile:
+    if name not in PROFILES:
+        raise ValueError(f"unknown profile {name!r}; expected one of {sorted(PROFILES)}")
+    return PROFILES[name]
+
+
+def check_resumable(checkpoint_dir: str, cfg: QGDPConfig, num_seeds: int, seed: int) -> int | None:
+    """The newest checkpoint step in ``checkpoint_dir`` (None if none), after checking that it was
+    made by the same config, number of seeds and seed; else TrainingError (nothing is touched)."""
+    done = ckpt.latest_step(checkpoint_dir) if os.path.isdir(checkpoint_dir) else None
+    if done is None:
+        return None
+    meta = ckpt.read_meta(checkpoint_dir, done)
+    if (QGDPConfig.from_dict(meta["config"]) != cfg or meta.get("num_seeds") != num_seeds
+            or meta["extra"].get("seed") != seed):
+        raise TrainingError(
+            f"checkpoint in {checkpoint_dir} was made with another config/seeds; "
+            "use another --run-dir or delete it")
+    return done
+
+
+def phase_chunks(cfg: QGDPConfig) -> list[tuple[str, int, int]]:
+    """[(phase, chunk_index_in_phase, num_steps)] for the whole run, in order."""
+    out = []
+    for phase, total in (("critic", cfg.critic_steps), ("actor", cfg.actor_steps)):
+        n = math.ceil(total / cfg.steps_per_dispatch)
+        for c in range(n):
+            out.append((phase, c, min(cfg.steps_per_dispatch, total - c * cfg.steps_per_dispatch)))
+    return out
+
+
+def chunk_keys(seed_keys: jax.Array, phase: str, chunk: int) -> jax.Array:
+    """(num_seeds,) keys for dispatch ``chunk`` of ``phase``."""
+    p = PHASES.index(phase)
+    return jax.vmap(lambda k: jax.random.fold_in(jax.random.fold_in(k, p), chunk))(seed_keys)
+
+
+def _finite(metrics) -> bool:
+    return all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(metrics))
+
+
+@dataclasses.dataclass
+class RunResult:
+    state: AgentState
+    metrics_rows: list
+    phase_seconds: dict
+    steps_per_second: dict
+    resumed_from: int | None
+
+
+def train_seeds(cfg: QGDPConfig, dataset: Dataset, *, num_seeds: int, seed: int,
+                checkpoint_dir: str, checkpoint_every: int, metrics_path: str,
+                extra_meta: dict | None = None, progress: bool = True,
+                stop_after: int | None = None) -> RunResult:
+    """Train ``num_seeds`` agents together (vmap), resuming from ``checkpoint_dir`` if it holds a
+    checkpoint. ``stop_after`` ends after that many dispatches in total (for tests of resume).
+
+    The seed axis is sharded over ``jax.devices()`` when it divides evenly; the dataset is
+    replicated.
+    """
+    from tqdm.auto import tqdm
+
+    agent = make_agent(cfg, dataset.obs_dim, dataset.action_dim)
+    n_dev = len(jax.devices())
+    mesh = batch_mesh() if n_dev > 1 and num_seeds % n_dev == 0 else None
+    seed_keys = jax.random.split(jax.random.key(seed), num_seeds)
+    if mesh is not None:
+        dataset = replicate(dataset, mesh)
+
+    critic_fn = jax.jit(jax.vmap(agent.critic_scan, in_axes=(0, None, 0, None)), static_argnums=3)
+    actor_fn = jax.jit(jax.vmap(agent.actor_scan, in_axes=(0, None, 0, 0, None)), static_argnums=4)
+    label_fn = jax.jit(jax.vmap(agent.label_counts, in_axes=(0, None)))
+
+    chunks = phase_chunks(cfg)
+    done = check_resumable(checkpoint_dir, cfg, num_seeds, seed)
+    if done is not None:
+        state, _, _ = ckpt.restore(checkpoint_dir, done)
+    else:
+        state = jax.jit(jax.vmap(agent.init))(seed_keys)
+    if mesh is not None:
+        state = shard_leading(state, mesh)
+    start = done or 0
+    rows = _read_rows(metrics_path, start)
+    _write_rows(metrics_path, rows)
+
+    meta_extra = dict(extra_meta or {}, seed=seed)
+    counts = None
+    totals = {p: sum(n for ph, _, n in chunks if ph == p) for p in PHASES}
+    seconds = {p: 0.0 for p in PHASES}
+    steps_done = {p: 0 for p in PHASES}
+    bars = {}
+    for g in range(start, len(chunks)):
+        if stop_after is not None and g >= stop_after:
+            break
+        phase, c, n = chunks[g]
+        if phase not in bars:
+            for b in bars.values():
+                b.close()
+            before = sum(m for ph, _, m in chunks[:g] if ph == phase)
+            bars[phase] = tqdm(total=totals[phase], initial=before, desc=f"{phase} phase",
+                               unit="step", unit_scale=True, disable=not progress, dynamic_ncols=True)
+        keys = chunk_keys(seed_keys, phase, c)
+        t0 = time.perf_counter()
+        if phase == "critic":
+            state, m = critic_fn(state, dataset, keys, n)
+        else:
+            if counts is None:
+                counts = label_fn(state, dataset)  # frozen critic: labels computed once
+            state, m = actor_fn(state, dataset, counts, keys, n)
+        m = jax.device_get(m)
+        seconds[phase] += time.perf_counter() - t0
+        steps_done[phase] += n
+        if not _finite(m):
+            bad = [k for k, v in m.items() if not np.all(np.isfinite(v))]
+            last = ckpt.latest_step(checkpoint_dir)
+            raise TrainingError(
+                f"non-finite {', '.join(bad)} in the {phase} phase at dispatch {c} "
+                f"(step {c * cfg.steps_per_dispatch + n}); last good checkpoint: "
+                f"{'none' if last is None else os.path.join(checkpoint_dir, str(last))}")
+        row = {"phase": phase, "chunk": g, "phase_step": c * cfg.steps_per_dispatch + n,
+               **{k: float(np.mean(v)) for k, v in m.items()},
+               "per_seed": {k: np.asarray(v).tolist() for k, v in m.items()}}
+        rows.append(row)
+        _append_row(metrics_path, row)
+        bars[phase].update(n)
+        bars[phase].set_postfix({k: f"{row[k]:.3g}" for k in m if k.endswith("loss")})
+        last_of_phase = g + 1 == len(chunks) or chunks[g + 1][0] != phase
+        if (g + 1) % checkpoint_every == 0 or last_of_phase:
+            ckpt.save(checkpoint_dir, g + 1, state, cfg, obs_dim=dataset.obs_dim,
+                      action_dim=dataset.action_dim, num_seeds=num_seeds,
+                      extra=dict(meta_extra, phase=phase, chunk=g + 1))
+    for b in bars.values():
+        b.close()
+    sps = {p: (steps_done[p] / seconds[p] if seconds[p] > 0 else None) for p in PHASES}
+    return RunResult(state, rows, seconds, sps, done)
+
+
+def _read_rows(path: str, upto_chunk: int) -> list:
+    """Metric rows of dispatches already covered by the checkpoint (later ones are redone)."""
+    if not os.path.exists(path):
+        return []
+    rows = []
+    with open(path) as f:
+        for line in f:
+            line = line.strip()
+            if not line:
+                continue
+            try:
+                r = json.loads(line)
+            except json.JSONDecodeError:
+                break  # a line cut by kill -9
+            if r["chunk"] < upto_chunk:
+                rows.append(r)
+    return rows
+
+
+def _write_rows(path: str, rows: list) -> None:
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        for r in rows:
+            f.write(json.dumps(r) + "\n")
+    os.replace(tmp, path)
+
+
+def _append_row(path: str, row: dict) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(row) + "\n")
+
+
+def plot_losses(rows: list, path: str) -> None:
+    """Loss curves (critic and actor phase) vs step, one PNG."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for ax, phase, keys in ((axes[0], "critic", ("q_loss", "v_loss", "quantile_loss")),
+                            (axes[1], "actor", ("diffusion_loss",))):
+        pr = [r for r in rows if r["phase"] == phase]
+        for k in keys:
+            if pr and k in pr[0]:
+                ax.plot([r["phase_step"] for r in pr], [r[k] for r in pr], label=k)
+        ax.set_title(f"{phase} phase")
+        ax.set_xlabel("gradient step")
+        ax.set_yscale("log")
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,100 @@
+"""make train's driver: resume gives the same final result, bad input fails cleanly."""
+
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from experiments import train as train_cli
+from qgdp_jax import QGDPConfig, checkpoint, make_dataset, training
+from qgdp_jax.d4rl_io import write_d4rl_hdf5
+
+
+@pytest.fixture(scope="module")
+def hopper_fixture(tmp_path_factory):
+    """A small D4RL-schema file with hopper's dims (obs 11, action 3), 6 episodes of 100 steps."""
+    rng = np.random.default_rng(0)
+    n, s, a = 600, 11, 3
+    obs = rng.normal(size=(n, s)).astype(np.float32)
+    timeouts = np.zeros(n, bool)
+    timeouts[99::100] = True
+    path = str(tmp_path_factory.mktemp("data") / "hopper-fixture.hdf5")
+    write_d4rl_hdf5(path, dict(observations=obs, actions=rng.uniform(-1, 1, (n, a)),
+                               rewards=rng.normal(size=n), next_observations=np.roll(obs, -1, 0),
+                               terminals=np.zeros(n, bool), timeouts=timeouts))
+    return path
+
+
+def _rows(run_dir):
+    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
+        return [json.loads(line) for line in f]
+
+
+def test_interrupted_run_resumes_to_the_same_result(hopper_fixture, tmp_path):
+    base = ["--task", "hopper-medium", "--profile", "tiny", "--dataset", hopper_fixture,
+            "--no-eval", "--no-progress", "--seeds", "2"]
+    full, part = str(tmp_path / "full"), str(tmp_path / "part")
+    assert train_cli.main(base + ["--run-dir", full]) == 0
+    # interrupted after 3 of 8 dispatches: checkpoints exist at dispatch 2 (every 2)
+    assert train_cli.main(base + ["--run-dir", part, "--stop-after", "3"]) == 0
+    assert checkpoint.latest_step(os.path.join(part, "checkpoints")) == 2
+    assert train_cli.main(base + ["--run-dir", part]) == 0  # the same command again resumes
+    a, b = _rows(full), _rows(part)
+    assert [r["chunk"] for r in b] == list(range(8))
+    for ra, rb in zip(a, b):
+        assert ra["per_seed"] == rb["per_seed"]
+    sa, _, _ = checkpoint.restore(os.path.join(full, "checkpoints"))
+    sb, _, meta = checkpoint.restore(os.path.join(part, "checkpoints"))
+    assert meta["num_seeds"] == 2 and meta["extra"]["task"] == "hopper-medium"
+    for x, y in zip(jax.tree.leaves(sa), jax.tree.leaves(sb)):
+        np.testing.assert_array_equal(x, y)
+    summary = json.load(open(os.path.join(part, "summary.json")))
+    assert summary["resumed_from_dispatch"] == 2
+    assert os.path.exists(os.path.join(part, "losses.png"))
+    assert os.path.exists(os.path.join(part, "report.md"))
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--task", "hopper-mediocre"], "hopper-mediocre"),
+    (["--task", "hopper-medium", "--variant", "best"], "variant"),
+    (["--task", "hopper-medium", "--profile", "huge"], "profile"),
+    (["--task", "hopper-medium", "--dataset", "/nonexistent/x.hdf5"], "/nonexistent/x.hdf5"),
+])
+def test_bad_input_is_one_line_and_nonzero(argv, needle, tmp_path, capsys):
+    rc = train_cli.main(argv + ["--run-dir", str(tmp_path / "r"), "--no-progress"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2
+    assert len(err) == 1 and err[0].startswith("error:") and needle in err[0]
+
+
+def test_unwritable_output_dir(hopper_fixture, tmp_path, capsys):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    (ro / "file").write_text("x")
+    rc = train_cli.main(["--task", "hopper-medium", "--dataset", hopper_fixture,
+                         "--run-dir", str(ro / "file" / "sub"), "--no-progress"])
+    assert rc == 2 and "error:" in capsys.readouterr().err
+
+
+def test_nan_loss_stops_and_keeps_earlier_checkpoints(tmp_path):
+    rng = np.random.default_rng(0)
+    n = 128
+    obs = rng.normal(size=(n, 3))
+    act = rng.uniform(-1, 1, (n, 2))
+    good = make_dataset(obs, act, act.sum(-1), obs, np.zeros(n))
+    cfg = QGDPConfig(hidden_dim=16, batch_size=32, critic_steps=40, actor_steps=0,
+                     steps_per_dispatch=10, num_quantiles=3)
+    kw = dict(num_seeds=1, seed=0, checkpoint_dir=str(tmp_path / "ck"), checkpoint_every=1,
+              metrics_path=str(tmp_path / "m.jsonl"), progress=False)
+    training.train_seeds(cfg, good, stop_after=2, **kw)
+    assert checkpoint.latest_step(kw["checkpoint_dir"]) == 2
+    # rewards near float32 max: the squared TD error overflows to inf in the next dispatch
+    bad = good.replace(rewards=jnp.full((n,), 3e38, jnp.float32))
+    with pytest.raises(training.TrainingError, match="non-finite"):
+        training.train_seeds(cfg, bad, **kw)
+    assert checkpoint.latest_step(kw["checkpoint_dir"]) == 2
+    state, _, _ = checkpoint.restore(kw["checkpoint_dir"])
+    assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(state))
