@@ -124,16 +124,22 @@ def python_loop(agent, env, params, qs, lams, keys, num_steps):
 
 @pytest.fixture(scope="module")
 def fake_setup():
+    # the 2-device subprocess starts now, so its start-up overlaps the tests below
+    code = _SHARDED_FAKE.format(tests=os.path.join(ROOT, "tests"))
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=_two_device_env(), cwd=ROOT)
     env = FakeEnv()
     agent = make_agent(TINY, env.obs_dim, env.action_dim)
     params = agent.init(jax.random.key(0)).actor.params
     qs, lams = ev.grid_pairs([0.5, 1.5], [0.3, 3.0])
     keys = ev.episode_keys(jax.random.key(7), len(qs), 3)
-    return env, agent, params, qs, lams, keys
+    yield env, agent, params, qs, lams, keys, proc
+    if proc.poll() is None:
+        proc.kill()
 
 
 def test_fake_env_grid_equals_python_loop(fake_setup):
-    env, agent, params, qs, lams, keys = fake_setup
+    env, agent, params, qs, lams, keys, _ = fake_setup
     evaluator = ev.make_grid_evaluator(agent, env, num_steps=12)
     out = evaluator(params, qs, lams, keys)
     assert out.returns.shape == (4, 3) and out.lengths.shape == (4, 3)
@@ -147,7 +153,7 @@ def test_fake_env_grid_equals_python_loop(fake_setup):
 
 
 def test_raw_uint32_keys_and_bad_shapes(fake_setup):
-    env, agent, params, qs, lams, keys = fake_setup
+    env, agent, params, qs, lams, keys, _ = fake_setup
     evaluator = ev.make_grid_evaluator(agent, env, num_steps=4)
     a = evaluator(params, qs, lams, keys)
     b = evaluator(params, qs, lams, jax.random.key_data(keys))
@@ -189,12 +195,10 @@ def _two_device_env():
 
 
 def test_fake_env_sharded_two_devices_with_padding(fake_setup):
-    env, agent, params, _, _, _ = fake_setup
-    code = _SHARDED_FAKE.format(tests=os.path.join(ROOT, "tests"))
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          env=_two_device_env(), cwd=ROOT, timeout=300)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    got = json.loads(proc.stdout.strip().splitlines()[-1])
+    env, agent, params, _, _, _, proc = fake_setup
+    stdout, stderr = proc.communicate(timeout=300)
+    assert proc.returncode == 0, stderr[-3000:]
+    got = json.loads(stdout.strip().splitlines()[-1])
     qs, lams = ev.grid_pairs([0.5, 1.5, 2.0], [0.3])
     keys = ev.episode_keys(jax.random.key(7), 3, 1)
     want = ev.make_grid_evaluator(agent, env, num_steps=12)(params, qs, lams, keys)
@@ -285,7 +289,7 @@ def test_hopper_cli_sharded_equals_in_process(hopper):
     np.testing.assert_array_equal(got_len, h["grid"].lengths)
     sel = res["selection"]
     assert set(sel["full_grid"]) >= {"oracle", "held_out", "oracle_on_report"}
-    assert sel["small_grid_table3"]["num_pairs"] == 1   # only (0.5, 0.3) is in Table 3's grid
+    assert sel["small_grid_table3"]["num_pairs"] == 2   # (0.5, 0.3), (1.5, 0.3) are in Table 3's
     assert res["compile_s"] > 0 and len(res["run_s"]) == 1
     for name in ("heatmap.png", "score_vs_q.png"):
         assert os.path.getsize(os.path.join(h["out_dir"], name)) > 1000
