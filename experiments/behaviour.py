@@ -128,6 +128,46 @@ def _save(out, env_name, snaps, snap_steps, snap_eval, med, cfg, result):
         json.dump(result, f, indent=1)
 
 
+
+def finalize(env_name: str, out: str, ref_episodes: int, episode_length: int, seed: int) -> dict:
+    """Complete an artefact whose run was cut before its reference scores (a partial save):
+    measure random/expert returns over ``ref_episodes`` and choose the medium snapshot."""
+    path = os.path.join(out, f"{env_name}_policies.npz")
+    z = dict(np.load(path))
+    with open(os.path.join(out, f"{env_name}_curve.json")) as f:
+        result = json.load(f)
+    env = envs.make_env(env_name, episode_length)
+    spec = envs.env_spec(env_name)
+    actor = sac.Actor(spec.action_dim, tuple(int(h) for h in z["hidden"]))
+    ref_eval = sac.make_evaluator(env, actor, ref_episodes, episode_length)
+    key = jax.random.fold_in(jax.random.PRNGKey(seed), 12345)
+    kr, ke = jax.random.split(key)
+    last = len(z["snap_steps"]) - 1
+    expert = sac.params_from_numpy({k[6:]: v[last] for k, v in z.items() if k.startswith("actor/")})
+    t0 = time.time()
+    exp_ret = np.asarray(ref_eval(expert, ke))
+    rand_ret = np.asarray(random_returns(env, spec.action_dim, ref_episodes, episode_length, kr))
+    cand = np.asarray(z["snap_eval"][:-1])
+    med = int(np.argmin(np.abs(cand - exp_ret.mean() / 3.0))) if len(cand) else 0
+    z["medium_index"], z["expert_index"] = np.int64(med), np.int64(last)
+    np.savez_compressed(path, **z)
+    result.pop("partial", None)
+    result.update(
+        reference=dict(random=float(rand_ret.mean()), random_std=float(rand_ret.std()),
+                       expert=float(exp_ret.mean()), expert_std=float(exp_ret.std()),
+                       episodes=ref_episodes, policy="stochastic tanh-Gaussian (behaviour)",
+                       measured_on=str(jax.devices()[0]), seconds=round(time.time() - t0, 1)),
+        medium_index=med, medium_env_steps=int(z["snap_steps"][med]),
+        medium_eval_return=float(z["snap_eval"][med]),
+        medium_ratio=float(z["snap_eval"][med] / exp_ret.mean()), expert_index=last,
+        finalized_separately=True, episode_length=episode_length)
+    with open(os.path.join(out, f"{env_name}_curve.json"), "w") as f:
+        json.dump(result, f, indent=1)
+    _log(f"[{env_name}] finalized: expert {exp_ret.mean():.1f} random {rand_ret.mean():.1f} "
+         f"medium idx {med} ratio {result['medium_ratio']:.3f} ({time.time() - t0:.0f}s)")
+    return result
+
+
 def random_returns(env, action_dim, num_episodes, episode_length, key):
     v_reset, v_step = jax.vmap(env.reset), jax.vmap(env.step)
 
@@ -169,7 +209,12 @@ def main(argv=None):
     p.add_argument("--ref-episodes", type=int, default=100)
     p.add_argument("--episode-length", type=int, default=1000)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--finalize", action="store_true",
+                   help="no training: add reference scores/medium choice to a cut run in --out")
     a = p.parse_args(argv)
+    if a.finalize:
+        finalize(a.env, a.out, a.ref_episodes, a.episode_length, a.seed)
+        return
     cfg = sac.SACConfig(num_envs=a.num_envs, updates_per_iter=a.updates_per_iter,
                         batch_size=a.batch_size, buffer_size=a.buffer_size,
                         warmup_steps=a.warmup_steps, discount=a.discount, lr=a.lr,
