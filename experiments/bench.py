@@ -34,6 +34,13 @@ def _timeit(fn, *args, repeats: int):
     return compile_s, min(runs), runs
 
 
+def _finish(res, cfg, record, name):
+    res["projected_paper_profile_s"] = (res["critic_step_ms"] * cfg.critic_steps
+                                        + res["actor_step_ms"] * cfg.actor_steps) / 1e3
+    record["results"][name] = res
+    print(json.dumps({name: res}), flush=True)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--steps", type=int, default=1000, help="steps per scan (>= 1000 for the record)")
@@ -41,6 +48,10 @@ def main(argv=None):
     p.add_argument("--batch", type=int, default=2560)
     p.add_argument("--transitions", type=int, default=1_000_000)
     p.add_argument("--variants", default="q,geq")
+    p.add_argument("--unroll", default="1", help="comma-separated scan_unroll values to time")
+    p.add_argument("--precision", default=None,
+                   help="jax_default_matmul_precision (e.g. highest, tensorfloat32); default: jax's")
+    p.add_argument("--no-parts", action="store_true", help="only the full steps")
     p.add_argument("--out", default=None, help="write the JSON record here")
     args = p.parse_args(argv)
 
@@ -53,6 +64,8 @@ def main(argv=None):
     ds = make_dataset(rng.normal(size=(n, obs_dim)), rng.uniform(-1, 1, (n, act_dim)),
                       rng.normal(size=n), rng.normal(size=(n, obs_dim)),
                       (rng.uniform(size=n) < 0.001).astype(np.float32))
+    if args.precision:
+        jax.config.update("jax_default_matmul_precision", args.precision)
     dev = jax.devices()[0]
     record = {
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
@@ -60,15 +73,17 @@ def main(argv=None):
         "jax": jax.__version__, "python": platform.python_version(),
         "batch_size": args.batch, "steps_per_scan": args.steps, "repeats": args.repeats,
         "transitions": n, "obs_dim": obs_dim, "action_dim": act_dim, "results": {},
+        "matmul_precision": args.precision or "jax default",
         "command": "python -m experiments.bench " + " ".join(argv or os.sys.argv[1:]),
     }
-    for variant in args.variants.split(","):
-        cfg = QGDPConfig(variant=variant, batch_size=args.batch)
+    for variant, unroll in [(v, int(u)) for v in args.variants.split(",")
+                            for u in args.unroll.split(",")]:
+        cfg = QGDPConfig(variant=variant, batch_size=args.batch, scan_unroll=unroll)
         agent = make_agent(cfg, obs_dim, act_dim)
         state = agent.init(jax.random.key(0))
         key = jax.random.key(1)
         steps = args.steps
-        res = {"num_quantiles": cfg.num_quantiles}
+        res = {"num_quantiles": cfg.num_quantiles, "scan_unroll": unroll}
 
         critic = jax.jit(lambda s, k: agent.critic_scan(s, ds, k, steps))
         c_s, best, runs = _timeit(critic, state, key, repeats=args.repeats)
@@ -76,6 +91,14 @@ def main(argv=None):
         res["critic_compile_s"] = c_s
 
         batch = sample_batch(jax.random.key(2), ds, args.batch)
+        labels = jax.jit(lambda s: agent.label_counts(s, ds))
+        counts = labels(state)
+        if args.no_parts:
+            actor = jax.jit(lambda s, k: agent.actor_scan(s, ds, counts, k, steps))
+            c_s, best, _ = _timeit(actor, state, key, repeats=args.repeats)
+            res.update(actor_step_ms=1e3 * best / steps, actor_compile_s=c_s)
+            _finish(res, cfg, record, f"{variant}_unroll{unroll}")
+            continue
 
         def fixed_critic(s):
             return jax.lax.scan(lambda st, _: agent.critic_step(st, batch), s, None, length=steps)
@@ -92,11 +115,8 @@ def main(argv=None):
         _, best, _ = _timeit(jax.jit(sampling_only), key, repeats=args.repeats)
         res["batch_sampling_ms"] = 1e3 * best / steps
 
-        labels = jax.jit(lambda s: agent.label_counts(s, ds))
         _, best, _ = _timeit(labels, state, repeats=args.repeats)
         res["label_pass_s"] = best
-
-        counts = labels(state)
         actor = jax.jit(lambda s, k: agent.actor_scan(s, ds, counts, k, steps))
         c_s, best, _ = _timeit(actor, state, key, repeats=args.repeats)
         res["actor_step_ms"] = 1e3 * best / steps
@@ -110,10 +130,7 @@ def main(argv=None):
 
         _, best, _ = _timeit(jax.jit(fixed_actor), state, key, repeats=args.repeats)
         res["actor_step_fixed_batch_ms"] = 1e3 * best / steps
-        res["projected_paper_profile_s"] = (res["critic_step_ms"] * cfg.critic_steps
-                                            + res["actor_step_ms"] * cfg.actor_steps) / 1e3
-        record["results"][variant] = res
-        print(json.dumps({variant: res}), flush=True)
+        _finish(res, cfg, record, f"{variant}_unroll{unroll}")
     if args.out:
         os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
         with open(args.out, "w") as f:

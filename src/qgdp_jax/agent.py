@@ -186,7 +186,8 @@ def make_agent(cfg: QGDPConfig, obs_dim: int, action_dim: int) -> Agent:
             batch = take(dataset, sample_indices(k, n, cfg.batch_size))
             return critic_step(st, batch)
 
-        state, metrics = jax.lax.scan(body, state, jax.random.split(key, num_steps))
+        state, metrics = jax.lax.scan(body, state, jax.random.split(key, num_steps),
+                                      unroll=min(cfg.scan_unroll, num_steps))
         return state, jax.tree.map(jnp.mean, metrics)
 
     # ---- labels -----------------------------------------------------------------------
@@ -238,7 +239,8 @@ def make_agent(cfg: QGDPConfig, obs_dim: int, action_dim: int) -> Agent:
                                jnp.take(dataset.actions, idx, axis=0), jnp.take(counts, idx))
             return actor_step(st, batch, k_step)
 
-        state, metrics = jax.lax.scan(body, state, jax.random.split(key, num_steps))
+        state, metrics = jax.lax.scan(body, state, jax.random.split(key, num_steps),
+                                      unroll=min(cfg.scan_unroll, num_steps))
         return state, jax.tree.map(jnp.mean, metrics)
 
     # ---- sampling ---------------------------------------------------------------------

@@ -34,8 +34,10 @@ class QGDPConfig:
     batch_size: int = 2560
     critic_steps: int = 400_000
     actor_steps: int = 400_000
-    # Steps fused into one jitted dispatch with lax.scan.
+    # Steps fused into one jitted dispatch with lax.scan, and how many of them are unrolled
+    # into one loop iteration (a GPU while-loop iteration has a fixed cost; see docs/results/bench.md).
     steps_per_dispatch: int = 1000
+    scan_unroll: int = 1
     # Networks: 3 hidden layers x 256, Mish (C.1).
     hidden_dim: int = 256
     num_layers: int = 3
@@ -103,6 +105,7 @@ def validate_config(c: QGDPConfig) -> None:
     _positive("learning_rate", c.learning_rate)
     _positive_int("batch_size", c.batch_size)
     _positive_int("steps_per_dispatch", c.steps_per_dispatch)
+    _positive_int("scan_unroll", c.scan_unroll)
     _positive_int("hidden_dim", c.hidden_dim)
     _positive_int("num_layers", c.num_layers)
     _positive_int("embed_dim", c.embed_dim)
