@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
 
 import jax
@@ -168,6 +169,62 @@ def finalize(env_name: str, out: str, ref_episodes: int, episode_length: int, se
     return result
 
 
+
+def write_references(assets: str = "src/qgdp_jax/assets") -> dict:
+    """Copy random/expert reference returns from behaviour/ENV_curve.json into
+    reference_scores.json (the table ``envs.normalized_score`` reads)."""
+    path = os.path.join(assets, "reference_scores.json")
+    with open(path) as f:
+        table = json.load(f)
+    for env_name in envs.ENVS:
+        cpath = os.path.join(assets, "behaviour", f"{env_name}_curve.json")
+        if not os.path.exists(cpath):
+            continue
+        with open(cpath) as f:
+            ref = json.load(f).get("reference")
+        if ref:
+            table["mjx"][env_name] = dict(
+                random=ref["random"], expert=ref["expert"], random_std=ref["random_std"],
+                expert_std=ref["expert_std"], episodes=ref["episodes"],
+                expert_policy=f"behaviour/{env_name}_policies.npz expert snapshot, stochastic",
+                measured_on=ref.get("measured_on", "cuda:0 (H200)"))
+    with open(path, "w") as f:
+        json.dump(table, f, indent=1)
+        f.write("\n")
+    return table
+
+
+
+def plot_curves(assets: str = "src/qgdp_jax/assets/behaviour",
+                out: str = "docs/results/behaviour/training_curves.png") -> str:
+    """Return vs env steps of every ENV_curve.json (32-episode evals of the float16 snapshots,
+    and the mean return of training episodes finished since the previous snapshot)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    names = [e for e in envs.ENVS if os.path.exists(os.path.join(assets, f"{e}_curve.json"))]
+    fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names), 3.4), squeeze=False)
+    for ax, e in zip(axes[0], names):
+        with open(os.path.join(assets, f"{e}_curve.json")) as f:
+            d = json.load(f)
+        c = d["curve"]
+        x = [r["env_steps"] for r in c]
+        ax.plot(x, [r["eval_return"] for r in c], "o-", label="snapshot eval (32 ep)")
+        ax.plot(x, [r["train_return"] for r in c], "s--", label="training episodes")
+        if d.get("medium_index") is not None and d["medium_index"] >= 0:
+            m = d["medium_index"]
+            ax.plot([x[m]], [c[m]["eval_return"]], "r*", ms=14, label="medium snapshot")
+        ax.set_title(f"{e}: {d.get('train_wall_s', float('nan')):.0f} s SAC on GPU")
+        ax.set_xlabel("env steps")
+        ax.set_ylabel("episode return (MJX)")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(out), exist_ok=True)
+    fig.savefig(out, dpi=110)
+    return out
+
+
 def random_returns(env, action_dim, num_episodes, episode_length, key):
     v_reset, v_step = jax.vmap(env.reset), jax.vmap(env.step)
 
@@ -190,6 +247,13 @@ def random_returns(env, action_dim, num_episodes, episode_length, key):
 
 
 def main(argv=None):
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["plot"]:  # python -m experiments.behaviour plot
+        print(plot_curves())
+        return
+    if argv[:1] == ["references"]:  # python -m experiments.behaviour references
+        print(json.dumps(write_references(*argv[1:2])["mjx"], indent=1))
+        return
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("env", choices=envs.ENVS)
     p.add_argument("--out", required=True)

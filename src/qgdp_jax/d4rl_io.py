@@ -77,7 +77,7 @@ def write_d4rl_hdf5(path: str, arrays: dict, attrs: dict | None = None) -> None:
                 v = v.astype(bool)
             elif v.dtype.kind == "f":
                 v = v.astype(np.float32)
-            f.create_dataset(k, data=v)
+            f.create_dataset(k, data=v, track_times=False)
         for k, v in (attrs or {}).items():
             f.attrs[k] = v
 

@@ -1,0 +1,92 @@
+"""Build and inspect the MJX D4RL-protocol datasets, or inspect real D4RL/Minari data.
+
+    python -m experiments.datasets build TASK [--seed 0] [--data-dir DIR] [--force]
+    python -m experiments.datasets info TASK [--no-build]        # prints JSON
+    python -m experiments.datasets info --d4rl hopper-medium-v2  # a real D4RL hdf5 (name or path)
+    python -m experiments.datasets info --minari mujoco/hopper/medium-v0
+
+TASK is ENV-KIND, ENV in {hopper, walker2d, halfcheetah}, KIND in {random, medium,
+medium-replay, medium-expert, expert}. Datasets are cached under $QGDP_DATA_DIR
+(default ~/.cache/qgdp_jax). Errors print one line and exit with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+from qgdp_jax import d4rl_io, datasets, envs
+from qgdp_jax.data import DataError, episode_returns
+
+
+def _real_info(args) -> dict:
+    import numpy as np
+    if args.d4rl:
+        ds, ends = d4rl_io.load_d4rl(args.d4rl)
+        name, ref = args.d4rl, "d4rl"
+    else:
+        ds, ends = d4rl_io.load_minari(args.minari)
+        name, ref = args.minari, "d4rl"
+    ret = episode_returns(np.asarray(ds.rewards), ends)
+    out = dict(source=name, transitions=ds.size, episodes=int(ends.sum()),
+               mean_return=float(ret.mean()), min_return=float(ret.min()),
+               max_return=float(ret.max()))
+    env = next((e for e in envs.ENVS if e in name.lower().replace("_", "")), None)
+    if env:
+        out["normalized_score_d4rl"] = float(envs.normalized_score(env, ret.mean(), ref))
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="cmd", required=True)
+    b = sub.add_parser("build", help="generate TASK into the cache")
+    i = sub.add_parser("info", help="print JSON statistics")
+    for q in (b, i):
+        q.add_argument("--seed", type=int, default=0)
+        q.add_argument("--data-dir", default=None)
+    b.add_argument("task")
+    b.add_argument("--force", action="store_true")
+    b.add_argument("--num-envs", type=int, default=1000)
+    b.add_argument("--transitions", type=int, default=1_000_000)
+    i.add_argument("task", nargs="*", help="one or more tasks")
+    i.add_argument("--json-out", help="also write the results (a JSON list) here, after each task")
+    i.add_argument("--no-build", action="store_true", help="fail instead of building")
+    i.add_argument("--d4rl", help="a D4RL hdf5 path or task name (see d4rl_io.d4rl_default_path)")
+    i.add_argument("--minari", help="a local Minari dataset id")
+    a = p.parse_args(argv)
+    try:
+        if a.cmd == "build":
+            t0 = time.time()
+            path = datasets.build(a.task, a.seed, a.data_dir, force=a.force,
+                                  num_envs=a.num_envs, transitions=a.transitions, verbose=True)
+            datasets.verify(path)
+            print(f"built {path} in {time.time() - t0:.1f}s")
+        else:
+            if a.d4rl or a.minari:
+                out = _real_info(a)
+            elif len(a.task) == 1:
+                out = datasets.info(a.task[0], a.seed, a.data_dir, build_missing=not a.no_build)
+            elif a.task:
+                out = []
+                for t in a.task:
+                    t0 = time.time()
+                    out.append(datasets.info(t, a.seed, a.data_dir, build_missing=not a.no_build))
+                    out[-1]["info_seconds"] = round(time.time() - t0, 2)
+                    print(json.dumps(out[-1]), flush=True)
+                    if a.json_out:
+                        with open(a.json_out, "w") as f:
+                            json.dump(out, f, indent=1)
+            else:
+                p.error("info needs TASK, --d4rl or --minari")
+            print(json.dumps(out, indent=1))
+    except (d4rl_io.DatasetNotFoundError, DataError, envs.EnvError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

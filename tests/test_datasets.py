@@ -1,0 +1,98 @@
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from qgdp_jax import datasets, envs, sac
+from experiments import datasets as cli
+
+ENV = "halfcheetah"
+KW = dict(transitions=200, num_envs=2, episode_length=30)
+
+
+@pytest.fixture(scope="module")
+def assets(tmp_path_factory):
+    """A fake behaviour artefact (random 256x256 actors) laid out like the committed ones."""
+    d = tmp_path_factory.mktemp("assets")
+    spec = envs.env_spec(ENV)
+    actor = sac.Actor(spec.action_dim, (256, 256))
+    snaps = [sac.params_to_numpy(actor.init(jax.random.PRNGKey(i), jnp.zeros((1, spec.obs_dim))))
+             for i in range(3)]
+    np.savez_compressed(d / f"{ENV}_policies.npz", snap_steps=np.array([100, 200, 300]),
+                        snap_eval=np.array([0.0, 1.0, 3.0]), medium_index=np.int64(1),
+                        expert_index=np.int64(2), num_envs=np.int64(2), warmup_steps=np.int64(100),
+                        hidden=np.array([256, 256]),
+                        **{f"actor/{k}": np.stack([s[k] for s in snaps]) for k in snaps[0]})
+    return str(d)
+
+
+@pytest.mark.slow
+def test_build_load_verify_and_determinism(tmp_path, assets):
+    root = str(tmp_path)
+    path = datasets.build(f"{ENV}-random", 0, root, assets=assets, **KW)
+    raw = datasets.load_arrays(f"{ENV}-random", 0, root, assets=assets, **KW)
+    assert raw["observations"].shape == (200, envs.env_spec(ENV).obs_dim)
+    # halfcheetah never terminates: every episode is a 30-step timeout, streams end cut at 100
+    assert not raw["terminals"].any()
+    np.testing.assert_array_equal(np.flatnonzero(raw["timeouts"]),
+                                  [29, 59, 89, 99, 129, 159, 189, 199])
+    # within an episode next_observations[i] == observations[i+1]
+    np.testing.assert_array_equal(raw["next_observations"][:29], raw["observations"][1:30])
+    assert np.abs(raw["actions"]).max() <= 1.0
+    ds, ends = datasets.load(f"{ENV}-random", 0, root, assets=assets, **KW)
+    assert ds.size == 200 and int(ends.sum()) == 8
+    st = datasets.stats(f"{ENV}-random", raw)
+    assert st["transitions"] == 200 and st["episodes"] == 8
+    digest = datasets.verify(path)
+    # same seed -> identical bytes; another seed -> different data
+    datasets.build(f"{ENV}-random", 0, root, assets=assets, force=True, **KW)
+    assert datasets.verify(path) == digest
+    p1 = datasets.build(f"{ENV}-random", 1, root, assets=assets, **KW)
+    assert datasets.verify(p1) != digest
+
+    # policy datasets from the artefact; medium-replay follows its snapshot plan
+    med = datasets.load_arrays(f"{ENV}-medium", 0, root, assets=assets, **KW)
+    assert med["observations"].shape[0] == 200
+    rep = datasets.load_arrays(f"{ENV}-medium-replay", 0, root, assets=assets, **KW)
+    assert rep["observations"].shape[0] == 200  # snap_steps[medium_index] transitions
+    me = datasets.load_arrays(f"{ENV}-medium-expert", 0, root, assets=assets, **KW)
+    np.testing.assert_array_equal(me["observations"][:200], med["observations"])
+    assert me["observations"].shape[0] == 400
+
+    # corrupt one byte -> sha256 mismatch on load
+    with open(path, "r+b") as f:
+        f.seek(os.path.getsize(path) // 2)
+        b = f.read(1)
+        f.seek(-1, 1)
+        f.write(bytes([b[0] ^ 0xFF]))
+    with pytest.raises(datasets.DatasetIntegrityError, match="sha256 mismatch"):
+        datasets.load_arrays(f"{ENV}-random", 0, root, assets=assets, **KW)
+
+
+def test_cli_errors_are_one_line(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("QGDP_DATA_DIR", str(tmp_path))
+    assert cli.main(["info", "hopper-medium", "--no-build"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and "\n" not in err and "experiments.datasets build" in err
+    assert cli.main(["info", "humanoid-medium"]) == 2
+    assert "unknown task" in capsys.readouterr().err
+    assert cli.main(["info", "--d4rl", str(tmp_path / "hopper_medium-v2.hdf5")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "wget" in err
+
+
+def test_cli_info_json_on_d4rl_file(tmp_path, capsys):
+    from qgdp_jax import d4rl_io
+    n = 10
+    raw = dict(observations=np.zeros((n, 3)), actions=np.zeros((n, 2)), rewards=np.arange(n),
+               next_observations=np.ones((n, 3)), terminals=np.eye(n)[4],
+               timeouts=np.eye(n)[9])
+    path = str(tmp_path / "hopper_medium-v2.hdf5")
+    d4rl_io.write_d4rl_hdf5(path, raw)
+    assert cli.main(["info", "--d4rl", path]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["transitions"] == 10 and out["episodes"] == 2
+    assert out["max_return"] == sum(range(5, 10)) and out["min_return"] == sum(range(5))
