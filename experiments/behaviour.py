@@ -210,7 +210,8 @@ def plot_curves(assets: str = "src/qgdp_jax/assets/behaviour",
         c = d["curve"]
         x = [r["env_steps"] for r in c]
         ax.plot(x, [r["eval_return"] for r in c], "o-", label="snapshot eval (32 ep)")
-        ax.plot(x, [r["train_return"] for r in c], "s--", label="training episodes")
+        tr = [r["train_return"] if r.get("train_episodes", 1) > 0 else float("nan") for r in c]
+        ax.plot(x, tr, "s--", label="training episodes (none finished = gap)")
         if d.get("medium_index") is not None and d["medium_index"] >= 0:
             m = d["medium_index"]
             ax.plot([x[m]], [c[m]["eval_return"]], "r*", ms=14, label="medium snapshot")

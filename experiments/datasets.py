@@ -39,6 +39,34 @@ def _real_info(args) -> dict:
     return out
 
 
+
+# D4RL's sizes, from its protocol (shared/reference/d4rl_reference.json): transitions, episodes
+D4RL_COUNTS = {
+    "random": ("1M", "-"), "medium": ("1M", "-"), "expert": ("1M", "-"),
+    "medium-expert": ("2M", "-"),
+    "medium-replay": {"halfcheetah": ("202k", "202"), "hopper": ("-", "2041"),
+                      "walker2d": ("-", "1093")},
+}
+
+
+def report(stats_json: str) -> str:
+    """A markdown table of ``info`` results (a JSON list) beside D4RL's counts."""
+    with open(stats_json) as f:
+        rows = json.load(f)
+    out = ["| task | transitions | episodes | terminals | mean ± std return | min | max | "
+           "normalized | D4RL transitions | D4RL episodes |",
+           "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        env, kind = envs.parse_task(r["task"])
+        d = D4RL_COUNTS[kind]
+        d = d[env] if isinstance(d, dict) else d
+        ns = "-" if r.get("normalized_score") is None else f"{r['normalized_score']:.1f}"
+        out.append(f"| {r['task']} | {r['transitions']:,} | {r['episodes']:,} | {r['terminals']:,} "
+                   f"| {r['mean_return']:.1f} ± {r['std_return']:.1f} | {r['min_return']:.1f} | "
+                   f"{r['max_return']:.1f} | {ns} | {d[0]} | {d[1]} |")
+    return "\n".join(out)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -49,14 +77,22 @@ def main(argv=None) -> int:
         q.add_argument("--data-dir", default=None)
     b.add_argument("task")
     b.add_argument("--force", action="store_true")
-    b.add_argument("--num-envs", type=int, default=1000)
-    b.add_argument("--transitions", type=int, default=1_000_000)
+    for q in (b, i):
+        q.add_argument("--num-envs", type=int, default=1000,
+                       help="parallel envs for random/medium/expert (medium-replay: the run's)")
+        q.add_argument("--transitions", type=int, default=1_000_000,
+                       help="size of random/medium/expert (the protocol's 1M by default)")
     i.add_argument("task", nargs="*", help="one or more tasks")
     i.add_argument("--json-out", help="also write the results (a JSON list) here, after each task")
     i.add_argument("--no-build", action="store_true", help="fail instead of building")
     i.add_argument("--d4rl", help="a D4RL hdf5 path or task name (see d4rl_io.d4rl_default_path)")
     i.add_argument("--minari", help="a local Minari dataset id")
+    r = sub.add_parser("report", help="markdown table of an info --json-out file")
+    r.add_argument("stats_json")
     a = p.parse_args(argv)
+    if a.cmd == "report":
+        print(report(a.stats_json))
+        return 0
     try:
         if a.cmd == "build":
             t0 = time.time()
@@ -68,12 +104,14 @@ def main(argv=None) -> int:
             if a.d4rl or a.minari:
                 out = _real_info(a)
             elif len(a.task) == 1:
-                out = datasets.info(a.task[0], a.seed, a.data_dir, build_missing=not a.no_build)
+                out = datasets.info(a.task[0], a.seed, a.data_dir, build_missing=not a.no_build,
+                                     transitions=a.transitions, num_envs=a.num_envs)
             elif a.task:
                 out = []
                 for t in a.task:
                     t0 = time.time()
-                    out.append(datasets.info(t, a.seed, a.data_dir, build_missing=not a.no_build))
+                    out.append(datasets.info(t, a.seed, a.data_dir, build_missing=not a.no_build,
+                                     transitions=a.transitions, num_envs=a.num_envs))
                     out[-1]["info_seconds"] = round(time.time() - t0, 2)
                     print(json.dumps(out[-1]), flush=True)
                     if a.json_out:

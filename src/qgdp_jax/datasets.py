@@ -278,15 +278,23 @@ def load_arrays(task: str, seed: int = 0, root: str | None = None, *, build_miss
                                        f"`python -m experiments.datasets build {task}`")
         build(task, seed, root, verbose=verbose, **build_kw)
     verify(path)
+    import h5py
     env_name, kind = envs.parse_task(task)
-    if kind != "random":
-        import h5py
-        with h5py.File(path, "r") as f:
-            stored = str(f.attrs.get("artefact_sha256", ""))
-        beh = load_behaviour(env_name, build_kw.get("assets"))
-        if stored != beh["sha256"]:
-            raise DatasetIntegrityError(f"{path} was generated from another behaviour artefact "
-                                        f"than {beh['path']}; rebuild with --force")
+    with h5py.File(path, "r") as f:
+        stored = str(f.attrs.get("artefact_sha256", ""))
+        rows = int(f["rewards"].shape[0])
+        ep_len = int(f.attrs.get("episode_length", -1))
+    beh = None if kind == "random" else load_behaviour(env_name, build_kw.get("assets"))
+    if beh is not None and stored != beh["sha256"]:
+        raise DatasetIntegrityError(f"{path} was generated from another behaviour artefact "
+                                    f"than {beh['path']}; rebuild with --force")
+    n = build_kw.get("transitions", 1_000_000)
+    want = {"random": n, "medium": n, "expert": n, "medium-expert": 2 * n,
+            "medium-replay": int(beh["snap_steps"][beh["medium_index"]]) if beh else None}[kind]
+    if rows != want or ep_len != build_kw.get("episode_length", envs.EPISODE_LENGTH):
+        raise DatasetIntegrityError(f"{path} holds {rows} transitions (episode_length {ep_len}), "
+                                    f"not the {want} requested; rebuild with --force or use "
+                                    f"another --data-dir")
     return read_d4rl_hdf5(path)
 
 
