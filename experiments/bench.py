@@ -34,6 +34,14 @@ def _timeit(fn, *args, repeats: int):
     return compile_s, min(runs), runs
 
 
+def _kernel_counts(jitted, *args) -> dict:
+    """Rough launch count of one compiled program: fusions and library calls (gemms) in its
+    optimized HLO. A step that is launch-bound costs about (count x launch overhead)."""
+    text = jitted.lower(*args).compile().as_text() or ""
+    return {"fusions": text.count(" fusion("), "gemm_calls": text.count("custom_call_target=\"__cublas"),
+            "while_loops": text.count(" while(")}
+
+
 def _finish(res, cfg, record, name):
     res["projected_paper_profile_s"] = (res["critic_step_ms"] * cfg.critic_steps
                                         + res["actor_step_ms"] * cfg.actor_steps) / 1e3
@@ -85,17 +93,20 @@ def main(argv=None):
         steps = args.steps
         res = {"num_quantiles": cfg.num_quantiles, "scan_unroll": unroll}
 
-        critic = jax.jit(lambda s, k: agent.critic_scan(s, ds, k, steps))
-        c_s, best, runs = _timeit(critic, state, key, repeats=args.repeats)
+        # the dataset is an argument, not a closed-over constant (as in the training driver)
+        critic = jax.jit(agent.critic_scan, static_argnums=3)
+        c_s, best, runs = _timeit(critic, state, ds, key, steps, repeats=args.repeats)
         res["critic_step_ms"] = 1e3 * best / steps
         res["critic_compile_s"] = c_s
+        res["critic_hlo"] = _kernel_counts(critic, state, ds, key, steps)
 
         batch = sample_batch(jax.random.key(2), ds, args.batch)
-        labels = jax.jit(lambda s: agent.label_counts(s, ds))
-        counts = labels(state)
+        labels = jax.jit(agent.label_counts)
+        counts = labels(state, ds)
         if args.no_parts:
-            actor = jax.jit(lambda s, k: agent.actor_scan(s, ds, counts, k, steps))
-            c_s, best, _ = _timeit(actor, state, key, repeats=args.repeats)
+            actor = jax.jit(agent.actor_scan, static_argnums=4)
+            c_s, best, _ = _timeit(actor, state, ds, counts, key, steps, repeats=args.repeats)
+            res["actor_hlo"] = _kernel_counts(actor, state, ds, counts, key, steps)
             res.update(actor_step_ms=1e3 * best / steps, actor_compile_s=c_s)
             _finish(res, cfg, record, f"{variant}_unroll{unroll}")
             continue
@@ -115,10 +126,11 @@ def main(argv=None):
         _, best, _ = _timeit(jax.jit(sampling_only), key, repeats=args.repeats)
         res["batch_sampling_ms"] = 1e3 * best / steps
 
-        _, best, _ = _timeit(labels, state, repeats=args.repeats)
+        _, best, _ = _timeit(labels, state, ds, repeats=args.repeats)
         res["label_pass_s"] = best
-        actor = jax.jit(lambda s, k: agent.actor_scan(s, ds, counts, k, steps))
-        c_s, best, _ = _timeit(actor, state, key, repeats=args.repeats)
+        actor = jax.jit(agent.actor_scan, static_argnums=4)
+        c_s, best, _ = _timeit(actor, state, ds, counts, key, steps, repeats=args.repeats)
+        res["actor_hlo"] = _kernel_counts(actor, state, ds, counts, key, steps)
         res["actor_step_ms"] = 1e3 * best / steps
         res["actor_compile_s"] = c_s
 

@@ -9,9 +9,10 @@ import pytest
 
 from qgdp_jax import QGDPConfig, make_agent, make_dataset, make_train, sample_batch
 from qgdp_jax import sampler
-from qgdp_jax.agent import ActorBatch
+from qgdp_jax import critic as iql
+from qgdp_jax.agent import ActorBatch, members
 from qgdp_jax.networks import QuantileMLP
-from qgdp_jax.quantile import quantile_regression_loss
+from qgdp_jax.quantile import quantile_levels, quantile_regression_loss
 
 
 def _leaves_equal(a, b):
@@ -46,7 +47,7 @@ def test_target_network_moves_by_ema(small_cfg, tiny_dataset):
     d = small_cfg.target_ema
     for t_old, t_new, q_new in zip(jax.tree.leaves(state.critic.target_q),
                                    jax.tree.leaves(new.critic.target_q),
-                                   jax.tree.leaves(new.critic.params["q"])):
+                                   jax.tree.leaves(members(new.critic.params, slice(0, 2)))):
         np.testing.assert_allclose(t_new, (1 - d) * t_old + d * q_new, rtol=1e-5, atol=1e-7)
 
 
@@ -116,7 +117,7 @@ def test_critic_phase_learns_bandit_q_and_behaviour_quantiles():
     a = jnp.linspace(-0.9, 0.9, 7)[:, None]
     q = agent.q_value(state.critic.target_q, jnp.zeros((7, 1)), a)
     np.testing.assert_allclose(q, a[:, 0], atol=0.08)
-    v = agent.quantiles(state.critic.params["quantile"], jnp.zeros((1, 1)))[0]
+    v = agent.quantiles(state.critic.params, jnp.zeros((1, 1)))[0]
     # inner quantiles 0.25, 0.5, 0.75 of U(-1, 1) are -0.5, 0, 0.5
     np.testing.assert_allclose(v[1:4], [-0.5, 0.0, 0.5], atol=0.1)
     counts = agent.label_counts(state, ds, chunk=1000)  # chunking with padding
@@ -187,3 +188,42 @@ def test_sampling_is_keyed_bounded_and_grid_vmappable(small_cfg):
     assert grid.shape == (3, 8, 2)
     for i in range(3):
         np.testing.assert_allclose(grid[i], f(p, s, qs[i], lams[i], keys[i]), atol=1e-5)
+
+
+def test_packed_critic_step_equals_the_paper_losses_on_separate_networks(small_cfg, tiny_dataset):
+    """The packed 7-member forward pass computes exactly eqs. 7, 9, 10 on the four networks."""
+    agent = make_agent(small_cfg, 3, 2)
+    state = agent.init(jax.random.key(0))
+    # make the target differ from the online Q nets
+    state = state.replace(critic=state.critic.replace(
+        target_q=jax.tree.map(lambda x: x * 0.9, state.critic.target_q)))
+    b = sample_batch(jax.random.key(1), tiny_dataset, 64)
+    c = state.critic
+    q_t = agent.q_value(c.target_q, b.observations, b.actions)
+    q_on = jnp.stack([agent.q_value(members(c.params, slice(i, i + 1)), b.observations, b.actions)
+                      for i in range(2)])
+    v = agent.value(c.params, b.observations)
+    v_next = agent.value(c.params, b.next_observations)
+    target = b.rewards + small_cfg.discount * (1 - b.terminals) * v_next
+    taus = jnp.asarray(quantile_levels(small_cfg.num_quantiles))
+    expected = {
+        "q_loss": float(iql.q_loss(q_on, target)),
+        "v_loss": float(iql.value_loss(v, q_t, small_cfg.expectile)),
+        "quantile_loss": float(quantile_regression_loss(agent.quantiles(c.params, b.observations),
+                                                        q_t, taus)),
+    }
+    _, m = agent.critic_step(state, b)
+    for k, val in expected.items():
+        assert float(m[k]) == pytest.approx(val, rel=1e-4), k
+
+
+def test_state_nets_ignore_the_action_slots(small_cfg, tiny_dataset):
+    """V and the quantile net read s only: their first-layer action weights never change."""
+    agent = make_agent(small_cfg, 3, 2)
+    state = agent.init(jax.random.key(0))
+    new, _ = jax.jit(lambda s, k: agent.critic_scan(s, tiny_dataset, k, 5))(state, jax.random.key(1))
+    k0 = state.critic.params["Dense_0"]["kernel"]  # (members, obs + act, hidden)
+    k1 = new.critic.params["Dense_0"]["kernel"]
+    np.testing.assert_array_equal(k1[2:, 3:], k0[2:, 3:])  # V, quantile: action rows frozen
+    assert not np.allclose(k1[2:, :3], k0[2:, :3])  # their state rows do learn
+    assert not np.allclose(k1[:2, 3:], k0[:2, 3:])  # the Q nets use the action

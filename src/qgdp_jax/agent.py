@@ -29,16 +29,25 @@ from qgdp_jax import critic as iql
 from qgdp_jax import diffusion, labels, quantile, sampler
 from qgdp_jax.config import QGDPConfig
 from qgdp_jax.data import Dataset, sample_indices, take
-from qgdp_jax.networks import (MLP, EpsNet, QuantileMLP, apply_ensemble, critic_input,
-                               init_ensemble, stack_trees)
+from qgdp_jax.networks import (MLP, EpsNet, apply_ensemble, apply_members, critic_input,
+                               init_ensemble, monotone_quantiles, stack_trees)
 
 NUM_Q = 2  # two Q networks, min over their targets (IQL)
+# Member indices of the packed critic stack.
+Q_MEMBERS = slice(0, NUM_Q)
+V_MEMBER = 2
+Z_MEMBER = 3
+NUM_CRITIC_MEMBERS = 4
 
 
 @struct.dataclass
 class CriticState:
-    """params: {"q": (2, ...) stacked Q nets, "v": V net, "quantile": quantile net};
-    target_q: EMA of params["q"]; one Adam state over all of params."""
+    """The critic phase's networks, packed for speed (see ``make_agent``).
+
+    params: one stacked pytree with leading axis 4 = [Q_1, Q_2, V, quantile], all of the same
+    padded shape (input obs+action, output N); target_q: the EMA of members [Q_1, Q_2]; one Adam
+    state over params. Use ``agent.q_value``, ``agent.value``, ``agent.quantiles`` to read them.
+    """
 
     params: Any
     target_q: Any
@@ -70,18 +79,17 @@ class ActorBatch:
 
 @dataclasses.dataclass(frozen=True)
 class Networks:
-    q: MLP
-    v: MLP
-    quantile: QuantileMLP
+    """critic: the one padded MLP shape shared by Q_1, Q_2, V and the quantile net; eps: the
+    diffusion policy's noise predictor."""
+
+    critic: MLP
     eps: EpsNet
 
 
 def make_networks(cfg: QGDPConfig, action_dim: int) -> Networks:
     h, l = cfg.hidden_dim, cfg.num_layers
-    return Networks(
-        q=MLP(h, l, 1), v=MLP(h, l, 1),
-        quantile=QuantileMLP(cfg.num_quantiles, h, l),
-        eps=EpsNet(action_dim, h, l, cfg.embed_dim, cfg.label_scale))
+    return Networks(critic=MLP(h, l, cfg.num_quantiles),
+                    eps=EpsNet(action_dim, h, l, cfg.embed_dim, cfg.label_scale))
 
 
 class Agent(NamedTuple):
@@ -100,6 +108,7 @@ class Agent(NamedTuple):
     label_counts: Callable
     labels_for: Callable
     q_value: Callable
+    value: Callable
     quantiles: Callable
     eps: Callable
     sample: Callable
@@ -117,15 +126,11 @@ def make_agent(cfg: QGDPConfig, obs_dim: int, action_dim: int) -> Agent:
 
     # ---- init -------------------------------------------------------------------------
     def init(key: jax.Array) -> AgentState:
-        k_q, k_v, k_z, k_e = jax.random.split(key, 4)
+        k_c, k_e = jax.random.split(key)
         s = jnp.zeros((1, obs_dim))
         a = jnp.zeros((1, action_dim))
-        q_params = init_ensemble(nets.q, k_q, NUM_Q, critic_input(s, a))
-        params = {
-            "q": q_params,
-            "v": nets.v.init(k_v, s)["params"],
-            "quantile": nets.quantile.init(k_z, s)["params"],
-        }
+        params = init_ensemble(nets.critic, k_c, NUM_CRITIC_MEMBERS, critic_input(s, a))
+        q_params = members(params, Q_MEMBERS)
         eps_params = nets.eps.init(k_e, a, jnp.zeros((1,), jnp.int32), jnp.zeros((1,)),
                                    jnp.zeros((1,), bool), s)["params"]
         zero = jnp.zeros((), jnp.int32)
@@ -134,35 +139,50 @@ def make_agent(cfg: QGDPConfig, obs_dim: int, action_dim: int) -> Agent:
             actor=ActorState(eps_params, actor_tx.init(eps_params), zero))
 
     # ---- networks as functions of params ----------------------------------------------
-    def q_value(q_params, s, a):
-        """min over the ensemble: (B,)"""
-        return apply_ensemble(nets.q, q_params, critic_input(s, a))[..., 0].min(0)
+    # Packing: Q_1, Q_2, V and the quantile net have one padded shape (input obs+action, output
+    # N). V and the quantile net read the state with the action slots zeroed, so their action
+    # weights get zero gradient and never move; Q and V read only output column 0. Each is thus
+    # exactly the paper's separate network, while a critic step runs every layer of all seven
+    # forward passes (2 Q, V(s), quantiles(s), 2 target Q, V(s')) as ONE batched matmul: the step
+    # is launch-bound on a GPU, so fewer, larger kernels are what makes it fast.
+    zeros_a = lambda s: jnp.concatenate([s, jnp.zeros(s.shape[:-1] + (action_dim,), s.dtype)], -1)
 
-    def quantiles(quantile_params, s):
-        """(B, N) non-crossing quantiles"""
-        return nets.quantile.apply({"params": quantile_params}, s)
+    def q_value(target_q, s, a):
+        """min over the two (target) Q nets: (B,). target_q: stacked (2, ...) params."""
+        return apply_ensemble(nets.critic, target_q, critic_input(s, a))[..., 0].min(0)
+
+    def value(critic_params, s):
+        """V(s): (B,)."""
+        return nets.critic.apply({"params": members(critic_params, V_MEMBER)}, zeros_a(s))[..., 0]
+
+    def quantiles(critic_params, s):
+        """(B, N) non-crossing quantiles of Q under the behaviour policy."""
+        raw = nets.critic.apply({"params": members(critic_params, Z_MEMBER)}, zeros_a(s))
+        return monotone_quantiles(raw)
 
     def eps(eps_params, a_t, t, label, is_null, s):
         return nets.eps.apply({"params": eps_params}, a_t, t, label, is_null, s)
 
     # ---- critic phase -----------------------------------------------------------------
     def critic_loss(params, target_q, batch: Dataset):
-        b = batch.observations.shape[0]
         sa = critic_input(batch.observations, batch.actions)
-        # Online and target Q in one vmapped pass over a 4-member stack; the target half is
-        # frozen by stop_gradient, so only params["q"] receives gradients.
-        q_all = apply_ensemble(nets.q, stack_trees([params["q"], jax.lax.stop_gradient(target_q)]),
-                               sa)[..., 0]
-        q, q_target_min = q_all[:NUM_Q], jax.lax.stop_gradient(q_all[NUM_Q:].min(0))
-        # V(s) and V(s') in one pass.
-        v_both = nets.v.apply({"params": params["v"]},
-                              jnp.concatenate([batch.observations, batch.next_observations]))[:, 0]
-        v, v_next = v_both[:b], jax.lax.stop_gradient(v_both[b:])
+        s0 = zeros_a(batch.observations)
+        s0_next = zeros_a(batch.next_observations)
+        frozen = jax.lax.stop_gradient
+        # members: Q_1, Q_2, V, Z (trainable) | target Q_1, Q_2, V on s' (frozen)
+        v_copy = frozen(members(params, slice(V_MEMBER, V_MEMBER + 1)))
+        stack = stack_trees([params, frozen(target_q), v_copy])
+        inputs = jnp.stack([sa, sa, s0, s0, sa, sa, s0_next])
+        out = apply_members(nets.critic, stack, inputs)  # (7, B, N)
+        q = out[Q_MEMBERS, :, 0]
+        v = out[V_MEMBER, :, 0]
+        z = monotone_quantiles(out[Z_MEMBER])
+        q_target_min = frozen(out[4:6, :, 0].min(0))
+        v_next = frozen(out[6, :, 0])
         target = iql.td_target(batch.rewards, batch.terminals, v_next, cfg.discount)
         loss_q = iql.q_loss(q, target)
         loss_v = iql.value_loss(v, q_target_min, cfg.expectile)
-        loss_z = quantile.quantile_regression_loss(quantiles(params["quantile"], batch.observations),
-                                                   q_target_min, taus)
+        loss_z = quantile.quantile_regression_loss(z, q_target_min, taus)
         metrics = {"q_loss": loss_q, "v_loss": loss_v, "quantile_loss": loss_z,
                    "q_mean": q.mean(), "v_mean": v.mean()}
         return loss_q + loss_v + loss_z, metrics
@@ -175,7 +195,7 @@ def make_agent(cfg: QGDPConfig, obs_dim: int, action_dim: int) -> Agent:
         grads, metrics = jax.grad(critic_loss, has_aux=True)(c.params, c.target_q, batch)
         updates, opt_state = critic_tx.update(grads, c.opt_state, c.params)
         params = optax.apply_updates(c.params, updates)
-        target_q = iql.ema(c.target_q, params["q"], cfg.target_ema)
+        target_q = iql.ema(c.target_q, members(params, Q_MEMBERS), cfg.target_ema)
         return state.replace(critic=CriticState(params, target_q, opt_state, c.step + 1)), metrics
 
     def critic_scan(state: AgentState, dataset: Dataset, key: jax.Array, num_steps: int):
@@ -206,7 +226,7 @@ def make_agent(cfg: QGDPConfig, obs_dim: int, action_dim: int) -> Agent:
         def one(xs):
             s_c, a_c = xs
             return labels.exceed_counts(q_value(c.target_q, s_c, a_c),
-                                        quantiles(c.params["quantile"], s_c))
+                                        quantiles(c.params, s_c))
 
         return jax.lax.map(one, (s, a)).reshape(-1)[:n]
 
@@ -253,8 +273,13 @@ def make_agent(cfg: QGDPConfig, obs_dim: int, action_dim: int) -> Agent:
                                       max_action=cfg.max_action)
 
     return Agent(cfg, obs_dim, action_dim, nets, sched, init, critic_step, actor_step,
-                 critic_scan, actor_scan, label_counts, labels_for, q_value, quantiles, eps,
+                 critic_scan, actor_scan, label_counts, labels_for, q_value, value, quantiles, eps,
                  sample)
+
+
+def members(stacked, index):
+    """Member(s) of a stacked params pytree: an int drops the axis, a slice keeps it."""
+    return jax.tree.map(lambda x: x[index], stacked)
 
 
 def make_train(cfg: QGDPConfig, obs_dim: int, action_dim: int):

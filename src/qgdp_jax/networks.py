@@ -42,12 +42,16 @@ class MLP(nn.Module):
         return nn.Dense(self.out_dim)(x)
 
 
-class QuantileMLP(nn.Module):
-    """N quantiles of Q(s, a), a ~ behaviour policy, as a function of s.
+def monotone_quantiles(raw: jax.Array) -> jax.Array:
+    """Non-crossing quantiles from a raw head (..., N): base + cumsum(softplus(gaps)), so
+    v_1 < v_2 < ... < v_N for every input and every parameter value."""
+    base, gaps = raw[..., :1], jax.nn.softplus(raw[..., 1:])
+    return jnp.concatenate([base, base + jnp.cumsum(gaps, axis=-1)], axis=-1)
 
-    Quantile crossing is prevented by construction: the head outputs a base value and N-1 raw
-    gaps; the quantiles are base + cumsum(softplus(gaps)), so v_1 < v_2 < ... < v_N always.
-    (B, S) -> (B, N).
+
+class QuantileMLP(nn.Module):
+    """N quantiles of Q(s, a), a ~ behaviour policy, as a function of s: an MLP with a
+    ``monotone_quantiles`` head, so quantile crossing is prevented by construction. (B, S) -> (B, N).
     """
 
     num_quantiles: int
@@ -56,9 +60,7 @@ class QuantileMLP(nn.Module):
 
     @nn.compact
     def __call__(self, s: jax.Array) -> jax.Array:
-        raw = MLP(self.hidden_dim, self.num_layers, self.num_quantiles)(s)
-        base, gaps = raw[..., :1], jax.nn.softplus(raw[..., 1:])
-        return jnp.concatenate([base, base + jnp.cumsum(gaps, axis=-1)], axis=-1)
+        return monotone_quantiles(MLP(self.hidden_dim, self.num_layers, self.num_quantiles)(s))
 
 
 class EpsNet(nn.Module):
@@ -77,14 +79,25 @@ class EpsNet(nn.Module):
 
     @nn.compact
     def __call__(self, a_t, t, label, is_null, s):
-        t_emb = sinusoidal_embedding(t, self.embed_dim)
-        t_emb = nn.Dense(self.embed_dim)(mish(nn.Dense(2 * self.embed_dim)(t_emb)))
-        y_emb = sinusoidal_embedding(label * self.label_scale, self.embed_dim)
-        y_emb = nn.Dense(self.embed_dim)(mish(nn.Dense(2 * self.embed_dim)(y_emb)))
+        # The step and label embeddings have the same Dense(2e)-Mish-Dense(e) shape, so they run
+        # as one 2-member vmapped block (separate weights, half the kernel launches).
+        sin = jnp.stack([sinusoidal_embedding(t, self.embed_dim),
+                         sinusoidal_embedding(label * self.label_scale, self.embed_dim)])
+        embed = nn.vmap(_EmbedMLP, variable_axes={"params": 0}, split_rngs={"params": True},
+                        in_axes=0, out_axes=0, axis_size=2)(self.embed_dim, name="embed")
+        t_emb, y_emb = embed(sin)
         null = self.param("null_embedding", nn.initializers.normal(1.0), (self.embed_dim,))
         y_emb = jnp.where(is_null[..., None], null, y_emb)
         h = jnp.concatenate([a_t, t_emb, y_emb, s], axis=-1)
         return MLP(self.hidden_dim, self.num_layers, self.action_dim)(h)
+
+
+class _EmbedMLP(nn.Module):
+    embed_dim: int
+
+    @nn.compact
+    def __call__(self, x):
+        return nn.Dense(self.embed_dim)(mish(nn.Dense(2 * self.embed_dim)(x)))
 
 
 def init_ensemble(module: nn.Module, key: jax.Array, size: int, *example: jax.Array):
@@ -95,6 +108,12 @@ def init_ensemble(module: nn.Module, key: jax.Array, size: int, *example: jax.Ar
 def apply_ensemble(module: nn.Module, params, *inputs: jax.Array) -> jax.Array:
     """Apply stacked params (leading axis E) to shared inputs: (..., out) -> (E, ..., out)."""
     return jax.vmap(lambda p: module.apply({"params": p}, *inputs))(params)
+
+
+def apply_members(module: nn.Module, params, inputs: jax.Array) -> jax.Array:
+    """Apply stacked params (E, ...) to per-member inputs (E, B, D) -> (E, B, out): every layer
+    is one batched matmul over the E members."""
+    return jax.vmap(lambda p, x: module.apply({"params": p}, x))(params, inputs)
 
 
 def critic_input(s: jax.Array, a: jax.Array) -> jax.Array:
