@@ -84,6 +84,8 @@ def _plots(out_dir, qs_axis, lams_axis, mean, std, title, oracle):
     import numpy as np
 
     fig, ax = plt.subplots(figsize=(1.0 + 0.8 * len(qs_axis), 1.2 + 0.6 * len(lams_axis)))
+    spread = float(np.nanmax(mean) - np.nanmin(mean)) if np.isfinite(mean).any() else 0.0
+    digits = 0 if spread >= 20 else 1
     im = ax.imshow(mean.T, origin="lower", aspect="auto", cmap="viridis")
     ax.set_xticks(range(len(qs_axis)), [f"{q:g}" for q in qs_axis])
     ax.set_yticks(range(len(lams_axis)), [f"{l:g}" for l in lams_axis])
@@ -91,7 +93,7 @@ def _plots(out_dir, qs_axis, lams_axis, mean, std, title, oracle):
     ax.set_ylabel("guidance λ")
     for i in range(len(qs_axis)):
         for j in range(len(lams_axis)):
-            ax.text(i, j, f"{mean[i, j]:.0f}", ha="center", va="center", fontsize=7,
+            ax.text(i, j, f"{mean[i, j]:.{digits}f}", ha="center", va="center", fontsize=7,
                     color="w" if mean[i, j] < np.nanmean(mean) else "k")
     if oracle is not None:
         i, j = oracle
@@ -116,8 +118,6 @@ def _plots(out_dir, qs_axis, lams_axis, mean, std, title, oracle):
 
 
 def run(args) -> dict:
-    import numpy as np
-
     from qgdp_jax import evaluation as ev
 
     # ---- cheap validation first (no JAX compile, no checkpoint restore) ----
@@ -143,28 +143,55 @@ def run(args) -> dict:
         raise ev.EvaluationError("the checkpoint names no task (meta extra.task); pass --task")
     env_name, kind = envs.parse_task(task)
     ev.check_dims(meta, env_name, envs.env_spec(env_name))
-    score, reference, ref_note = _scorer(env_name, args.reference)
-
-    import jax
-    import jax.numpy as jnp
+    _scorer(env_name, args.reference)  # fail early if the references are missing
 
     from qgdp_jax.agent import make_agent
 
     state, config, meta = ckpt.restore(args.checkpoint, args.step)
     agent = make_agent(config, meta["obs_dim"], meta["action_dim"])
-    env = envs.make_env(env_name, episode_length=max(args.steps, 1))
-    evaluator = ev.make_grid_evaluator(agent, env, args.steps)
+    seeds = ev.seed_params(state.actor.params, meta.get("num_seeds"))
+    return evaluate_grid(agent, seeds, task, q_axis, l_axis, episodes=n_sel,
+                         report_episodes=n_rep, steps=args.steps, seed=args.seed,
+                         reference=args.reference, out_dir=args.out, plots=not args.no_plots,
+                         info={"checkpoint": os.path.abspath(args.checkpoint),
+                               "checkpoint_step": meta.get("step"),
+                               "num_seeds": meta.get("num_seeds")})
+
+
+def evaluate_grid(agent, seed_params, task, q_axis=None, l_axis=None, *, episodes=10,
+                  report_episodes=None, steps=1000, seed=0, reference="auto", out_dir=None,
+                  plots=True, info=None) -> dict:
+    """Score ``agent`` with each actor-params tree in ``seed_params`` (one per training seed) on
+    the (q, lambda) grid: one compiled rollout of pairs x (selection + report episodes), reused
+    for every seed. Writes OUT/grid.json (+ PNGs) when ``out_dir`` is given and returns the
+    same dict. Library entry point for training scripts (no checkpoint needed)."""
+    import jax
+    import numpy as np
+
+    from qgdp_jax import envs
+    from qgdp_jax import evaluation as ev
+
+    q_axis = ev.PAPER_Q if q_axis is None else q_axis
+    l_axis = ev.PAPER_GUIDANCE if l_axis is None else l_axis
+    q_axis, l_axis = ev.validate_grid(q_axis, l_axis)
+    n_sel = int(episodes)
+    n_rep = n_sel if report_episodes is None else int(report_episodes)
+    if n_sel < 1 or n_rep < 0 or steps < 1:
+        raise ev.EvaluationError(f"need episodes >= 1, report_episodes >= 0, steps >= 1; got "
+                                 f"{n_sel}, {n_rep}, {steps}")
+    env_name, _ = envs.parse_task(task)
+    ev.check_dims({"obs_dim": agent.obs_dim, "action_dim": agent.action_dim}, env_name,
+                  envs.env_spec(env_name))
+    score, reference, ref_note = _scorer(env_name, reference)
+    seeds = list(seed_params)
+    env = envs.make_env(env_name, episode_length=steps)
+    evaluator = ev.make_grid_evaluator(agent, env, steps)
     qs, lams = ev.grid_pairs(q_axis, l_axis)
     n_pairs = len(qs)
-    base = jax.random.key(args.seed)
-    ep = jax.random.split(jax.random.fold_in(base, 0), n_sel)
-    if n_rep:
-        ep = jnp.concatenate([ep, jax.random.split(jax.random.fold_in(base, 1), n_rep)])
-    keys = jnp.broadcast_to(ep[None], (n_pairs, n_sel + n_rep))
-    seeds = ev.seed_params(state.actor.params, meta.get("num_seeds"))
+    keys = ev.selection_keys(seed, n_pairs, n_sel, n_rep)
     n_env = n_pairs * (n_sel + n_rep)
     print(f"[grid_eval] {task}: {len(q_axis)} q x {len(l_axis)} λ = {n_pairs} pairs x "
-          f"({n_sel} + {n_rep}) episodes x {args.steps} steps = {n_env} envs on "
+          f"({n_sel} + {n_rep}) episodes x {steps} steps = {n_env} envs on "
           f"{evaluator.num_devices} {jax.devices()[0].platform} device(s), {len(seeds)} seed(s)",
           flush=True)
 
@@ -189,7 +216,7 @@ def run(args) -> dict:
         returns.append(res.returns)
         lengths.append(res.lengths)
         print(f"[grid_eval] seed {i}: {n_env} episodes in {run_s[-1]:.2f} s "
-              f"({n_env * args.steps / run_s[-1]:.0f} env-steps/s)", flush=True)
+              f"({n_env * steps / run_s[-1]:.0f} env-steps/s)", flush=True)
     returns = np.stack(returns)  # (seeds, P, E_sel + E_rep)
     lengths = np.stack(lengths)
     scores = np.asarray(score(returns), np.float64)
@@ -222,17 +249,16 @@ def run(args) -> dict:
         pairs.append(row)
 
     result = {
-        "task": task, "env": env_name, "checkpoint": os.path.abspath(args.checkpoint),
-        "checkpoint_step": meta.get("step"), "num_seeds": meta.get("num_seeds"),
+        "task": task, "env": env_name, **(info or {}),
         "grid": {"q": q_axis.tolist(), "guidance": l_axis.tolist(), "pair_order": "q-major"},
-        "episodes": n_sel, "report_episodes": n_rep, "steps": args.steps, "seed": args.seed,
+        "episodes": n_sel, "report_episodes": n_rep, "steps": steps, "seed": seed,
         "reference": reference, "reference_note": ref_note,
         "devices": [str(d) for d in jax.devices()], "batch_envs": n_env,
         "compile_s": compile_s, "run_s": run_s,
         "selection": selection, "per_seed": per_seed, "pairs": pairs,
     }
 
-    out_dir = args.out or os.path.join("runs", "grid_eval", task)
+    out_dir = out_dir or os.path.join("runs", "grid_eval", task)
     os.makedirs(out_dir, exist_ok=True)
     with open(os.path.join(out_dir, "grid.json"), "w") as f:
         json.dump(result, f, indent=1)
@@ -258,7 +284,7 @@ def run(args) -> dict:
         print(line)
     print(f"compile {compile_s:.1f} s, run {sum(run_s):.2f} s; wrote {out_dir}/grid.json")
 
-    if not args.no_plots:
+    if plots:
         o = selection["full_grid"]["oracle"]
         oi = (int(np.argmin(np.abs(q_axis - o["q"]))), int(np.argmin(np.abs(l_axis - o["guidance"]))))
         _plots(out_dir, q_axis, l_axis, mean_g, std_g,

@@ -78,6 +78,22 @@ def test_check_dims():
     assert "do not match" in str(e.value) and "\n" not in str(e.value)
 
 
+def test_seed_params_and_episode_keys():
+    tree = {"w": jnp.arange(6.0).reshape(3, 2)}
+    per = ev.seed_params(tree, 3)
+    assert len(per) == 3 and per[1]["w"].tolist() == [2.0, 3.0]
+    assert ev.seed_params(tree, None) == [tree]
+    k = ev.episode_keys(jax.random.key(0), 4, 3)
+    assert k.shape == (4, 3)
+    data = jax.random.key_data(k)
+    assert (data[0] == data[3]).all() and not (data[0, 0] == data[0, 1]).all()
+    k = ev.selection_keys(0, 2, 3, 2)
+    assert k.shape == (2, 5)
+    assert len({tuple(x) for x in np.asarray(jax.random.key_data(k[0])).tolist()}) == 5
+    with pytest.raises(ev.EvaluationError):
+        ev.selection_keys(0, 2, 0)
+
+
 # ----------------------------------------------------------------------------- fake env
 
 class FakeEnv:
@@ -133,14 +149,14 @@ def fake_setup():
     params = agent.init(jax.random.key(0)).actor.params
     qs, lams = ev.grid_pairs([0.5, 1.5], [0.3, 3.0])
     keys = ev.episode_keys(jax.random.key(7), len(qs), 3)
-    yield env, agent, params, qs, lams, keys, proc
+    evaluator = ev.make_grid_evaluator(agent, env, num_steps=12)
+    yield env, agent, params, qs, lams, keys, proc, evaluator
     if proc.poll() is None:
         proc.kill()
 
 
 def test_fake_env_grid_equals_python_loop(fake_setup):
-    env, agent, params, qs, lams, keys, _ = fake_setup
-    evaluator = ev.make_grid_evaluator(agent, env, num_steps=12)
+    env, agent, params, qs, lams, keys, _, evaluator = fake_setup
     out = evaluator(params, qs, lams, keys)
     assert out.returns.shape == (4, 3) and out.lengths.shape == (4, 3)
     assert np.all(np.isfinite(out.returns))
@@ -153,8 +169,7 @@ def test_fake_env_grid_equals_python_loop(fake_setup):
 
 
 def test_raw_uint32_keys_and_bad_shapes(fake_setup):
-    env, agent, params, qs, lams, keys, _ = fake_setup
-    evaluator = ev.make_grid_evaluator(agent, env, num_steps=4)
+    env, agent, params, qs, lams, keys, _, evaluator = fake_setup
     a = evaluator(params, qs, lams, keys)
     b = evaluator(params, qs, lams, jax.random.key_data(keys))
     np.testing.assert_array_equal(a.returns, b.returns)
@@ -195,15 +210,15 @@ def _two_device_env():
 
 
 def test_fake_env_sharded_two_devices_with_padding(fake_setup):
-    env, agent, params, _, _, _, proc = fake_setup
+    env, agent, params, _, _, _, proc, _ = fake_setup
     stdout, stderr = proc.communicate(timeout=300)
     assert proc.returncode == 0, stderr[-3000:]
     got = json.loads(stdout.strip().splitlines()[-1])
     qs, lams = ev.grid_pairs([0.5, 1.5, 2.0], [0.3])
     keys = ev.episode_keys(jax.random.key(7), 3, 1)
-    want = ev.make_grid_evaluator(agent, env, num_steps=12)(params, qs, lams, keys)
-    np.testing.assert_array_equal(np.asarray(got["lengths"]), want.lengths)
-    np.testing.assert_allclose(np.asarray(got["returns"]), want.returns, rtol=1e-5, atol=1e-5)
+    want_ret, want_len = python_loop(agent, env, params, qs, lams, keys, 12)
+    np.testing.assert_array_equal(np.asarray(got["lengths"]), want_len)
+    np.testing.assert_allclose(np.asarray(got["returns"]), want_ret, rtol=1e-5, atol=1e-5)
 
 
 # ----------------------------------------------------------------------------- MJX hopper
@@ -240,6 +255,8 @@ def hopper(tmp_path_factory):
     ep = jnp.concatenate([jax.random.split(jax.random.fold_in(base, 0), N_SEL),
                           jax.random.split(jax.random.fold_in(base, 1), N_REP)])
     keys = jnp.broadcast_to(ep[None], (len(qs), N_SEL + N_REP))
+    np.testing.assert_array_equal(jax.random.key_data(keys), jax.random.key_data(
+        ev.selection_keys(SEED, len(qs), N_SEL, N_REP)))
     args = evaluator.prepare(state.actor.params, qs, lams, keys)
     exe = evaluator.compile(args)
     grid = evaluator.finish(exe(*args[:4]), args)

@@ -108,6 +108,20 @@ def episode_keys(key: jax.Array, num_pairs: int, num_episodes: int) -> jax.Array
     return jnp.broadcast_to(ep[None], (num_pairs, num_episodes))
 
 
+def selection_keys(seed: int, num_pairs: int, num_select: int, num_report: int = 0) -> jax.Array:
+    """(num_pairs, num_select + num_report) keys: the first ``num_select`` columns are the
+    selection episodes (``split(fold_in(key(seed), 0), num_select)``), the rest fresh report
+    episodes (``split(fold_in(key(seed), 1), num_report)``); shared by all pairs."""
+    if num_pairs < 1 or num_select < 1 or num_report < 0:
+        raise EvaluationError(f"need >= 1 pair and selection episode and >= 0 report episodes, "
+                              f"got {num_pairs}, {num_select}, {num_report}")
+    base = jax.random.key(seed)
+    ep = jax.random.split(jax.random.fold_in(base, 0), num_select)
+    if num_report:
+        ep = jnp.concatenate([ep, jax.random.split(jax.random.fold_in(base, 1), num_report)])
+    return jnp.broadcast_to(ep[None], (num_pairs, num_select + num_report))
+
+
 def _typed_keys(keys) -> jax.Array:
     keys = jnp.asarray(keys) if not isinstance(keys, jax.Array) else keys
     if jax.dtypes.issubdtype(keys.dtype, jax.dtypes.prng_key):
