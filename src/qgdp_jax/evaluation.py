@@ -81,10 +81,11 @@ def validate_grid(qs, lams) -> tuple[np.ndarray, np.ndarray]:
 
 
 def grid_pairs(qs, lams) -> tuple[np.ndarray, np.ndarray]:
-    """All (q, lambda) pairs, q-major: pair p = i_q * len(lams) + i_lam. Validates the grid."""
+    """All (q, lambda) pairs, q-major: pair p = i_q * len(lams) + i_lam. Validates the grid.
+    float64 (exact grid values for reports); the evaluator casts to float32."""
     q, lam = validate_grid(qs, lams)
     qq, ll = np.meshgrid(q, lam, indexing="ij")
-    return qq.reshape(-1).astype(np.float32), ll.reshape(-1).astype(np.float32)
+    return qq.reshape(-1), ll.reshape(-1)
 
 
 def parse_floats(text: str, name: str) -> list[float]:
