@@ -78,7 +78,7 @@ def main(argv=None) -> int:
     b.add_argument("task")
     b.add_argument("--force", action="store_true")
     for q in (b, i):
-        q.add_argument("--num-envs", type=int, default=1000,
+        q.add_argument("--num-envs", type=int, default=100,
                        help="parallel envs for random/medium/expert (medium-replay: the run's)")
         q.add_argument("--transitions", type=int, default=1_000_000,
                        help="size of random/medium/expert (the protocol's 1M by default)")

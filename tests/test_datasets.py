@@ -44,8 +44,11 @@ def test_build_load_verify_and_determinism(tmp_path, assets):
     assert np.abs(raw["actions"]).max() <= 1.0
     ds, ends = datasets.load(f"{ENV}-random", 0, root, assets=assets, **KW)
     assert ds.size == 200 and int(ends.sum()) == 8
-    st = datasets.stats(f"{ENV}-random", raw)
+    st = datasets.stats(f"{ENV}-random", raw, episode_length=30)
     assert st["transitions"] == 200 and st["episodes"] == 8
+    assert st["complete_episodes"] == 6  # the 10-step stream ends are not complete episodes
+    info = datasets.info(f"{ENV}-random", 0, root, assets=assets, **KW)
+    assert info["complete_episodes"] == 6 and len(info["sha256"]) == 64
     digest = datasets.verify(path)
     # same seed -> identical bytes; another seed -> different data
     datasets.build(f"{ENV}-random", 0, root, assets=assets, force=True, **KW)
@@ -70,6 +73,10 @@ def test_build_load_verify_and_determinism(tmp_path, assets):
         f.write(bytes([b[0] ^ 0xFF]))
     with pytest.raises(datasets.DatasetIntegrityError, match="sha256 mismatch"):
         datasets.load_arrays(f"{ENV}-random", 0, root, assets=assets, **KW)
+    # a cache built with other settings is refused, not silently used
+    with pytest.raises(datasets.DatasetIntegrityError, match="transitions"):
+        datasets.load_arrays(f"{ENV}-medium", 0, root, assets=assets,
+                             **dict(KW, transitions=400))
 
 
 def test_cli_errors_are_one_line(tmp_path, capsys, monkeypatch):

@@ -10,19 +10,22 @@ Tasks ``{hopper,walker2d,halfcheetah}-{random,medium,medium-replay,medium-expert
   ``snap_steps[0]`` uniform-random steps, then snapshot i's policy for
   ``snap_steps[i+1] - snap_steps[i]`` steps (i < medium_index), on the training run's
   ``num_envs`` parallel envs whose episodes continue across segments. Training updated the
-  policy every iteration; here it changes every snapshot interval (40k steps).
+  policy every iteration; here it changes once per snapshot interval (``--snapshot-every``
+  40k steps, rounded up to whole 6,400-step chunks: 44,800 in the committed runs).
 
-Rollouts are ``jit(lax.scan)`` over ``vmap``-ed envs (1000 parallel envs x 1000 steps for the
-1M sets), finished envs reset in place. Transitions are stored env-major so episodes are
-contiguous; the unfinished episode at the end of each parallel stream is flagged as a timeout.
+Rollouts are ``jit(lax.scan)`` over ``vmap``-ed envs (1M sets: 100 parallel envs x 10,000
+steps), finished envs reset in place. Transitions are stored env-major so episodes are
+contiguous; the unfinished episode at the end of each parallel stream is flagged as a timeout
+(``stats`` reports complete episodes separately).
 
 Storage: the D4RL hdf5 schema (observations, actions, rewards, next_observations, terminals,
 timeouts; readable by ``d4rl_io.load_d4rl``) at ``$QGDP_DATA_DIR`` (default
 ``~/.cache/qgdp_jax``)/``TASK-seedS.hdf5``, with ``.sha256`` beside it, written at build time and
-checked on every load. (Minari's writer stores one HDF5 group per episode, ~50k groups for
+checked on every load. (Minari's writer stores one HDF5 group per episode, ~45k groups for
 random hopper, so the flat D4RL schema is used instead.) Generation is deterministic for a given
-seed, artefact and platform; bits differ between CPU and GPU, so the sha256 guards the cache,
-it is not a cross-platform fingerprint.
+seed, artefact and platform (same seed -> same bytes, tested on CPU); floating-point results may
+differ between CPU and GPU, so the sha256 guards the cache, it is not a cross-platform
+fingerprint.
 """
 
 from __future__ import annotations
@@ -195,7 +198,7 @@ def _plan(env_name: str, kind: str, beh: dict | None, transitions: int, num_envs
 
 
 def build(task: str, seed: int = 0, root: str | None = None, *, force: bool = False,
-          transitions: int = 1_000_000, num_envs: int = 1000,
+          transitions: int = 1_000_000, num_envs: int = 100,
           episode_length: int = envs.EPISODE_LENGTH, assets: str | None = None,
           verbose: bool = False) -> str:
     """Generate ``task`` into the cache (unless present) and return its path."""
@@ -307,17 +310,29 @@ def load(task: str, seed: int = 0, root: str | None = None, **kw) -> tuple[Datas
     return make_dataset(**arrays, obs_dim=spec.obs_dim, action_dim=spec.action_dim), ends
 
 
-def stats(task: str, raw: dict) -> dict:
-    """transitions, episodes, return statistics and normalized behaviour score of raw arrays."""
+def stats(task: str, raw: dict, episode_length: int = envs.EPISODE_LENGTH) -> dict:
+    """transitions, episodes, return statistics and normalized behaviour score of raw arrays.
+
+    ``episodes``/``*_return`` count every episode, including the unfinished one that ends each
+    parallel stream; ``complete_*`` only episodes that terminated or ran the full
+    ``episode_length``; the normalized score uses the complete ones."""
     env_name, _ = envs.parse_task(task)
-    ends = np.asarray(raw["terminals"], bool) | np.asarray(raw["timeouts"], bool)
+    term = np.asarray(raw["terminals"], bool)
+    ends = term | np.asarray(raw["timeouts"], bool)
     ret = episode_returns(raw["rewards"], ends)
-    out = dict(task=task, transitions=int(len(raw["rewards"])), episodes=int(ends.sum()),
-               terminals=int(np.asarray(raw["terminals"]).sum()),
+    last = np.flatnonzero(np.r_[ends[:-1], True])
+    lengths = np.diff(np.r_[-1, last])
+    complete = term[last] | (lengths >= episode_length)
+    cret = ret[complete] if complete.any() else ret
+    out = dict(task=task, transitions=int(len(raw["rewards"])), episodes=int(len(ret)),
+               terminals=int(term.sum()),
                mean_return=float(ret.mean()), std_return=float(ret.std()),
-               min_return=float(ret.min()), max_return=float(ret.max()))
+               min_return=float(ret.min()), max_return=float(ret.max()),
+               mean_length=float(lengths.mean()),
+               complete_episodes=int(complete.sum()), complete_mean_return=float(cret.mean()),
+               complete_std_return=float(cret.std()))
     try:
-        out["normalized_score"] = float(envs.normalized_score(env_name, ret.mean()))
+        out["normalized_score"] = float(envs.normalized_score(env_name, cret.mean()))
     except envs.EnvError:
         out["normalized_score"] = None
     return out
@@ -325,7 +340,8 @@ def stats(task: str, raw: dict) -> dict:
 
 def info(task: str, seed: int = 0, root: str | None = None, **kw) -> dict:
     path = dataset_path(task, seed, root)
-    out = stats(task, load_arrays(task, seed, root, **kw))
+    out = stats(task, load_arrays(task, seed, root, **kw),
+                kw.get("episode_length", envs.EPISODE_LENGTH))
     out.update(seed=seed, path=path, sha256=verify(path))
     if os.path.exists(path + ".build.json"):
         with open(path + ".build.json") as f:
