@@ -28,6 +28,7 @@ measured tolerances and deviations are in ``docs/gym_mjx.md``.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
 from typing import Any
@@ -62,6 +63,9 @@ _DEFAULTS: dict[str, dict[str, Any]] = {
         exclude=2, clip_qvel=None, include_cfrc_ext_in_observation=True),
 }
 
+# Not overridable: the XML, and layout/noise details that are fixed in Gymnasium v5.
+_FIXED = {"xml_file", "qvel_noise", "exclude", "clip_qvel"}
+
 _GYM_IDS = {"hopper": "Hopper-v5", "walker2d": "Walker2d-v5",
             "halfcheetah": "HalfCheetah-v5", "ant": "Ant-v5"}
 
@@ -94,20 +98,78 @@ def _mj_model(name: str):
     return mujoco.MjModel.from_xml_path(xml_path(name))
 
 
-class GymMJXEnv:
-    """One Gymnasium v5 locomotion task in MJX; see the module docstring."""
+# ------------------------------------------------------------ MuJoCo-C contact frames in MJX
+# MJX 3.17's plane-capsule collider aligns the contact tangent with the capsule axis only when
+# the axis' projection onto the plane has norm >= 0.5 and otherwise uses world y. MuJoCo C
+# (mjc_PlaneCapsule + mju_makeFrame) uses the projected axis whenever the axis is defined, so
+# for a capsule within 30 degrees of the plane normal the two rotate the friction pyramid
+# (pyramidal cone, condim 3) differently and the contact forces differ. Gymnasium's ant hits
+# this on its first foot contact (a 0.05 qpos error after one step). The collider below is
+# MJX's own with MuJoCo C's frame rule; it is swapped into MJX's dispatch table only while this
+# module traces/runs its own reset/step (MJX has no jit cache of its own, so brax envs traced
+# outside are unaffected). Not thread-safe against concurrent tracing of other MJX code.
 
-    def __init__(self, name: str, episode_length: int = EPISODE_LENGTH, **overrides):
+@functools.lru_cache(maxsize=None)
+def _plane_capsule_c():
+    import jax.numpy as jp
+    from mujoco.mjx._src import math as mjx_math
+    from mujoco.mjx._src.collision_primitive import _plane_sphere, collider
+
+    @collider(ncon=2)
+    def plane_capsule(plane, cap):
+        n, axis = plane.mat[:, 2], cap.mat[:, 2]
+        b, b_norm = mjx_math.normalize_with_norm(axis - n * jp.dot(n, axis))
+        y, z = jp.array([0.0, 1.0, 0.0]), jp.array([0.0, 0.0, 1.0])
+        # only a capsule exactly normal to the plane falls back (MJX's fallback)
+        b = jp.where(b_norm < 1e-12, jp.where((-0.5 < n[1]) & (n[1] < 0.5), y, z), b)
+        frame = jp.array([[n, b, jp.cross(n, b)]])
+        segment = axis * cap.size[1]
+        dists, poss = [], []
+        for offset in (segment, -segment):
+            dist, pos = _plane_sphere(n, plane.pos, cap.pos + offset, cap.size[0])
+            dists.append(dist[None])
+            poss.append(pos[None])
+        return jp.concatenate(dists), jp.concatenate(poss), jp.concatenate([frame, frame])
+
+    return plane_capsule
+
+
+@contextlib.contextmanager
+def _c_contact_frames(enabled: bool = True):
+    if not enabled:
+        yield
+        return
+    from mujoco.mjx._src import collision_driver as cd
+    from mujoco.mjx._src.types import GeomType
+    key = (GeomType.PLANE, GeomType.CAPSULE)
+    old = cd._COLLISION_FUNC[key]
+    cd._COLLISION_FUNC[key] = _plane_capsule_c()
+    try:
+        yield
+    finally:
+        cd._COLLISION_FUNC[key] = old
+
+
+class GymMJXEnv:
+    """One Gymnasium v5 locomotion task in MJX; see the module docstring.
+
+    ``c_contact_frames=False`` keeps MJX's own plane-capsule contact frames (a measured
+    deviation from MuJoCo C; see the comment above ``_plane_capsule_c``)."""
+
+    def __init__(self, name: str, episode_length: int = EPISODE_LENGTH,
+                 c_contact_frames: bool = True, **overrides):
         from mujoco import mjx
 
         self.name = _check(name)
         if episode_length < 1:
             raise GymMJXError(f"episode_length must be >= 1, got {episode_length}")
-        unknown = set(overrides) - set(_DEFAULTS[name])
+        unknown = set(overrides) - (set(_DEFAULTS[name]) - _FIXED)
         if unknown:
             raise GymMJXError(f"unknown option(s) for {name}: {', '.join(sorted(unknown))}")
+        self.overrides = dict(overrides)   # Gymnasium v5 kwargs that differ from the defaults
         self.params = {**_DEFAULTS[name], **overrides}
         self.episode_length = int(episode_length)
+        self.c_contact_frames = bool(c_contact_frames)
         self.mj_model = _mj_model(name)
         # impl="jax": rne_postconstraint (cfrc_ext) needs the JAX implementation; the dtype
         # follows jax_enable_x64 at construction time.
@@ -140,8 +202,14 @@ class GymMJXEnv:
         from mujoco import mjx
         d = mjx.make_data(self.sys)
         dtype = d.qpos.dtype
-        d = d.replace(qpos=jnp.asarray(qpos, dtype), qvel=jnp.asarray(qvel, dtype))
-        return mjx.forward(self.sys, d)   # Gymnasium's set_state: mj_forward, no rnePost
+        qpos = jnp.asarray(qpos, dtype)
+        d = d.replace(qpos=qpos, qvel=jnp.asarray(qvel, dtype))
+        with _c_contact_frames(self.c_contact_frames):
+            d = mjx.forward(self.sys, d)   # Gymnasium's set_state: mj_forward, no rnePost
+        # MJX's kinematics writes normalized free-joint quaternions back into qpos; MuJoCo's
+        # mj_forward leaves qpos alone (ant's reset obs shows the raw noisy quaternion). The
+        # dynamics are the same either way (both normalize before integrating).
+        return d.replace(qpos=qpos)
 
     def _healthy(self, d):
         import jax.numpy as jnp
@@ -240,7 +308,8 @@ class GymMJXEnv:
         action = jnp.asarray(action)
         xy_before = self._xy(d0)
         d = d0.replace(ctrl=action.astype(dtype))
-        d = jax.lax.fori_loop(0, self.frame_skip, lambda _, dd: mjx.step(self.sys, dd), d)
+        with _c_contact_frames(self.c_contact_frames):
+            d = jax.lax.fori_loop(0, self.frame_skip, lambda _, dd: mjx.step(self.sys, dd), d)
         if self.name == "ant":
             d = mjx.rne_postconstraint(self.sys, d)   # cfrc_ext, as Gymnasium does
         xy_after = self._xy(d)
@@ -280,10 +349,11 @@ class GymMJXEnv:
                              done=jnp.maximum(terminal, cut), metrics=metrics, info=info)
 
 
-def make_gym_env(name: str, episode_length: int = EPISODE_LENGTH, **overrides) -> GymMJXEnv:
+def make_gym_env(name: str, episode_length: int = EPISODE_LENGTH, c_contact_frames: bool = True,
+                 **overrides) -> GymMJXEnv:
     """The Gymnasium v5 task ``name`` in MJX (see the module docstring). ``overrides`` replace
     v5 defaults (e.g. ``terminate_when_unhealthy=False``, ``reset_noise_scale=0.0``)."""
-    return GymMJXEnv(name, episode_length, **overrides)
+    return GymMJXEnv(name, episode_length, c_contact_frames, **overrides)
 
 
 def state_from_qpos_qvel(env: GymMJXEnv, qpos, qvel):
@@ -294,38 +364,97 @@ def state_from_qpos_qvel(env: GymMJXEnv, qpos, qvel):
     return env._state(d, jnp.asarray(d.qpos).dtype)
 
 
+def classic_rk4_step(model, data, ctrl, n_frames: int) -> None:
+    """Gymnasium's ``_step_mujoco_simulation`` with MuJoCo's classic RK4 (the MuJoCo 3.x C
+    algorithm, which MJX 3.17 implements) built from C ``mj_forward``/``mj_integratePos``.
+
+    MuJoCo 4.0.1's C ``mj_step`` RK4 differs from it by ~5e-10 in qpos per step for models with
+    a free joint (ant); the two agree to ~1e-19 with MJX. Euler models don't use this."""
+    import mujoco
+    h = model.opt.timestep
+    a_diag, b = (0.5, 0.5, 1.0), (1.0 / 6, 1.0 / 3, 1.0 / 3, 1.0 / 6)
+    data.ctrl[:] = ctrl
+    for _ in range(n_frames):
+        mujoco.mj_forward(model, data)
+        q0, v0 = data.qpos.copy(), data.qvel.copy()
+        fv, fa = [v0.copy()], [data.qacc.copy()]
+        for a in a_diag:
+            q = q0.copy()
+            mujoco.mj_integratePos(model, q, a * fv[-1], h)
+            data.qpos[:] = q
+            data.qvel[:] = v0 + a * fa[-1] * h
+            mujoco.mj_forward(model, data)
+            fv.append(data.qvel.copy())
+            fa.append(data.qacc.copy())
+        dv = sum(w * f for w, f in zip(b, fv))
+        da = sum(w * f for w, f in zip(b, fa))
+        q = q0.copy()
+        mujoco.mj_integratePos(model, q, dv, h)
+        data.qpos[:] = q
+        data.qvel[:] = v0 + da * h
+        data.qacc_warmstart[:] = data.qacc
+        data.time += h
+    mujoco.mj_rnePostConstraint(model, data)
+
+
 def gym_parity(name: str, n_steps: int = 100, seed: int = 0, episode_length: int | None = None,
-               **overrides) -> dict:
+               action_scale: float = 1.0, self_check_eps: float | None = None, env=None,
+               c_contact_frames: bool = True, classic_rk4: bool = False, **overrides) -> dict:
     """Roll Gymnasium's own ``<Env>-v5`` and this port side by side from the same state.
 
     Resets gymnasium with ``seed``, copies its qpos/qvel into the MJX env, applies the same
-    ``n_steps`` uniform random actions (numpy seed ``seed``, float32 like the action space) to
-    both, stepping on past termination, and returns per-step absolute deviations of obs and
-    reward, both envs' ``terminated`` flags and gymnasium's/ours ``truncated``/``done``.
-    Precision follows ``jax_enable_x64`` (set it before calling for a float64 comparison).
-    Needs gymnasium's MuJoCo envs importable (``imageio`` installed)."""
+    ``n_steps`` uniform random actions (numpy seed ``seed``, float32 like the action space,
+    times ``action_scale``) to both, stepping on past termination, and returns per-step
+    deviations of obs (``obs_err`` absolute, ``obs_rel_err`` divided by max(1, |obs|)) and
+    reward, both envs' ``terminated`` flags, and gymnasium's ``truncated`` against our
+    ``truncation``/``done``. With ``self_check_eps`` a second gymnasium env started from qpos
+    perturbed by that much (N(0, 1) * eps) gives ``gym_self_obs_rel_err``/``gym_self_reward_err``:
+    Gymnasium's own sensitivity, the yardstick for chaotic rollouts. Precision follows
+    ``jax_enable_x64`` (set it before building ``env`` for a float64 comparison). ``env``: reuse
+    an env (and its compiled step) built by ``make_gym_env``. ``classic_rk4``: gymnasium steps
+    with ``classic_rk4_step`` instead of C ``mj_step`` (RK4 models only; see there). Needs
+    gymnasium's MuJoCo envs (``imageio`` installed)."""
+    import mujoco
     import gymnasium as gym
     import jax
 
-    kw = dict(overrides)
-    genv = gym.make(gym_id(name), max_episode_steps=episode_length or EPISODE_LENGTH, **kw)
-    env = make_gym_env(name, episode_length or EPISODE_LENGTH, **kw)
+    if env is None:
+        env = make_gym_env(name, episode_length or EPISODE_LENGTH, c_contact_frames, **overrides)
+    kw = dict(env.overrides)
+    genv = gym.make(gym_id(name), max_episode_steps=env.episode_length, **kw)
     obs0, _ = genv.reset(seed=seed)
     u = genv.unwrapped
     state = state_from_qpos_qvel(env, u.data.qpos.copy(), u.data.qvel.copy())
     state = jax.device_put(state, jax.devices()[0])   # committed, like step's outputs
-    step = jax.jit(env.step)
+    if classic_rk4:
+        if u.model.opt.integrator != mujoco.mjtIntegrator.mjINT_RK4:
+            raise GymMJXError(f"classic_rk4 needs an RK4 model; {name} is not one")
+        u._step_mujoco_simulation = functools.partial(classic_rk4_step, u.model, u.data)
+    step = env.__dict__.get("_jit_step")
+    if step is None:
+        step = env.__dict__["_jit_step"] = jax.jit(env.step)
+    other = None
+    if self_check_eps is not None:
+        other = gym.make(gym_id(name), max_episode_steps=env.episode_length, **kw)
+        other.reset(seed=seed)
+        noise = np.random.default_rng(seed + 1).standard_normal(u.model.nq)
+        other.unwrapped.set_state(u.data.qpos + self_check_eps * noise, u.data.qvel.copy())
+        if classic_rk4:
+            ou = other.unwrapped
+            ou._step_mujoco_simulation = functools.partial(classic_rk4_step, ou.model, ou.data)
     rng = np.random.default_rng(seed)
-    out = {k: [] for k in ("obs_err", "obs_rel_err", "reward_err", "reward", "gym_terminated",
-                           "terminated", "gym_truncated", "truncation", "done")}
+    keys = ["obs_err", "obs_rel_err", "reward_err", "reward", "gym_terminated", "terminated",
+            "gym_truncated", "truncation", "done"]
+    if other is not None:
+        keys += ["gym_self_obs_rel_err", "gym_self_reward_err"]
+    out = {k: [] for k in keys}
     out["reset_obs_err"] = float(np.abs(np.asarray(state.obs) - obs0).max())
     low, high = genv.action_space.low, genv.action_space.high
     for _ in range(n_steps):
-        a = rng.uniform(low, high).astype(np.float32)
+        a = (rng.uniform(low, high) * action_scale).astype(np.float32)
         o, r, term, trunc, _ = genv.step(a)
         state = step(state, a)
-        mo = np.asarray(state.obs, dtype=np.float64)
-        err = np.abs(mo - o)
+        err = np.abs(np.asarray(state.obs, dtype=np.float64) - o)
         out["obs_err"].append(float(err.max()))
         out["obs_rel_err"].append(float((err / np.maximum(1.0, np.abs(o))).max()))
         out["reward_err"].append(abs(float(state.reward) - float(r)))
@@ -335,5 +464,12 @@ def gym_parity(name: str, n_steps: int = 100, seed: int = 0, episode_length: int
         out["gym_truncated"].append(bool(trunc))
         out["truncation"].append(bool(state.info["truncation"]))
         out["done"].append(bool(state.done))
+        if other is not None:
+            o2, r2, *_ = other.step(a)
+            out["gym_self_obs_rel_err"].append(
+                float((np.abs(o2 - o) / np.maximum(1.0, np.abs(o))).max()))
+            out["gym_self_reward_err"].append(abs(float(r2) - float(r)))
     genv.close()
+    if other is not None:
+        other.close()
     return out
