@@ -15,6 +15,8 @@ Conventions
   i.e. samples and the sampler's x0-clipping live in the box [-8, 8]^2 of the original
   coordinates, which leaves room for extrapolation beyond the outermost ring (radius 5).
   All metrics and figures are in the original (unscaled) coordinates.
+* Sampling uses eq. 15's variance beta_i (``sample_variance="beta"``) with x0 clipped to the box,
+  for every method (see ``SAMPLE_VARIANCE``).
 * Ground-truth reward of a point p: the ring rewards R_1..R_10 linearly interpolated over the
   radius |p| between the ring radii i/2, and continued linearly with the end segments' slopes
   below radius 0.5 and beyond radius 5 (``true_reward``).
@@ -59,6 +61,10 @@ OUTSIDE_RADIUS = MAX_RING_RADIUS + 2 * POSITION_NOISE
 ACTION_SCALE = 2.5
 MAX_ACTION = 3.2              # in scaled units: the box [-8, 8]^2 in original coordinates
 ANGLE_BINS = 36
+# Reverse-chain variance beta_i (eq. 15 as written) instead of the library default, DQL's
+# posterior variance: with T = 5 the posterior variance under-disperses this data (a behaviour
+# diffusion's samples have mean radius ~2.0 against the data's 2.77; with beta_i ~2.6).
+SAMPLE_VARIANCE = "beta"
 
 
 # ---- data ------------------------------------------------------------------------------
@@ -231,9 +237,13 @@ DIFFUSER_GUIDE_STEPS = 2      # Diffuser's n_guide_steps
 def diffuser_sample(eps_module, sched, cfg, bc_params, net: RewardNet, reward_params, key,
                     states, scale):
     """Diffuser's guided sampling: before each reverse step, ``DIFFUSER_GUIDE_STEPS`` times
-    a_t <- a_t + scale * var_t * grad_a J(a_t, t), var_t the clipped posterior variance
-    (Diffuser's scale_grad_by_std; t_stopgrad = 0, i.e. guided at every step)."""
-    var = sched.posterior_variance.at[0].set(sched.posterior_variance[1])
+    a_t <- a_t + scale * var_t * grad_a J(a_t, t), var_t the sampler's variance at step t (beta_t
+    for ``sample_variance="beta"``, else the clipped posterior variance); Diffuser's
+    scale_grad_by_std, with t_stopgrad = 0, i.e. guided at every step."""
+    if cfg.sample_variance == "beta":
+        var = sched.betas
+    else:
+        var = sched.posterior_variance.at[0].set(sched.posterior_variance[1])
     grad_j = jax.grad(lambda a, t: net.apply(reward_params, a, t).sum())
 
     def guide(a, t_index):
@@ -310,7 +320,8 @@ class StudySettings:
     def qgdp_config(self, variant: str) -> QGDPConfig:
         return QGDPConfig(variant=variant, batch_size=self.batch_size, hidden_dim=self.hidden_dim,
                           learning_rate=self.learning_rate, critic_steps=self.critic_steps,
-                          actor_steps=self.actor_steps, max_action=MAX_ACTION)
+                          actor_steps=self.actor_steps, max_action=MAX_ACTION,
+                          sample_variance=SAMPLE_VARIANCE)
 
 
 FULL = StudySettings()
@@ -379,8 +390,8 @@ def run_study(settings: StudySettings = FULL, progress: Callable[[str], None] = 
     def q_fn_of(critic_params):
         return lambda s, a: agent_q.q_value(critic_params, s, a)
 
-    def v_fn_of(v_params):
-        return lambda s: agent_q.networks.v.apply({"params": v_params}, s)[:, 0]
+    def v_fn_of(critic_params):
+        return lambda s: agent_q.value(critic_params, s)
 
     etas = jnp.asarray(st.dql_etas, jnp.float32)
     dql_train = jax.jit(jax.vmap(
@@ -462,7 +473,7 @@ def run_study(settings: StudySettings = FULL, progress: Callable[[str], None] = 
             records.append(record(ds_name, "dql", "eta", eta, None, p))
         t0 = timed("dql", t0)
         # IDQL
-        out = np.asarray(idql(bc_params, critic.target_q, critic.params["v"],
+        out = np.asarray(idql(bc_params, critic.target_q, critic.params,
                               jax.random.split(next(keys), len(betas)), betas))
         for i, b in enumerate(st.idql_inv_temperatures):
             p = raw(out[i])
