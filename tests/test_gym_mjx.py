@@ -18,8 +18,9 @@ from it for free joints, MJX implements the 3.x one. float32 (the default, and w
 GPU) is not held to these bounds; docs/gym_mjx.md reports what was measured.
 
 x64 must not leak into the rest of the suite, so the rollouts run in subprocesses (one per env,
-started together) with ``JAX_ENABLE_X64=1`` and ``JAX_DISABLE_MOST_OPTIMIZATIONS=1`` (halves
-MJX's CPU compile time; the per-step slowdown does not matter for ~100-step rollouts).
+started together) with ``JAX_ENABLE_X64=1`` and XLA's CPU backend at optimization level 1
+without expensive LLVM passes (cuts MJX's compile time; the rollouts stay fast). One compile of
+``step`` and one of the init/reset per env.
 """
 
 from __future__ import annotations
@@ -86,8 +87,9 @@ print("JSON" + json.dumps(out))
 @pytest.fixture(scope="module")
 def parity():
     """name -> {rollout: gym_parity output, "reset": checks}; envs run concurrently."""
-    env = dict(os.environ, JAX_ENABLE_X64="1", JAX_DISABLE_MOST_OPTIMIZATIONS="1",
-               JAX_PLATFORMS="cpu")
+    flags = "--xla_backend_optimization_level=1 --xla_llvm_disable_expensive_passes=true"
+    env = dict(os.environ, JAX_ENABLE_X64="1", JAX_PLATFORMS="cpu",
+               XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " " + flags).strip())
     procs = {name: subprocess.Popen(
         [sys.executable, "-c", _SCRIPT, name, str(N_STEPS), str(EPISODE), str(SELF_EPS),
          json.dumps(ROLLOUTS[name])],
@@ -99,6 +101,10 @@ def parity():
         lines = [ln for ln in out.splitlines() if ln.startswith("JSON")]
         assert p.returncode == 0 and lines, f"{name} parity subprocess failed:\n{err[-3000:]}"
         results[name] = json.loads(lines[-1][4:])
+    dump = os.environ.get("QGDP_GYM_PARITY_JSON")   # optional: keep the raw numbers
+    if dump:
+        with open(dump, "w") as f:
+            json.dump(results, f)
     return results
 
 

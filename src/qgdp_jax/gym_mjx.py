@@ -295,8 +295,19 @@ class GymMJXEnv:
         else:
             qvel = jnp.asarray(self.init_qvel, dtype) + s * jax.random.normal(
                 k2, (self._nv,), dtype)
-        d = self._pipeline_init(qpos, qvel)
-        return self._state(d, dtype)
+        return self._init_state(qpos, qvel)
+
+    def _init_state(self, qpos, qvel):
+        """State at (qpos, qvel); jitted once per env (eager MJX forward dispatches op by op,
+        ~50 s on CPU) and inlined when called under an outer jit."""
+        import jax
+        fn = self.__dict__.get("_jit_init_state")
+        if fn is None:
+            def init(qpos, qvel):
+                d = self._pipeline_init(qpos, qvel)
+                return self._state(d, d.qpos.dtype)
+            fn = self.__dict__["_jit_init_state"] = jax.jit(init)
+        return fn(qpos, qvel)
 
     def step(self, state, action):
         import jax
@@ -360,8 +371,9 @@ def state_from_qpos_qvel(env: GymMJXEnv, qpos, qvel):
     """A fresh ``State`` at (qpos, qvel), like Gymnasium's ``set_state`` (``mj_forward``; no
     ``rnePostConstraint``, so ant's ``cfrc_ext`` part of the obs is 0 as after a reset)."""
     import jax.numpy as jnp
-    d = env._pipeline_init(np.asarray(qpos), np.asarray(qvel))
-    return env._state(d, jnp.asarray(d.qpos).dtype)
+    dtype = jnp.result_type(float)
+    return env._init_state(jnp.asarray(np.asarray(qpos), dtype),
+                           jnp.asarray(np.asarray(qvel), dtype))
 
 
 def classic_rk4_step(model, data, ctrl, n_frames: int) -> None:
