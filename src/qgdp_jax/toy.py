@@ -298,7 +298,15 @@ def idql_sample(eps_module, sched, cfg, bc_params, q_fn, v_fn, key, states, inv_
 # ---- study settings --------------------------------------------------------------------------
 @dataclasses.dataclass(frozen=True)
 class StudySettings:
-    """Step counts, sizes and sweeps of one toy study (full run or --quick)."""
+    """Step counts, sizes and sweeps of one toy study (full run or --quick).
+
+    Sweeps (one summary record each): qGDP-Q / qGDP-GeQ over ``q_grid`` x ``guidance_grid``
+    (param "q", guidance = lambda); Diffuser over ``diffuser_scales`` (param "scale": the factor
+    of the variance-scaled reward gradient, 0 = behaviour diffusion); DQL over ``dql_etas``
+    (param "eta": weight of the normalised -Q term, one warm-started run each); IDQL over
+    ``idql_inv_temperatures`` (param "inv_temperature": beta in softmax(beta (Q - V)) over
+    ``IDQL_CANDIDATES`` candidates, 0 = behaviour diffusion).
+    """
 
     critic_steps: int = 2000
     actor_steps: int = 4000
