@@ -52,10 +52,11 @@ class QGDPConfig:
     # Sinusoidal embedding of the label is taken of label * label_scale (one 0.1-quantile
     # step is one unit of the embedding's fastest frequency).
     label_scale: float = 10.0
-    # Sampler. Defaults follow the DQL code qGDP builds on (x0 clipped to the action bounds,
-    # posterior variance); clip_denoised=False + sample_variance="beta" is eq. 15 literally.
+    # Sampler: eq. 15's variance beta_i (the posterior variance under-disperses at T = 5: the toy
+    # study's behaviour samples had mean radius 2.0 vs the data's 2.77 with it, 2.62 with beta_i),
+    # with x0 clipped to the action bounds as in DQL's code; clip_denoised=False is eq. 15 exactly.
     clip_denoised: bool = True
-    sample_variance: Literal["posterior", "beta"] = "posterior"
+    sample_variance: Literal["posterior", "beta"] = "beta"
     max_action: float = 1.0
 
     def __post_init__(self) -> None:
