@@ -139,11 +139,19 @@ def _c_contact_frames(enabled: bool = True):
     if not enabled:
         yield
         return
-    from mujoco.mjx._src import collision_driver as cd
-    from mujoco.mjx._src.types import GeomType
-    key = (GeomType.PLANE, GeomType.CAPSULE)
-    old = cd._COLLISION_FUNC[key]
-    cd._COLLISION_FUNC[key] = _plane_capsule_c()
+    try:   # private MJX API (mujoco-mjx 3.17); fall back to MJX's frames if it moved
+        from mujoco.mjx._src import collision_driver as cd
+        from mujoco.mjx._src.types import GeomType
+        key = (GeomType.PLANE, GeomType.CAPSULE)
+        old = cd._COLLISION_FUNC[key]
+        new = _plane_capsule_c()
+    except (ImportError, AttributeError, KeyError) as e:
+        import warnings
+        warnings.warn(f"gym_mjx: cannot install MuJoCo-C plane-capsule contact frames ({e!r}); "
+                      "using MJX's own (see docs/gym_mjx.md)", RuntimeWarning, stacklevel=3)
+        yield
+        return
+    cd._COLLISION_FUNC[key] = new
     try:
         yield
     finally:
