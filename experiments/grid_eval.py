@@ -42,6 +42,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="evaluation seed")
     p.add_argument("--reference", choices=("auto", "mjx", "d4rl"), default="auto",
                    help="normalization references (auto: MJX if measured, else D4RL's)")
+    p.add_argument("--backend", choices=("auto", "brax", "gym"), default="auto",
+                   help="env: brax's MJX envs (generated datasets) or the MJX port of Gymnasium v5 "
+                        "(policies trained on D4RL/Minari data); auto: the checkpoint's extra.backend")
     p.add_argument("--out", default=None, help="output directory (default runs/grid_eval/TASK)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNGs")
     return p
@@ -50,6 +53,26 @@ def _parser() -> argparse.ArgumentParser:
 class _ArgParser(argparse.ArgumentParser):
     def error(self, message):  # one line, exit 2 (argparse's own behaviour, minus the usage)
         raise _UsageError(message)
+
+
+def _env_dims(env_name: str, backend: str):
+    """(obs_dim, action_dim) of the evaluation env, without an eager reset."""
+    from qgdp_jax import envs
+    if backend == "gym":
+        from qgdp_jax import gym_mjx
+        env = gym_mjx.make_gym_env(env_name)
+        return env.observation_size, env.action_size
+    return envs.env_spec(env_name)
+
+
+def _make_env(env_name: str, steps: int, backend: str):
+    from qgdp_jax import envs
+    if backend == "gym":
+        from qgdp_jax import gym_mjx
+        return gym_mjx.make_gym_env(env_name, episode_length=steps)
+    if backend != "brax":
+        raise ValueError(f"unknown backend {backend!r} (brax|gym)")
+    return envs.make_env(env_name, episode_length=steps)
 
 
 def _scorer(env_name: str, reference: str):
@@ -142,8 +165,14 @@ def run(args) -> dict:
     if not task:
         raise ev.EvaluationError("the checkpoint names no task (meta extra.task); pass --task")
     env_name, kind = envs.parse_task(task)
-    ev.check_dims(meta, env_name, envs.env_spec(env_name))
-    _scorer(env_name, args.reference)  # fail early if the references are missing
+    backend = args.backend
+    if backend == "auto":
+        backend = (meta.get("extra") or {}).get("backend", "brax")
+    reference = args.reference
+    if backend == "gym" and reference == "auto":
+        reference = "d4rl"  # Gymnasium-MuJoCo returns: D4RL's references are the ones that apply
+    ev.check_dims(meta, env_name, _env_dims(env_name, backend))
+    _scorer(env_name, reference)  # fail early if the references are missing
 
     from qgdp_jax.agent import make_agent
 
@@ -152,7 +181,8 @@ def run(args) -> dict:
     seeds = ev.seed_params(state.actor.params, meta.get("num_seeds"))
     return evaluate_grid(agent, seeds, task, q_axis, l_axis, episodes=n_sel,
                          report_episodes=n_rep, steps=args.steps, seed=args.seed,
-                         reference=args.reference, out_dir=args.out, plots=not args.no_plots,
+                         reference=reference, out_dir=args.out, plots=not args.no_plots,
+                         backend=backend,
                          info={"checkpoint": os.path.abspath(args.checkpoint),
                                "checkpoint_step": meta.get("step"),
                                "num_seeds": meta.get("num_seeds")})
@@ -160,7 +190,7 @@ def run(args) -> dict:
 
 def evaluate_grid(agent, seed_params, task, q_axis=None, l_axis=None, *, episodes=10,
                   report_episodes=None, steps=1000, seed=0, reference="auto", out_dir=None,
-                  plots=True, info=None) -> dict:
+                  plots=True, info=None, backend="brax") -> dict:
     """Score ``agent`` with each actor-params tree in ``seed_params`` (one per training seed) on
     the (q, lambda) grid: one compiled rollout of pairs x (selection + report episodes), reused
     for every seed. Writes OUT/grid.json (+ PNGs) when ``out_dir`` is given and returns the
@@ -181,10 +211,10 @@ def evaluate_grid(agent, seed_params, task, q_axis=None, l_axis=None, *, episode
                                  f"{n_sel}, {n_rep}, {steps}")
     env_name, _ = envs.parse_task(task)
     ev.check_dims({"obs_dim": agent.obs_dim, "action_dim": agent.action_dim}, env_name,
-                  envs.env_spec(env_name))
+                  _env_dims(env_name, backend))
     score, reference, ref_note = _scorer(env_name, reference)
     seeds = list(seed_params)
-    env = envs.make_env(env_name, episode_length=steps)
+    env = _make_env(env_name, steps, backend)
     evaluator = ev.make_grid_evaluator(agent, env, steps)
     qs, lams = ev.grid_pairs(q_axis, l_axis)
     n_pairs = len(qs)
@@ -252,7 +282,7 @@ def evaluate_grid(agent, seed_params, task, q_axis=None, l_axis=None, *, episode
         "task": task, "env": env_name, **(info or {}),
         "grid": {"q": q_axis.tolist(), "guidance": l_axis.tolist(), "pair_order": "q-major"},
         "episodes": n_sel, "report_episodes": n_rep, "steps": steps, "seed": seed,
-        "reference": reference, "reference_note": ref_note,
+        "reference": reference, "reference_note": ref_note, "backend": backend,
         "devices": [str(d) for d in jax.devices()], "batch_envs": n_env,
         "compile_s": compile_s, "run_s": run_s,
         "selection": selection, "per_seed": per_seed, "pairs": pairs,

@@ -98,3 +98,17 @@ def test_nan_loss_stops_and_keeps_earlier_checkpoints(tmp_path):
     assert checkpoint.latest_step(kw["checkpoint_dir"]) == 2
     state, _, _ = checkpoint.restore(kw["checkpoint_dir"])
     assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(state))
+
+
+def test_end_to_end_with_grid_eval_on_real_data_format(hopper_fixture, tmp_path):
+    """D4RL-format data -> train -> checkpoint -> grid evaluation in the Gymnasium-v5 MJX port."""
+    run_dir = str(tmp_path / "e2e")
+    assert train_cli.main(["--task", "hopper-medium", "--profile", "tiny", "--dataset",
+                           hopper_fixture, "--run-dir", run_dir, "--no-progress"]) == 0
+    grid = json.load(open(os.path.join(run_dir, "grid", "grid.json")))
+    assert grid["backend"] == "gym" and grid["reference"] == "d4rl"
+    assert grid["grid"]["q"] == [0.5, 1.0] and grid["grid"]["guidance"] == [0.3, 1.0]
+    summary = json.load(open(os.path.join(run_dir, "summary.json")))
+    assert summary["grid"]["selection"] and summary["eval_seconds"] > 0
+    for f in ("report.md", "losses.png", "grid/heatmap.png", "grid/score_vs_q.png"):
+        assert os.path.exists(os.path.join(run_dir, f)), f
