@@ -53,17 +53,21 @@ def report(stats_json: str) -> str:
     """A markdown table of ``info`` results (a JSON list) beside D4RL's counts."""
     with open(stats_json) as f:
         rows = json.load(f)
-    out = ["| task | transitions | episodes | terminals | mean ± std return | min | max | "
-           "normalized | D4RL transitions | D4RL episodes |",
-           "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    out = ["| task | transitions | episodes (complete) | terminals | return mean ± std "
+           "(complete) | min | max | normalized | build s | D4RL transitions | D4RL episodes |",
+           "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         env, kind = envs.parse_task(r["task"])
         d = D4RL_COUNTS[kind]
         d = d[env] if isinstance(d, dict) else d
         ns = "-" if r.get("normalized_score") is None else f"{r['normalized_score']:.1f}"
-        out.append(f"| {r['task']} | {r['transitions']:,} | {r['episodes']:,} | {r['terminals']:,} "
-                   f"| {r['mean_return']:.1f} ± {r['std_return']:.1f} | {r['min_return']:.1f} | "
-                   f"{r['max_return']:.1f} | {ns} | {d[0]} | {d[1]} |")
+        bs = r.get("build_seconds")
+        bs = "-" if bs is None else ("concat" if kind == "medium-expert" else f"{bs:.0f}")
+        out.append(f"| {r['task']} | {r['transitions']:,} | {r['episodes']:,} "
+                   f"({r.get('complete_episodes', r['episodes']):,}) | {r['terminals']:,} | "
+                   f"{r.get('complete_mean_return', r['mean_return']):.1f} ± "
+                   f"{r.get('complete_std_return', r['std_return']):.1f} | {r['min_return']:.1f} | "
+                   f"{r['max_return']:.1f} | {ns} | {bs} | {d[0]} | {d[1]} |")
     return "\n".join(out)
 
 

@@ -86,14 +86,20 @@ def test_timelimit_true_terminal_beats_timeout():
 
 @pytest.mark.slow
 def test_mjx_halfcheetah_timeout_at_limit():
-    env = envs.make_env("halfcheetah", episode_length=3)
-    reset, step = jax.jit(env.reset), jax.jit(env.step)
-    s = reset(jax.random.PRNGKey(0))
-    assert s.obs.shape == (envs.env_spec("halfcheetah").obs_dim,)
-    a = jnp.zeros(envs.env_spec("halfcheetah").action_dim)
-    flags = []
-    for _ in range(3):
-        s = step(s, a)
-        flags.append((float(s.done), float(s.info["terminal"]), float(s.info["truncation"])))
-    assert flags == [(0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (1.0, 0.0, 1.0)]
-    assert np.isfinite(float(s.reward))
+    """Real MJX env: a 30-step limit gives truncation (not terminal) at steps 30 and 60.
+
+    Uses the dataset rollout function (jit of scan over vmapped TimeLimit(make_env) steps) with
+    the same arguments as tests/test_datasets.py, so one compilation serves both files."""
+    from qgdp_jax import datasets, sac
+    spec = envs.env_spec("halfcheetah")
+    reset, chunk = datasets._rollout_fn("halfcheetah", 30, 2, (256, 256))
+    state = reset(jax.random.PRNGKey(0))
+    assert state.obs.shape == (2, spec.obs_dim)
+    params = sac.Actor(spec.action_dim).init(jax.random.PRNGKey(0), jnp.zeros((1, spec.obs_dim)))
+    state, tr = chunk(params, jnp.asarray(False), state, jax.random.PRNGKey(1))
+    assert tr["observations"].shape == (datasets.CHUNK, 2, spec.obs_dim)
+    np.testing.assert_array_equal(np.flatnonzero(np.asarray(tr["timeouts"])[:, 0]), [29])
+    assert not np.asarray(tr["terminals"]).any()
+    assert np.isfinite(np.asarray(tr["rewards"])).all()
+    # the step counter restarted after the in-place reset
+    np.testing.assert_array_equal(np.asarray(state.info["steps"]), [20, 20])
