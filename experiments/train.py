@@ -165,10 +165,31 @@ def _write_report(run_dir, s, cfg) -> None:
             f"{k} {v:.4g}" for k, v in r.items() if isinstance(v, float)))
     g = s.get("grid")
     if g:
-        lines += ["", "## Grid evaluation", "", "![heatmap](grid/heatmap.png)", "",
-                  "![score vs q](grid/score_vs_q.png)", "",
-                  "```", json.dumps({k: g[k] for k in g if k in ("selection", "small_grid")},
-                                    indent=2, default=float)[:4000], "```"]
+        lams = g["grid"]["guidance"]
+        cell = {(p["q"], p["guidance"]): p["select"] for p in g["pairs"]}
+        lines += ["", "## Grid evaluation", "",
+                  f"Normalized score ({g['reference']} references, {g['backend']} env), mean ± std "
+                  f"over {g['episodes']} selection episodes per pair, {g['steps']} steps; "
+                  f"compile {g['compile_s']:.1f} s, run {sum(g['run_s']):.1f} s "
+                  f"({len(g['run_s'])} seed(s)).", "",
+                  "| q \\ λ | " + " | ".join(f"{l:g}" for l in lams) + " |",
+                  "|---" * (len(lams) + 1) + "|"]
+        for q in g["grid"]["q"]:
+            lines.append(f"| {q:g} | " + " | ".join(
+                f"{cell[(q, l)]['mean']:.1f} ± {cell[(q, l)]['std']:.1f}" for l in lams) + " |")
+        lines += ["", "| selection | grid | pair (q, λ) | score |", "|---|---|---|---|"]
+        for name, sel in (g.get("selection") or {}).items():
+            if not sel:
+                continue
+            o = sel["oracle"]
+            lines.append(f"| oracle (chosen and scored on the same episodes) | {name} | "
+                         f"({o['q']:g}, {o['guidance']:g}) | {o['mean']:.1f} ± {o['std']:.1f} |")
+            h = sel.get("held_out")
+            if h:
+                lines.append(f"| held-out (chosen at {h['select_mean']:.1f}, scored on fresh "
+                             f"episodes) | {name} | ({h['q']:g}, {h['guidance']:g}) | "
+                             f"{h['mean']:.1f} ± {h['std']:.1f} |")
+        lines += ["", "![heatmap](grid/heatmap.png)", "", "![score vs q](grid/score_vs_q.png)"]
     with open(os.path.join(run_dir, "report.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
 
