@@ -22,14 +22,17 @@ import jax.numpy as jnp
 import numpy as np
 
 
-def _timeit(fn, *args, repeats: int):
+def _timeit(fn, *args, repeats: int, static=()):
+    """AOT-compile (timed apart), then time ``repeats`` runs of the compiled program; ``static``
+    are the positions of the static arguments (not passed to the compiled program)."""
     t0 = time.perf_counter()
-    jax.block_until_ready(fn(*args))
+    exe = fn.lower(*args).compile()
     compile_s = time.perf_counter() - t0
+    dyn = [a for i, a in enumerate(args) if i not in static]
     runs = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
+        jax.block_until_ready(exe(*dyn))
         runs.append(time.perf_counter() - t0)
     return compile_s, min(runs), runs
 
@@ -95,7 +98,7 @@ def main(argv=None):
 
         # the dataset is an argument, not a closed-over constant (as in the training driver)
         critic = jax.jit(agent.critic_scan, static_argnums=3)
-        c_s, best, runs = _timeit(critic, state, ds, key, steps, repeats=args.repeats)
+        c_s, best, runs = _timeit(critic, state, ds, key, steps, repeats=args.repeats, static=(3,))
         res["critic_step_ms"] = 1e3 * best / steps
         res["critic_compile_s"] = c_s
         res["critic_hlo"] = _kernel_counts(critic, state, ds, key, steps)
@@ -105,7 +108,8 @@ def main(argv=None):
         counts = labels(state, ds)
         if args.no_parts:
             actor = jax.jit(agent.actor_scan, static_argnums=4)
-            c_s, best, _ = _timeit(actor, state, ds, counts, key, steps, repeats=args.repeats)
+            c_s, best, _ = _timeit(actor, state, ds, counts, key, steps, repeats=args.repeats,
+                                 static=(4,))
             res["actor_hlo"] = _kernel_counts(actor, state, ds, counts, key, steps)
             res.update(actor_step_ms=1e3 * best / steps, actor_compile_s=c_s)
             _finish(res, cfg, record, f"{variant}_unroll{unroll}")
@@ -129,7 +133,8 @@ def main(argv=None):
         _, best, _ = _timeit(labels, state, ds, repeats=args.repeats)
         res["label_pass_s"] = best
         actor = jax.jit(agent.actor_scan, static_argnums=4)
-        c_s, best, _ = _timeit(actor, state, ds, counts, key, steps, repeats=args.repeats)
+        c_s, best, _ = _timeit(actor, state, ds, counts, key, steps, repeats=args.repeats,
+                                 static=(4,))
         res["actor_hlo"] = _kernel_counts(actor, state, ds, counts, key, steps)
         res["actor_step_ms"] = 1e3 * best / steps
         res["actor_compile_s"] = c_s
