@@ -17,6 +17,8 @@ import os
 import platform
 import time
 
+from experiments.common import write_json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -149,9 +151,7 @@ def main(argv=None):
         res["actor_step_fixed_batch_ms"] = 1e3 * best / steps
         _finish(res, cfg, record, f"{variant}_unroll{unroll}")
     if args.out:
-        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-        with open(args.out, "w") as f:
-            json.dump(record, f, indent=2)
+        write_json(args.out, record)
     return record
 
 

@@ -22,6 +22,8 @@ import json
 import os
 import time
 
+from experiments.common import write_json
+
 
 def _grid(args, k, agent, params):
     import jax
@@ -126,9 +128,7 @@ def main(argv=None):
             record[name].append(row)
             print(json.dumps({name: row}), flush=True)
     if args.out:
-        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-        with open(args.out, "w") as f:
-            json.dump(record, f, indent=2)
+        write_json(args.out, record)
     return record
 
 
