@@ -55,26 +55,6 @@ class _ArgParser(argparse.ArgumentParser):
         raise _UsageError(message)
 
 
-def _env_dims(env_name: str, backend: str):
-    """(obs_dim, action_dim) of the evaluation env, without an eager reset."""
-    from qgdp_jax import envs
-    if backend == "gym":
-        from qgdp_jax import gym_mjx
-        env = gym_mjx.make_gym_env(env_name)
-        return env.observation_size, env.action_size
-    return envs.env_spec(env_name)
-
-
-def _make_env(env_name: str, steps: int, backend: str):
-    from qgdp_jax import envs
-    if backend == "gym":
-        from qgdp_jax import gym_mjx
-        return gym_mjx.make_gym_env(env_name, episode_length=steps)
-    if backend != "brax":
-        raise ValueError(f"unknown backend {backend!r} (brax|gym)")
-    return envs.make_env(env_name, episode_length=steps)
-
-
 def _scorer(env_name: str, reference: str):
     from qgdp_jax import envs
     if reference in ("auto", "mjx"):
@@ -171,7 +151,7 @@ def run(args) -> dict:
     reference = args.reference
     if backend == "gym" and reference == "auto":
         reference = "d4rl"  # Gymnasium-MuJoCo returns: D4RL's references are the ones that apply
-    ev.check_dims(meta, env_name, _env_dims(env_name, backend))
+    ev.check_dims(meta, env_name, ev.eval_env_dims(env_name, backend))
     _scorer(env_name, reference)  # fail early if the references are missing
 
     from qgdp_jax.agent import make_agent
@@ -211,10 +191,10 @@ def evaluate_grid(agent, seed_params, task, q_axis=None, l_axis=None, *, episode
                                  f"{n_sel}, {n_rep}, {steps}")
     env_name, _ = envs.parse_task(task)
     ev.check_dims({"obs_dim": agent.obs_dim, "action_dim": agent.action_dim}, env_name,
-                  _env_dims(env_name, backend))
+                  ev.eval_env_dims(env_name, backend))
     score, reference, ref_note = _scorer(env_name, reference)
     seeds = list(seed_params)
-    env = _make_env(env_name, steps, backend)
+    env = ev.make_eval_env(env_name, steps, backend)
     evaluator = ev.make_grid_evaluator(agent, env, steps)
     qs, lams = ev.grid_pairs(q_axis, l_axis)
     n_pairs = len(qs)

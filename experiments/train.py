@@ -53,14 +53,14 @@ def _parse_override(items, cfg_fields):
 
 def _load_data(args, env_name):
     """(Dataset, episode_ends, source description, eval backend)."""
-    from experiments.grid_eval import _env_dims
     from qgdp_jax import d4rl_io, datasets
+    from qgdp_jax.evaluation import eval_env_dims
 
     if args.dataset == "generated":
         ds, ends = datasets.load(args.task, seed=args.data_seed)
         return ds, ends, f"generated MJX-D4RL dataset (seed {args.data_seed})", "brax"
     # Real (Gymnasium-MuJoCo) data: evaluated in the MJX port of Gymnasium v5, whose dims it must have.
-    obs_dim, action_dim = _env_dims(env_name, "gym")
+    obs_dim, action_dim = eval_env_dims(env_name, "gym")
     if args.dataset.startswith("minari:"):
         ds, ends = d4rl_io.load_minari(args.dataset[len("minari:"):], obs_dim=obs_dim,
                                        action_dim=action_dim)

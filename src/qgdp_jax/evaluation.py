@@ -261,6 +261,36 @@ def make_env_rollout(env, action_dim: int, num_steps: int = 1000, mesh=None,
     return GridEvaluator(env, num_steps, random_action(action_dim, max_action), mesh)
 
 
+# ----------------------------------------------------------------------------- envs
+
+BACKENDS = ("brax", "gym")
+
+
+def make_eval_env(env_name: str, num_steps: int, backend: str = "brax"):
+    """The env a policy is scored in: brax's MJX env (``"brax"``, for datasets generated there)
+    or the MJX port of Gymnasium v5 (``"gym"``, for policies trained on D4RL/Minari data)."""
+    if backend == "gym":
+        from qgdp_jax import gym_mjx
+        return gym_mjx.make_gym_env(env_name, episode_length=num_steps)
+    if backend != "brax":
+        raise EvaluationError(f"unknown backend {backend!r}; expected one of {BACKENDS}")
+    from qgdp_jax import envs
+    return envs.make_env(env_name, episode_length=num_steps)
+
+
+def eval_env_dims(env_name: str, backend: str = "brax") -> tuple[int, int]:
+    """(obs_dim, action_dim) of ``make_eval_env(env_name, ., backend)``, without a reset."""
+    if backend == "gym":
+        from qgdp_jax import gym_mjx
+        env = gym_mjx.make_gym_env(env_name)
+        return int(env.observation_size), int(env.action_size)
+    if backend != "brax":
+        raise EvaluationError(f"unknown backend {backend!r}; expected one of {BACKENDS}")
+    from qgdp_jax import envs
+    spec = envs.env_spec(env_name)
+    return int(spec[0]), int(spec[1])
+
+
 # ----------------------------------------------------------------------------- checkpoints
 
 def check_dims(meta: dict, env_name: str, spec) -> None:

@@ -25,6 +25,7 @@ from qgdp_jax.agent import AgentState, make_agent
 from qgdp_jax.config import QGDPConfig
 from qgdp_jax.data import Dataset
 from qgdp_jax.devices import batch_mesh, replicate, shard_leading
+from qgdp_jax.evaluation import PAPER_GUIDANCE, PAPER_Q, SMALL_GUIDANCE, SMALL_Q
 
 PHASES = ("critic", "actor")
 
@@ -47,10 +48,6 @@ class Profile:
     description: str
 
 
-PAPER_Q = (0.5, 0.7, 0.8, 0.9, 1.0, 1.1, 1.2, 1.3, 1.5, 2.0)
-PAPER_GUIDANCE = (0.03, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0)
-SMALL_Q = (0.5, 0.7, 0.9, 1.0, 1.1, 1.3, 1.5)
-SMALL_GUIDANCE = (0.3, 1.0)
 
 PROFILES = {
     "paper": Profile("paper", {}, 50, PAPER_Q, PAPER_GUIDANCE, 10, 1000,
