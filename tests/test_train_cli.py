@@ -112,3 +112,25 @@ def test_end_to_end_with_grid_eval_on_real_data_format(hopper_fixture, tmp_path)
     assert summary["grid"]["selection"] and summary["eval_seconds"] > 0
     for f in ("report.md", "losses.png", "grid/heatmap.png", "grid/score_vs_q.png"):
         assert os.path.exists(os.path.join(run_dir, f)), f
+
+
+def test_chunked_driver_equals_make_train(tmp_path):
+    """The driver's dispatches (checkpoints, progress) compute what jax.vmap(make_train) does."""
+    from qgdp_jax import make_train
+    rng = np.random.default_rng(1)
+    n = 128
+    obs = rng.normal(size=(n, 3))
+    act = rng.uniform(-1, 1, (n, 2))
+    ds = make_dataset(obs, act, act.sum(-1), obs, np.zeros(n))
+    cfg = QGDPConfig(hidden_dim=16, batch_size=32, critic_steps=25, actor_steps=15,
+                     steps_per_dispatch=10, num_quantiles=3)  # full chunks and a remainder
+    res = training.train_seeds(cfg, ds, num_seeds=2, seed=7, checkpoint_dir=str(tmp_path / "ck"),
+                               checkpoint_every=10, metrics_path=str(tmp_path / "m.jsonl"),
+                               progress=False)
+    _, train = make_train(cfg, 3, 2)
+    keys = jax.random.split(jax.random.key(7), 2)
+    ref, m = jax.jit(jax.vmap(train, in_axes=(0, None)))(keys, ds)
+    for a, b in zip(jax.tree.leaves(ref), jax.tree.leaves(res.state)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
+    q_rows = [r["per_seed"]["q_loss"] for r in res.metrics_rows if r["phase"] == "critic"]
+    np.testing.assert_allclose(np.asarray(q_rows).T, m["critic"]["q_loss"], rtol=1e-4)

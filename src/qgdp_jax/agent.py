@@ -282,43 +282,49 @@ def members(stacked, index):
     return jax.tree.map(lambda x: x[index], stacked)
 
 
+CRITIC_PHASE, ACTOR_PHASE = 0, 1
+
+
+def dispatch_key(key: jax.Array, phase: int, chunk) -> jax.Array:
+    """The key of dispatch ``chunk`` of ``phase``: fold_in(fold_in(key, phase), chunk). The same
+    schedule drives ``make_train`` and the chunked driver (``qgdp_jax.training``), so the two give
+    the same result for the same key, and a resumed run redraws exactly the keys it would have."""
+    return jax.random.fold_in(jax.random.fold_in(key, phase), chunk)
+
+
 def make_train(cfg: QGDPConfig, obs_dim: int, action_dim: int):
     """purejaxrl-style: returns ``train(key, dataset) -> (AgentState, metrics)``, the whole of
     Algorithm 1 as one jittable function (critic phase, labels, actor phase as nested scans).
 
     Seeds train together with ``jax.jit(jax.vmap(train, in_axes=(0, None)))(keys, dataset)``.
+    The key initialises the agent and, through ``dispatch_key``, draws every dispatch's batches.
     Metrics: {"critic": per-dispatch means (C, ...), "actor": (A, ...)}, where C and A are the
     number of ``steps_per_dispatch`` chunks (the last chunk may be shorter).
     """
     agent = make_agent(cfg, obs_dim, action_dim)
+    spd = cfg.steps_per_dispatch
 
-    def chunks(total: int):
-        full, rest = divmod(total, cfg.steps_per_dispatch)
-        return full, rest
-
-    def run_phase(scan_fn, state, key, total):
-        full, rest = chunks(total)
-        keys = jax.random.split(key, 2)
+    def run_phase(scan_fn, state, key, phase, total):
+        full, rest = divmod(total, spd)
         metrics = []
         if full:
-            state, m = jax.lax.scan(lambda st, k: scan_fn(st, k, cfg.steps_per_dispatch), state,
-                                    jax.random.split(keys[0], full))
+            state, m = jax.lax.scan(lambda st, c: scan_fn(st, dispatch_key(key, phase, c), spd),
+                                    state, jnp.arange(full))
             metrics.append(m)
         if rest:
-            state, m = scan_fn(state, keys[1], rest)
+            state, m = scan_fn(state, dispatch_key(key, phase, full), rest)
             metrics.append(jax.tree.map(lambda x: x[None], m))
         if not metrics:
             return state, {}
         return state, jax.tree.map(lambda *xs: jnp.concatenate(xs), *metrics)
 
     def train(key: jax.Array, dataset: Dataset):
-        k_init, k_critic, k_actor = jax.random.split(key, 3)
-        state = agent.init(k_init)
+        state = agent.init(key)
         state, m_critic = run_phase(lambda st, k, n: agent.critic_scan(st, dataset, k, n), state,
-                                    k_critic, cfg.critic_steps)
+                                    key, CRITIC_PHASE, cfg.critic_steps)
         counts = agent.label_counts(state, dataset)
         state, m_actor = run_phase(lambda st, k, n: agent.actor_scan(st, dataset, counts, k, n),
-                                   state, k_actor, cfg.actor_steps)
+                                   state, key, ACTOR_PHASE, cfg.actor_steps)
         return state, {"critic": m_critic, "actor": m_actor}
 
     return agent, train

@@ -2,7 +2,8 @@
 in jitted dispatches of ``steps_per_dispatch`` steps, orbax checkpoints at a fixed interval,
 exact resume, NaN detection, metrics as JSONL.
 
-Determinism: the key of dispatch c of phase p for seed i is fold_in(fold_in(key_i, p), c), and
+Determinism: the key of dispatch c of phase p for seed i is agent.dispatch_key(key_i, p, c) (the
+schedule of ``make_train`` too, so this driver and ``jax.vmap(train)`` agree), and
 the labels are recomputed from the frozen critic, so a run resumed from any checkpoint ends
 with the same state and metrics as one that was never interrupted (same machine, same jax).
 """
@@ -14,14 +15,12 @@ import json
 import math
 import os
 import time
-from typing import Any, Callable
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from qgdp_jax import checkpoint as ckpt
-from qgdp_jax.agent import AgentState, make_agent
+from qgdp_jax.agent import AgentState, dispatch_key, make_agent
 from qgdp_jax.config import QGDPConfig
 from qgdp_jax.data import Dataset
 from qgdp_jax.devices import batch_mesh, replicate, shard_leading
@@ -96,9 +95,9 @@ def phase_chunks(cfg: QGDPConfig) -> list[tuple[str, int, int]]:
 
 
 def chunk_keys(seed_keys: jax.Array, phase: str, chunk: int) -> jax.Array:
-    """(num_seeds,) keys for dispatch ``chunk`` of ``phase``."""
+    """(num_seeds,) keys for dispatch ``chunk`` of ``phase`` (``agent.dispatch_key`` per seed)."""
     p = PHASES.index(phase)
-    return jax.vmap(lambda k: jax.random.fold_in(jax.random.fold_in(k, p), chunk))(seed_keys)
+    return jax.vmap(lambda k: dispatch_key(k, p, chunk))(seed_keys)
 
 
 def _finite(metrics) -> bool:
