@@ -20,7 +20,6 @@ import time
 from experiments.common import write_json
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 

@@ -5,10 +5,8 @@ import os
 import subprocess
 import sys
 
-import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 from qgdp_jax import devices
 

@@ -18,7 +18,7 @@ def test_expectile_loss_hand_values():
 def test_value_loss_is_mean_expectile_of_q_minus_v():
     q = np.array([1.0, 2.0, 3.0])
     v = np.array([1.5, 1.5, 1.5])
-    d = q - v  # [-0.5, 0.5, 1.5]
+    # q - v = [-0.5, 0.5, 1.5]: the negative one weighted 1 - 0.9, the others 0.9
     expected = np.mean([0.1 * 0.25, 0.9 * 0.25, 0.9 * 2.25])
     got = critic.value_loss(jnp.asarray(v), jnp.asarray(q), 0.9)
     assert float(got) == pytest.approx(expected, rel=1e-6)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 # The paper replaces the end levels 0 and 1 by these, so every level is a proper quantile.
