@@ -1,10 +1,11 @@
 """Train D4RL-protocol behaviour policies (SAC) in the MJX envs and measure reference scores.
 
-    python -m experiments.behaviour ENV --wall-seconds 180 --out DIR [--snapshot-every 40000]
+    python -m experiments.behaviour ENV --wall-seconds 180 --out DIR [--snapshot-every 6400]
 
-Writes DIR/ENV_policies.npz (float16 actor snapshots stacked on a leading axis, their env steps
-and 32-episode returns; medium/expert indices) and DIR/ENV_curve.json (training curve, wall
-times, reference scores over 100 episodes, medium ratio). Meant for the GPU machine; with tiny
+Snapshots are scored after training, in batched rollouts. Writes DIR/ENV_policies.npz (float16
+actor snapshots 0..medium plus the expert, stacked on a leading axis, their env steps and
+32-episode returns; medium/expert indices) and DIR/ENV_curve.json (training curve with every
+snapshot's score, wall times, reference scores over 100 episodes, medium ratio). Meant for the GPU machine; with tiny
 settings it also runs on CPU (tests/smoke).
 """
 
@@ -29,33 +30,28 @@ def _log(msg):
 
 def train(env_name: str, out: str, wall_seconds: float, snapshot_every: int, max_steps: int,
           cfg: sac.SACConfig, chunk_iters: int, eval_episodes: int, ref_episodes: int,
-          episode_length: int, seed: int) -> dict:
+          episode_length: int, seed: int, save_every_s: float = 30.0) -> dict:
+    """SAC for ``wall_seconds``, snapshotting the (float16-rounded) actor every
+    ``snapshot_every`` env steps without evaluating it; then every snapshot is scored in
+    batched rollouts (``eval_episodes`` each), the expert (last snapshot) and uniform-random
+    actions over ``ref_episodes``, and the medium snapshot is the one closest to 1/3 of the
+    expert's return. Partial artefacts (snapshots, evals NaN) are saved every ``save_every_s``
+    so a cut run can be completed with ``--finalize``."""
     t_start = time.time()
     env = envs.make_env(env_name, episode_length)
     spec = envs.env_spec(env_name)
     init, train_chunk, actor = sac.make_sac(env, spec.obs_dim, spec.action_dim, cfg)
-    evaluate = sac.make_evaluator(env, actor, eval_episodes, episode_length)
     key = jax.random.PRNGKey(seed)
     key, k0 = jax.random.split(key)
     ts = init(k0)
     steps_per_chunk = chunk_iters * cfg.num_envs
-    snaps, snap_steps, snap_eval, curve = [], [], [], []
+    snaps, snap_steps, curve = [], [], []
     train_ret_sum = train_ret_cnt = 0.0
     t_train = time.time()
-
-    def snapshot(ts, step):
-        nonlocal key
-        p = sac.round_params(ts.actor)
-        key, k = jax.random.split(key)
-        r = np.asarray(evaluate(p, k))
-        snaps.append(sac.params_to_numpy(p))
-        snap_steps.append(int(step))
-        snap_eval.append(float(r.mean()))
-        return float(r.mean()), float(r.std())
-
     next_snap = cfg.warmup_steps
     step = 0
     compile_s = None
+    last_save = time.time()
     while True:
         ts, m = train_chunk(ts, chunk_iters)
         step += steps_per_chunk
@@ -66,48 +62,71 @@ def train(env_name: str, out: str, wall_seconds: float, snapshot_every: int, max
         train_ret_cnt += float(m["ret_cnt"])
         done = (time.time() - t_train > wall_seconds) or step >= max_steps
         if step >= next_snap or done:
-            ev_mean, ev_std = snapshot(ts, step)
+            snaps.append(sac.params_to_numpy(sac.round_params(ts.actor)))
+            snap_steps.append(int(step))
             tr = train_ret_sum / max(train_ret_cnt, 1)
             curve.append(dict(env_steps=step, wall_s=round(time.time() - t_train, 2),
-                              eval_return=ev_mean, eval_std=ev_std, train_return=tr,
-                              train_episodes=int(train_ret_cnt),
+                              train_return=tr, train_episodes=int(train_ret_cnt),
                               critic_loss=float(m["critic_loss"]), alpha=float(m["alpha"]),
                               entropy=float(m["entropy"]), q=float(m["q"])))
-            _log(f"[{env_name}] step {step} wall {curve[-1]['wall_s']}s eval {ev_mean:.1f} "
-                 f"train {tr:.1f} alpha {float(m['alpha']):.3f} q {float(m['q']):.1f}")
+            if len(curve) % 10 == 1 or done:
+                _log(f"[{env_name}] step {step} wall {curve[-1]['wall_s']}s train {tr:.1f} "
+                     f"alpha {float(m['alpha']):.3f} q {float(m['q']):.1f}")
             train_ret_sum = train_ret_cnt = 0.0
             next_snap = step + snapshot_every
-            _save(out, env_name, snaps, snap_steps, snap_eval, -1, cfg,
-                  dict(env=env_name, partial=True, config=cfg._asdict(), env_steps=step,
-                       train_wall_s=round(time.time() - t_train, 2), curve=curve))
+            if time.time() - last_save > save_every_s or done:
+                _save(out, env_name, snaps, snap_steps, [float("nan")] * len(snaps), -1, cfg,
+                      dict(env=env_name, partial=True, config=cfg._asdict(), env_steps=step,
+                           chunk_iters=chunk_iters, episode_length=episode_length, seed=seed,
+                           train_wall_s=round(time.time() - t_train, 2), curve=curve))
+                last_save = time.time()
         if done:
             break
     train_wall = time.time() - t_train
+    timing = dict(device=str(jax.devices()[0]), compile_and_first_chunk_s=round(compile_s, 2),
+                  train_wall_s=round(train_wall, 2), env_steps=step)
+    return _score_and_save(env_name, out, env, actor, spec, snaps, snap_steps, curve, cfg,
+                           dict(env=env_name, seed=seed, config=cfg._asdict(),
+                                chunk_iters=chunk_iters, episode_length=episode_length, **timing),
+                           eval_episodes, ref_episodes, episode_length, key, t_start)
 
-    # reference scores over ref_episodes in the same env: uniform random actions and the expert
+
+def _score_and_save(env_name, out, env, actor, spec, snaps, snap_steps, curve, cfg, result,
+                    eval_episodes, ref_episodes, episode_length, key, t_start):
+    """Score all snapshots, measure reference returns, pick medium, prune, write artefacts.
+
+    Kept in the artefact: snapshots 0..medium (medium-replay regenerates from them) and the
+    expert; the curve JSON keeps every snapshot's score."""
+    t0 = time.time()
+    flat = {k: np.stack([s[k] for s in snaps]) for k in snaps[0]}
+    key, ks, kr, ke = jax.random.split(key, 4)
+    ev = sac.make_snapshot_evaluator(env, actor, eval_episodes, episode_length)(flat, ks)
+    for row, r in zip(curve, ev):
+        row["eval_return"], row["eval_std"] = float(r.mean()), float(r.std())
+    snap_eval = ev.mean(1)
+    eval_s = time.time() - t0
     ref_eval = sac.make_evaluator(env, actor, ref_episodes, episode_length)
-    key, kr, ke = jax.random.split(key, 3)
-    expert = sac.params_from_numpy(snaps[-1])
-    exp_ret = np.asarray(ref_eval(expert, ke))
+    exp_ret = np.asarray(ref_eval(sac.params_from_numpy(snaps[-1]), ke))
     rand_ret = np.asarray(random_returns(env, spec.action_dim, ref_episodes, episode_length, kr))
-    target = exp_ret.mean() / 3.0
-    cand = np.asarray(snap_eval[:-1])
-    med = int(np.argmin(np.abs(cand - target))) if len(cand) else 0
-    result = dict(
-        env=env_name, seed=seed, config=cfg._asdict(), chunk_iters=chunk_iters,
-        episode_length=episode_length, device=str(jax.devices()[0]),
-        compile_and_first_chunk_s=round(compile_s, 2), train_wall_s=round(train_wall, 2),
-        total_wall_s=round(time.time() - t_start, 2), env_steps=step, curve=curve,
+    cand = snap_eval[:-1]
+    med = int(np.argmin(np.abs(cand - exp_ret.mean() / 3.0))) if len(cand) else 0
+    keep = list(range(med + 1)) + [len(snaps) - 1]
+    result.update(
+        curve=curve, snapshot_eval_s=round(eval_s, 2), eval_episodes=eval_episodes,
+        total_wall_s=round(time.time() - t_start, 2),
         reference=dict(random=float(rand_ret.mean()), random_std=float(rand_ret.std()),
                        expert=float(exp_ret.mean()), expert_std=float(exp_ret.std()),
-                       episodes=ref_episodes, policy="stochastic tanh-Gaussian (behaviour)"),
-        medium_index=med, medium_env_steps=snap_steps[med], medium_eval_return=snap_eval[med],
-        medium_ratio=float(snap_eval[med] / exp_ret.mean()), expert_index=len(snaps) - 1,
-    )
-    _save(out, env_name, snaps, snap_steps, snap_eval, med, cfg, result)
+                       episodes=ref_episodes, policy="stochastic tanh-Gaussian (behaviour)",
+                       measured_on=str(jax.devices()[0])),
+        medium_index=med, medium_env_steps=snap_steps[med],
+        medium_eval_return=float(snap_eval[med]),
+        medium_ratio=float(snap_eval[med] / exp_ret.mean()), expert_index=len(keep) - 1,
+        snapshots_total=len(snaps), snapshots_kept=keep)
+    _save(out, env_name, [snaps[i] for i in keep], [snap_steps[i] for i in keep],
+          [float(snap_eval[i]) for i in keep], med, cfg, result)
     _log(f"[{env_name}] done: expert {exp_ret.mean():.1f} random {rand_ret.mean():.1f} "
          f"medium idx {med} ({snap_eval[med]:.1f}, ratio {result['medium_ratio']:.3f}) "
-         f"train {train_wall:.0f}s steps {step}")
+         f"steps {result.get('env_steps')} snapshots {len(snaps)} eval {eval_s:.0f}s")
     return result
 
 
@@ -130,43 +149,29 @@ def _save(out, env_name, snaps, snap_steps, snap_eval, med, cfg, result):
 
 
 
-def finalize(env_name: str, out: str, ref_episodes: int, episode_length: int, seed: int) -> dict:
-    """Complete an artefact whose run was cut before its reference scores (a partial save):
-    measure random/expert returns over ``ref_episodes`` and choose the medium snapshot."""
+def finalize(env_name: str, out: str, eval_episodes: int, ref_episodes: int,
+             episode_length: int, seed: int) -> dict:
+    """Complete an artefact whose run was cut before scoring (a partial save): score every
+    snapshot, measure random/expert returns, choose medium and prune, as a full run does."""
     path = os.path.join(out, f"{env_name}_policies.npz")
     z = dict(np.load(path))
     with open(os.path.join(out, f"{env_name}_curve.json")) as f:
         result = json.load(f)
+    if not result.get("partial"):
+        raise SystemExit(f"{path} is already complete (not a partial save)")
     env = envs.make_env(env_name, episode_length)
     spec = envs.env_spec(env_name)
-    actor = sac.Actor(spec.action_dim, tuple(int(h) for h in z["hidden"]))
-    ref_eval = sac.make_evaluator(env, actor, ref_episodes, episode_length)
+    cfg = sac.SACConfig(**{k: tuple(v) if isinstance(v, list) else v
+                           for k, v in result["config"].items()})
+    actor = sac.Actor(spec.action_dim, cfg.hidden)
+    n = len(z["snap_steps"])
+    snaps = [{k[6:]: v[i] for k, v in z.items() if k.startswith("actor/")} for i in range(n)]
+    result.pop("partial")
+    result.update(finalized_separately=True, finalized_on=str(jax.devices()[0]))
     key = jax.random.fold_in(jax.random.PRNGKey(seed), 12345)
-    kr, ke = jax.random.split(key)
-    last = len(z["snap_steps"]) - 1
-    expert = sac.params_from_numpy({k[6:]: v[last] for k, v in z.items() if k.startswith("actor/")})
-    t0 = time.time()
-    exp_ret = np.asarray(ref_eval(expert, ke))
-    rand_ret = np.asarray(random_returns(env, spec.action_dim, ref_episodes, episode_length, kr))
-    cand = np.asarray(z["snap_eval"][:-1])
-    med = int(np.argmin(np.abs(cand - exp_ret.mean() / 3.0))) if len(cand) else 0
-    z["medium_index"], z["expert_index"] = np.int64(med), np.int64(last)
-    np.savez_compressed(path, **z)
-    result.pop("partial", None)
-    result.update(
-        reference=dict(random=float(rand_ret.mean()), random_std=float(rand_ret.std()),
-                       expert=float(exp_ret.mean()), expert_std=float(exp_ret.std()),
-                       episodes=ref_episodes, policy="stochastic tanh-Gaussian (behaviour)",
-                       measured_on=str(jax.devices()[0]), seconds=round(time.time() - t0, 1)),
-        medium_index=med, medium_env_steps=int(z["snap_steps"][med]),
-        medium_eval_return=float(z["snap_eval"][med]),
-        medium_ratio=float(z["snap_eval"][med] / exp_ret.mean()), expert_index=last,
-        finalized_separately=True, episode_length=episode_length)
-    with open(os.path.join(out, f"{env_name}_curve.json"), "w") as f:
-        json.dump(result, f, indent=1)
-    _log(f"[{env_name}] finalized: expert {exp_ret.mean():.1f} random {rand_ret.mean():.1f} "
-         f"medium idx {med} ratio {result['medium_ratio']:.3f} ({time.time() - t0:.0f}s)")
-    return result
+    return _score_and_save(env_name, out, env, actor, spec, snaps,
+                           [int(s) for s in z["snap_steps"]], result["curve"], cfg, result,
+                           eval_episodes, ref_episodes, episode_length, key, time.time())
 
 
 
@@ -260,7 +265,7 @@ def main(argv=None):
     p.add_argument("--out", required=True)
     p.add_argument("--wall-seconds", type=float, default=180)
     p.add_argument("--max-steps", type=int, default=10_000_000)
-    p.add_argument("--snapshot-every", type=int, default=40_000)
+    p.add_argument("--snapshot-every", type=int, default=6_400)
     p.add_argument("--num-envs", type=int, default=128)
     p.add_argument("--updates-per-iter", type=int, default=64)
     p.add_argument("--batch-size", type=int, default=512)
@@ -278,7 +283,7 @@ def main(argv=None):
                    help="no training: add reference scores/medium choice to a cut run in --out")
     a = p.parse_args(argv)
     if a.finalize:
-        finalize(a.env, a.out, a.ref_episodes, a.episode_length, a.seed)
+        finalize(a.env, a.out, a.eval_episodes, a.ref_episodes, a.episode_length, a.seed)
         return
     cfg = sac.SACConfig(num_envs=a.num_envs, updates_per_iter=a.updates_per_iter,
                         batch_size=a.batch_size, buffer_size=a.buffer_size,

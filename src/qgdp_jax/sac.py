@@ -267,3 +267,27 @@ def params_from_numpy(flat: dict, like=None):
 def round_params(params, dtype=jnp.float16):
     """Round params through ``dtype`` (the committed artefacts store float16)."""
     return jax.tree.map(lambda x: x.astype(dtype).astype(jnp.float32), params)
+
+
+def make_snapshot_evaluator(env, actor: Actor, num_episodes: int, episode_length: int,
+                            group: int = 16):
+    """``evaluate_snapshots(flat_snaps, key) -> (S, num_episodes)`` returns of ``S`` stacked
+    float16 snapshots (``params_to_numpy`` dicts stacked on axis 0), ``group`` snapshots x
+    ``num_episodes`` envs per compiled call (one compile; the last group is padded).
+
+    Evaluating after training, in batches, replaces one 1000-step rollout per snapshot inside
+    the training loop (which cost as much wall time as the SAC updates at fine snapshot grids)."""
+    single = make_evaluator(env, actor, num_episodes, episode_length)
+    batched = jax.jit(jax.vmap(single))
+
+    def evaluate_snapshots(flat_snaps: dict, key) -> np.ndarray:
+        s = len(next(iter(flat_snaps.values())))
+        out = []
+        for start in range(0, s, group):
+            idx = np.minimum(np.arange(start, start + group), s - 1)
+            p = params_from_numpy({k: v[idx] for k, v in flat_snaps.items()})
+            keys = jax.random.split(jax.random.fold_in(key, start), group)
+            out.append(np.asarray(batched(p, keys))[: s - start])
+        return np.concatenate(out, 0)
+
+    return evaluate_snapshots
