@@ -24,6 +24,11 @@ import numpy as np
 from qgdp_jax import envs, sac
 
 
+def _device() -> str:
+    d = jax.devices()[0]
+    return f"{d} ({d.device_kind})"
+
+
 def _log(msg):
     print(msg, flush=True)
 
@@ -83,7 +88,7 @@ def train(env_name: str, out: str, wall_seconds: float, snapshot_every: int, max
         if done:
             break
     train_wall = time.time() - t_train
-    timing = dict(device=str(jax.devices()[0]), compile_and_first_chunk_s=round(compile_s, 2),
+    timing = dict(device=_device(), compile_and_first_chunk_s=round(compile_s, 2),
                   train_wall_s=round(train_wall, 2), env_steps=step)
     return _score_and_save(env_name, out, env, actor, spec, snaps, snap_steps, curve, cfg,
                            dict(env=env_name, seed=seed, config=cfg._asdict(),
@@ -117,7 +122,7 @@ def _score_and_save(env_name, out, env, actor, spec, snaps, snap_steps, curve, c
         reference=dict(random=float(rand_ret.mean()), random_std=float(rand_ret.std()),
                        expert=float(exp_ret.mean()), expert_std=float(exp_ret.std()),
                        episodes=ref_episodes, policy="stochastic tanh-Gaussian (behaviour)",
-                       measured_on=str(jax.devices()[0])),
+                       measured_on=_device()),
         medium_index=med, medium_env_steps=snap_steps[med],
         medium_eval_return=float(snap_eval[med]),
         medium_ratio=float(snap_eval[med] / exp_ret.mean()), expert_index=len(keep) - 1,
@@ -167,7 +172,7 @@ def finalize(env_name: str, out: str, eval_episodes: int, ref_episodes: int,
     n = len(z["snap_steps"])
     snaps = [{k[6:]: v[i] for k, v in z.items() if k.startswith("actor/")} for i in range(n)]
     result.pop("partial")
-    result.update(finalized_separately=True, finalized_on=str(jax.devices()[0]))
+    result.update(finalized_separately=True, finalized_on=_device())
     key = jax.random.fold_in(jax.random.PRNGKey(seed), 12345)
     return _score_and_save(env_name, out, env, actor, spec, snaps,
                            [int(s) for s in z["snap_steps"]], result["curve"], cfg, result,
@@ -192,7 +197,7 @@ def write_references(assets: str = "src/qgdp_jax/assets") -> dict:
                 random=ref["random"], expert=ref["expert"], random_std=ref["random_std"],
                 expert_std=ref["expert_std"], episodes=ref["episodes"],
                 expert_policy=f"behaviour/{env_name}_policies.npz expert snapshot, stochastic",
-                measured_on=ref.get("measured_on", "cuda:0 (H200)"))
+                measured_on=ref.get("measured_on", "unknown"))
     with open(path, "w") as f:
         json.dump(table, f, indent=1)
         f.write("\n")
