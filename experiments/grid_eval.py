@@ -242,7 +242,9 @@ def evaluate_grid(agent, seed_params, task, q_axis=None, l_axis=None, *, episode
     per_seed = []
     for s in range(len(seeds)):
         per_seed.append({"seed_index": s, "full_grid": ev.selection_report(
-            qs, lams, sel[s], rep[s] if n_rep else None), "run_s": run_s[s]})
+            qs, lams, sel[s], rep[s] if n_rep else None),
+            "small_grid_table3": ev.selection_report(qs, lams, sel[s], rep[s] if n_rep else None,
+                                                     small), "run_s": run_s[s]})
 
     mean_sel, std_sel = ev.pair_stats(sel_p)
     pairs = []

@@ -69,6 +69,30 @@ def _load_data(args, env_name):
     return ds, ends, f"D4RL hdf5 {args.dataset}", "gym"
 
 
+def _behaviour_score(args, env_name, ds, ends, backend) -> float | None:
+    """Normalized mean return of the dataset's episodes (the behaviour policy's score); for
+    generated data the complete episodes only, as ``experiments.datasets info`` reports it."""
+    import numpy as np
+
+    from qgdp_jax import datasets, envs
+    from qgdp_jax.data import episode_returns
+    try:
+        if args.dataset == "generated":
+            return datasets.info(args.task, seed=args.data_seed,
+                                 build_missing=False)["normalized_score"]
+        ret = episode_returns(np.asarray(ds.rewards), ends)
+        return float(envs.normalized_score(env_name, ret.mean(),
+                                           "mjx" if backend == "brax" else "d4rl"))
+    except (envs.EnvError, ValueError):
+        return None  # no reference scores for this env
+
+
+def _device_kind() -> str:
+    import jax
+    d = jax.devices()[0]
+    return f"{len(jax.devices())}x {d.device_kind}"
+
+
 def run(args) -> dict:
     import dataclasses
 
@@ -99,6 +123,7 @@ def run(args) -> dict:
     t0 = time.perf_counter()
     ds, ends, source, backend = _load_data(args, env_name)
     convention = "antmaze" if env_name.startswith("antmaze") else "locomotion"
+    behaviour = _behaviour_score(args, env_name, ds, ends, backend)
     ds = normalize_rewards(ds, convention, ends)
     data_s = time.perf_counter() - t0
     print(f"data: {source}: {ds.size} transitions, obs {ds.obs_dim}, action {ds.action_dim} "
@@ -120,6 +145,8 @@ def run(args) -> dict:
                "profile": profile.name, "dataset": source, "transitions": ds.size,
                "phase_seconds": result.phase_seconds, "steps_per_second": result.steps_per_second,
                "resumed_from_dispatch": result.resumed_from,
+               "config": cfg.to_dict(), "behaviour_score": behaviour, "data_seconds": data_s,
+               "device_kind": _device_kind(),
                "final": {ph: {k: v for k, v in r.items() if k not in ("per_seed",)}
                          for ph in training.PHASES
                          for r in [x for x in result.metrics_rows if x["phase"] == ph][-1:]}}
@@ -143,6 +170,7 @@ def run(args) -> dict:
         summary["eval_seconds"] = time.perf_counter() - t_eval
         with open(os.path.join(grid_dir, "grid.json")) as f:
             summary["grid"] = json.load(f)
+    summary["total_seconds"] = time.perf_counter() - t0
     with open(os.path.join(run_dir, "summary.json"), "w") as f:
         json.dump(summary, f, indent=2, default=float)
     _write_report(run_dir, summary, cfg)

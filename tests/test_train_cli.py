@@ -100,11 +100,20 @@ def test_nan_loss_stops_and_keeps_earlier_checkpoints(tmp_path):
     assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(state))
 
 
-def test_end_to_end_with_grid_eval_on_real_data_format(hopper_fixture, tmp_path):
-    """D4RL-format data -> train -> checkpoint -> grid evaluation in the Gymnasium-v5 MJX port."""
-    run_dir = str(tmp_path / "e2e")
-    assert train_cli.main(["--task", "hopper-medium", "--profile", "tiny", "--dataset",
-                           hopper_fixture, "--run-dir", run_dir, "--no-progress"]) == 0
+def test_suite_end_to_end_with_grid_eval_on_real_data_format(hopper_fixture, tmp_path):
+    """D4RL-format data -> experiments.suite -> train -> checkpoint -> grid evaluation in the
+    Gymnasium-v5 MJX port -> tar export and the Table 1 / Table 4 analogs."""
+    import tarfile
+
+    from experiments import suite
+    from qgdp_jax import envs, report
+    from qgdp_jax.data import episode_returns
+    root, tar = str(tmp_path / "suite"), str(tmp_path / "light.tar.gz")
+    argv = ["run", "--tasks", "hopper-medium", "--variants", "q", "--seeds", "2", "--profile",
+            "tiny", "--root", root, "--export", tar, "--", "--dataset", hopper_fixture,
+            "--no-progress"]
+    assert suite.main(argv) == 0
+    run_dir = os.path.join(root, "hopper-medium", "q", "tiny-seeds2")
     grid = json.load(open(os.path.join(run_dir, "grid", "grid.json")))
     assert grid["backend"] == "gym" and grid["reference"] == "d4rl"
     assert grid["grid"]["q"] == [0.5, 1.0] and grid["grid"]["guidance"] == [0.3, 1.0]
@@ -112,6 +121,25 @@ def test_end_to_end_with_grid_eval_on_real_data_format(hopper_fixture, tmp_path)
     assert summary["grid"]["selection"] and summary["eval_seconds"] > 0
     for f in ("report.md", "losses.png", "grid/heatmap.png", "grid/score_vs_q.png"):
         assert os.path.exists(os.path.join(run_dir, f)), f
+    # the behaviour score is the D4RL-normalized mean return of the file's 6 episodes
+    from qgdp_jax.d4rl_io import load_d4rl
+    ds, ends = load_d4rl(hopper_fixture)
+    want = envs.normalized_score("hopper", episode_returns(np.asarray(ds.rewards), ends).mean(),
+                                 "d4rl")
+    assert summary["behaviour_score"] == pytest.approx(want)
+    # the light export holds the run's files and no checkpoint
+    names = tarfile.open(tar).getnames()
+    assert "hopper-medium/q/tiny-seeds2/grid/grid.json" in names
+    assert not any("checkpoints" in n for n in names)
+    # a finished run is skipped; the report averages each seed's own oracle pair
+    assert suite.main(argv) == 0
+    assert suite.main(["report", "--root", root, "--out", str(tmp_path / "t.md")]) == 0
+    row, = report.collect(root)
+    per = [p["full_grid"]["oracle"]["mean"] for p in grid["per_seed"]]
+    assert row["oracle"] == pytest.approx((np.mean(per), np.std(per), 2))
+    text = open(tmp_path / "t.md").read()
+    assert "| hopper-medium | " in text and "85.7" in text  # paper Table 1, qGDP-Q hopper-medium
+    assert suite.main(["run", "--tasks", "hopper-mediocre", "--root", root]) == 2
 
 
 def test_chunked_driver_equals_make_train(tmp_path):

@@ -1,0 +1,127 @@
+"""Run the paper's locomotion suite (tasks x variants, seeds together) and tabulate it.
+
+    python -m experiments.suite run [--tasks table1|T1,T2] [--variants q,geq] [--seeds 3]
+        [--profile paper] [--root runs/suite] [--export OUT.tar.gz] [--wall-budget SECONDS]
+    python -m experiments.suite report [--root runs/suite] [--out docs/results/locomotion_table.md]
+
+``run`` calls ``experiments.train`` once per (task, variant) with the run folder
+ROOT/TASK/VARIANT/PROFILE-seedsN, so an interrupted suite resumes where it stopped and finished
+runs are skipped. ``--export`` packs the light files of every finished run (no checkpoints)
+into one tar.gz after each run, so a GPU call that is cut still returns what finished.
+``--wall-budget`` starts no new run after that many seconds. ``report`` writes the Table 1 and
+Table 4 analogs (``qgdp_jax.report``) with the paper's numbers beside them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tarfile
+import time
+
+LIGHT = ("summary.json", "config.json", "metrics.jsonl", "report.md", "losses.png",
+         "grid/grid.json", "grid/heatmap.png", "grid/score_vs_q.png")
+# the paper's tables (copied from the project's reference folder into the package)
+PAPER = os.path.join(os.path.dirname(__import__("qgdp_jax").__file__), "assets",
+                     "paper_results.json")
+
+
+def _tasks(spec: str) -> list[str]:
+    from qgdp_jax.report import TABLE1_TASKS
+    return list(TABLE1_TASKS) if spec == "table1" else [t for t in spec.split(",") if t]
+
+
+def _export(root: str, path: str) -> None:
+    tmp = path + ".tmp"
+    with tarfile.open(tmp, "w:gz") as tar:
+        for dirpath, _, files in os.walk(root):
+            if "summary.json" not in files:
+                continue
+            for name in LIGHT:
+                f = os.path.join(dirpath, name)
+                if os.path.exists(f):
+                    tar.add(f, arcname=os.path.relpath(f, root))
+    os.replace(tmp, path)
+
+
+def run(a) -> int:
+    from experiments import train
+    from qgdp_jax import envs
+    tasks = _tasks(a.tasks)
+    for t in tasks:
+        envs.parse_task(t)  # every name checked before anything runs
+    t0 = time.time()
+    for task in tasks:
+        for variant in a.variants.split(","):
+            run_dir = os.path.join(a.root, task, variant, f"{a.profile}-seeds{a.seeds}")
+            if os.path.exists(os.path.join(run_dir, "summary.json")):
+                print(f"[suite] {task} {variant}: done, skipped", flush=True)
+                continue
+            if a.wall_budget and time.time() - t0 > a.wall_budget:
+                print(f"[suite] wall budget {a.wall_budget:.0f} s spent; stopping before "
+                      f"{task} {variant}", flush=True)
+                return 0
+            argv = ["--task", task, "--variant", variant, "--seeds", str(a.seeds),
+                    "--profile", a.profile, "--run-dir", run_dir] + a.train_args
+            print(f"[suite] {task} {variant}: python -m experiments.train {' '.join(argv)}",
+                  flush=True)
+            rc = train.main(argv)
+            if rc:
+                print(f"[suite] {task} {variant} failed (exit {rc})", file=sys.stderr)
+                return rc
+            if a.export:
+                _export(a.root, a.export)
+    return 0
+
+
+def report(a) -> int:
+    from qgdp_jax import report as rp
+    rows = rp.collect(a.root)
+    if not rows:
+        print(f"error: no finished runs under {a.root}", file=sys.stderr)
+        return 2
+    paper = {}
+    if os.path.exists(a.paper):
+        with open(a.paper) as f:
+            paper = json.load(f)
+    text = ("## Table 1 analog (normalized score, oracle / held-out pair per seed, mean ± std "
+            "over seeds; seeds in brackets)\n\n" + rp.table1(rows, paper.get("table1_diffusion_methods"))
+            + "\n\n## Table 4 analog (runtime)\n\n" + rp.runtime(rows, paper.get("table4_runtime"))
+            + "\n")
+    with open(os.path.join(a.root, "rows.json"), "w") as f:
+        json.dump(rows, f, indent=1)
+    if a.out:
+        with open(a.out, "w") as f:
+            f.write(text)
+    print(text)
+    return 0
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m experiments.suite", description=__doc__.split("\n")[0])
+    sub = p.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("run")
+    r.add_argument("--tasks", default="table1", help="'table1' (the 9 tasks) or a comma list")
+    r.add_argument("--variants", default="q,geq")
+    r.add_argument("--seeds", type=int, default=3)
+    r.add_argument("--profile", default="paper")
+    r.add_argument("--root", default="runs/suite")
+    r.add_argument("--export", default=None, help="tar.gz of the finished runs' light files")
+    r.add_argument("--wall-budget", type=float, default=None)
+    r.add_argument("train_args", nargs="*", help="passed on to experiments.train (after --)")
+    q = sub.add_parser("report")
+    q.add_argument("--root", default="runs/suite")
+    q.add_argument("--out", default=None)
+    q.add_argument("--paper", default=PAPER)
+    a = p.parse_args(argv)
+    try:
+        return run(a) if a.cmd == "run" else report(a)
+    except ValueError as e:  # EnvError (unknown task) is a ValueError
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

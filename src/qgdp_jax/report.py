@@ -1,0 +1,140 @@
+"""Tables of finished runs: the Table 1 / Table 3 / Table 4 analogs from run folders.
+
+A run folder is what ``experiments.train`` writes (``summary.json`` with the grid evaluation's
+``grid.json`` inside). ``collect`` reads many of them, ``table1`` / ``runtime`` format markdown.
+Scores are per seed first (each seed's oracle / held-out pair), then mean ± std over seeds, as
+the paper reports them.
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+import os
+
+import numpy as np
+
+TABLE1_TASKS = tuple(f"{e}-{k}" for k in ("medium", "medium-replay", "medium-expert")
+                     for e in ("halfcheetah", "hopper", "walker2d"))
+VARIANTS = ("q", "geq")
+
+
+def collect(root: str) -> list[dict]:
+    """One row per ``summary.json`` under ``root`` (any depth) that has a grid evaluation."""
+    rows = []
+    for path in sorted(glob.glob(os.path.join(root, "**", "summary.json"), recursive=True)):
+        with open(path) as f:
+            s = json.load(f)
+        if "grid" not in s:
+            continue
+        rows.append(run_row(s, os.path.dirname(path)))
+    return rows
+
+
+def _seed_stats(per_seed: list, grid: str, which: str) -> tuple[float, float, int] | None:
+    vals = [p[grid][which]["mean"] for p in per_seed
+            if p.get(grid) and p[grid].get(which) is not None]
+    if not vals:
+        return None
+    return float(np.mean(vals)), float(np.std(vals)), len(vals)
+
+
+def run_row(summary: dict, run_dir: str = "") -> dict:
+    """Per-seed selections of one run reduced to mean/std over seeds, plus its timings."""
+    g = summary["grid"]
+    per = g["per_seed"]
+    cfg = summary.get("config", {})
+    return dict(
+        task=summary["task"], variant=summary["variant"], profile=summary["profile"],
+        seeds=summary["seeds"], run_dir=run_dir,
+        oracle=_seed_stats(per, "full_grid", "oracle"),
+        held_out=_seed_stats(per, "full_grid", "held_out"),
+        small_oracle=_seed_stats(per, "small_grid_table3", "oracle"),
+        small_held_out=_seed_stats(per, "small_grid_table3", "held_out"),
+        oracle_pairs=[(p["full_grid"]["oracle"]["q"], p["full_grid"]["oracle"]["guidance"])
+                      for p in per],
+        behaviour_score=summary.get("behaviour_score"),
+        devices=g.get("devices"), device_kind=summary.get("device_kind"),
+        critic_s=summary["phase_seconds"].get("critic"),
+        actor_s=summary["phase_seconds"].get("actor"),
+        eval_s=summary.get("eval_seconds"), eval_run_s=float(np.sum(g.get("run_s", [0.0]))),
+        eval_compile_s=g.get("compile_s"), data_s=summary.get("data_seconds"),
+        total_s=summary.get("total_seconds"),
+        critic_steps=cfg.get("critic_steps"), actor_steps=cfg.get("actor_steps"),
+        grid_pairs=len(g["pairs"]), episodes=g["episodes"],
+        resumed=summary.get("resumed_from_dispatch") is not None)
+
+
+def _fmt(x: tuple | None) -> str:
+    return "–" if x is None else f"{x[0]:.1f} ± {x[1]:.1f}"
+
+
+def table1(rows: list[dict], paper: dict | None = None,
+           tasks: tuple = TABLE1_TASKS) -> str:
+    """Markdown: per task, behaviour score, qGDP-Q / -GeQ oracle and held-out (mean ± std over
+    seeds, seeds in brackets), the Table 3 small-grid oracle, and the paper's Table 1 numbers."""
+    by = {(r["task"], r["variant"]): r for r in rows}
+    cols = paper["columns"] if paper else []
+    head = ("| task | behaviour | qGDP-Q oracle | qGDP-Q held-out | qGDP-Q small grid | "
+            "qGDP-GeQ oracle | qGDP-GeQ held-out | qGDP-GeQ small grid | paper qGDP-Q | "
+            "paper qGDP-GeQ |")
+    out = [head, "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    totals = {v: [] for v in VARIANTS}
+    for t in tasks:
+        cells, beh = [], None
+        for v in VARIANTS:
+            r = by.get((t, v))
+            if r is None:
+                cells += ["not run"] * 3
+                totals[v].append(None)
+                continue
+            beh = r["behaviour_score"] if beh is None else beh
+            n = f" ({r['seeds']})"
+            cells += [_fmt(r["oracle"]) + n, _fmt(r["held_out"]), _fmt(r["small_oracle"])]
+            totals[v].append(r["oracle"][0] if r["oracle"] else None)
+        pq = pg = "–"
+        if paper and f"{t}-v2" in paper:
+            vals = paper[f"{t}-v2"]
+            pq, pg = (f"{vals[cols.index(c)]:.1f}" for c in ("qGDP-Q", "qGDP-GeQ"))
+        b = "–" if beh is None else f"{beh:.1f}"
+        out.append(f"| {t} | {b} | " + " | ".join(cells) + f" | {pq} | {pg} |")
+    tot = []
+    for v in VARIANTS:
+        vals = totals[v]
+        tot.append(f"{sum(vals):.1f}" if vals and all(x is not None for x in vals) else "–")
+    if paper and "locomotion-v2 total" in paper:
+        pt = paper["locomotion-v2 total"]
+        ptq, ptg = (f"{pt[cols.index(c)]:.1f}" for c in ("qGDP-Q", "qGDP-GeQ"))
+    else:
+        ptq = ptg = "–"
+    out.append(f"| total (oracle) | | {tot[0]} | | | {tot[1]} | | | {ptq} | {ptg} |")
+    return "\n".join(out)
+
+
+def runtime(rows: list[dict], paper_rt: dict | None = None) -> str:
+    """Markdown: measured ms per critic / actor step (all seeds of a run step together, so per
+    seed is that divided by the number of seeds), grid-evaluation seconds, total per run."""
+    out = ["| task | variant | seeds | device | critic ms/step | actor ms/step | grid eval s "
+           "(run + compile) | total s per run | total s per seed |",
+           "|---|---|---:|---|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        if r["resumed"] or not r["critic_steps"]:
+            continue  # a resumed run's phase times cover only part of the run
+        c = 1e3 * r["critic_s"] / r["critic_steps"]
+        a = 1e3 * r["actor_s"] / r["actor_steps"]
+        dev = r.get("device_kind") or ",".join(r["devices"] or [])
+        tot = r["total_s"]
+        per_run = "–" if tot is None else f"{tot:.0f}"
+        per_seed = "–" if tot is None else f"{tot / r['seeds']:.0f}"
+        out.append(f"| {r['task']} | {r['variant']} | {r['seeds']} | {dev} | {c:.3f} | {a:.3f} | "
+                   f"{r['eval_run_s']:.1f} + {r['eval_compile_s'] or 0:.1f} | {per_run} | "
+                   f"{per_seed} |")
+    if paper_rt and "qGDP" in paper_rt:
+        p = paper_rt["qGDP"]
+        out += ["", f"Paper (Table 4, qGDP, hardware not stated): critic {p['critic_ms']} ms x "
+                    f"{p['critic_steps']:.0e} steps, actor {p['actor_ms']} ms x "
+                    f"{p['actor_steps']:.0e}, sampling {p['sampling_s']} s x "
+                    f"{p['sampling_calls']} calls, total {p['total_h']} h per task and seed. "
+                    "Here the phase times include compilation, and all seeds of a run step "
+                    "together (vmap)."]
+    return "\n".join(out)
