@@ -82,8 +82,9 @@ def main(argv=None) -> int:
     b.add_argument("task")
     b.add_argument("--force", action="store_true")
     for q in (b, i):
-        q.add_argument("--num-envs", type=int, default=100,
-                       help="parallel envs for random/medium/expert (medium-replay: the run's)")
+        q.add_argument("--num-envs", type=int, default=None,
+                       help="parallel envs for random/medium/expert (default: 1000 on a GPU, "
+                            "100 on CPU; medium-replay: the SAC run's)")
         q.add_argument("--transitions", type=int, default=1_000_000,
                        help="size of random/medium/expert (the protocol's 1M by default)")
     i.add_argument("task", nargs="*", help="one or more tasks")

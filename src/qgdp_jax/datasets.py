@@ -10,13 +10,15 @@ Tasks ``{hopper,walker2d,halfcheetah}-{random,medium,medium-replay,medium-expert
   ``snap_steps[0]`` uniform-random steps, then snapshot i's policy for
   ``snap_steps[i+1] - snap_steps[i]`` steps (i < medium_index), on the training run's
   ``num_envs`` parallel envs whose episodes continue across segments. Training updated the
-  policy every iteration; here it changes once per snapshot interval (``--snapshot-every``
-  40k steps, rounded up to whole 6,400-step chunks: 44,800 in the committed runs).
+  policy every iteration; here it changes once per snapshot interval (``--snapshot-every``:
+  6,400 env steps for hopper, 12,800 for walker2d and halfcheetah in the committed runs).
 
-Rollouts are ``jit(lax.scan)`` over ``vmap``-ed envs (1M sets: 100 parallel envs x 10,000
-steps), finished envs reset in place. Transitions are stored env-major so episodes are
-contiguous; the unfinished episode at the end of each parallel stream is flagged as a timeout
-(``stats`` reports complete episodes separately).
+Rollouts are ``jit(lax.scan)`` over ``vmap``-ed envs (1M sets: ``default_num_envs()`` parallel
+streams, 1000 x 1000 steps on a GPU, where fewer sequential steps is what makes generation
+fast, 100 x 10,000 on CPU), finished envs reset in place; the file records its ``num_envs``.
+Transitions are stored env-major so episodes are contiguous; the unfinished episode at the
+end of each parallel stream is flagged as a timeout (``stats`` reports complete episodes
+separately).
 
 Storage: the D4RL hdf5 schema (observations, actions, rewards, next_observations, terminals,
 timeouts; readable by ``d4rl_io.load_d4rl``) at ``$QGDP_DATA_DIR`` (default
@@ -52,6 +54,14 @@ class DatasetIntegrityError(DataError):
 
 def data_dir(path: str | None = None) -> str:
     return path or os.environ.get("QGDP_DATA_DIR", os.path.expanduser("~/.cache/qgdp_jax"))
+
+
+def default_num_envs() -> int:
+    """Parallel envs for random/medium/expert: 1000 (x 1000 steps) on an accelerator, where a
+    step of 1000 envs costs about one of 1; 100 (x 10,000 steps) on CPU, where large batches
+    ran slower per env step (hopper: ~1.9k vs 5-6k steps/s on this project's 2-core machine)."""
+    import jax
+    return 100 if jax.default_backend() == "cpu" else 1000
 
 
 def dataset_path(task: str, seed: int = 0, root: str | None = None) -> str:
@@ -198,7 +208,7 @@ def _plan(env_name: str, kind: str, beh: dict | None, transitions: int, num_envs
 
 
 def build(task: str, seed: int = 0, root: str | None = None, *, force: bool = False,
-          transitions: int = 1_000_000, num_envs: int = 100,
+          transitions: int = 1_000_000, num_envs: int | None = None,
           episode_length: int = envs.EPISODE_LENGTH, assets: str | None = None,
           verbose: bool = False) -> str:
     """Generate ``task`` into the cache (unless present) and return its path."""
@@ -219,6 +229,7 @@ def build(task: str, seed: int = 0, root: str | None = None, *, force: bool = Fa
                                   generator_version=GENERATOR_VERSION, seconds=0.0,
                                   device=str(jax.devices()[0])))
         return path
+    num_envs = default_num_envs() if num_envs is None else num_envs
     if transitions % num_envs:
         raise DataError(f"transitions {transitions} must be a multiple of num_envs {num_envs}")
     beh = None if kind == "random" else load_behaviour(env_name, assets)
