@@ -207,7 +207,7 @@ def write_references(assets: str = "src/qgdp_jax/assets") -> dict:
 
 def plot_curves(assets: str = "src/qgdp_jax/assets/behaviour",
                 out: str = "docs/results/behaviour/training_curves.png") -> str:
-    """Return vs env steps of every ENV_curve.json (32-episode evals of the float16 snapshots,
+    """Return vs env steps of every ENV_curve.json (batched evals of the float16 snapshots,
     and the mean return of training episodes finished since the previous snapshot)."""
     import matplotlib
     matplotlib.use("Agg")
@@ -219,17 +219,19 @@ def plot_curves(assets: str = "src/qgdp_jax/assets/behaviour",
             d = json.load(f)
         c = d["curve"]
         x = [r["env_steps"] for r in c]
-        ax.plot(x, [r["eval_return"] for r in c], "o-", label="snapshot eval (32 ep)")
+        ax.plot(x, [r["eval_return"] for r in c], "o-",
+                label=f"snapshot eval ({d.get('eval_episodes', 32)} ep)")
         tr = [r["train_return"] if r.get("train_episodes", 1) > 0 else float("nan") for r in c]
         ax.plot(x, tr, "s--", label="training episodes (none finished = gap)")
         if d.get("medium_index") is not None and d["medium_index"] >= 0:
             m = d["medium_index"]
             ax.plot([x[m]], [c[m]["eval_return"]], "r*", ms=14, label="medium snapshot")
-        ax.set_title(f"{e}: {d.get('train_wall_s', float('nan')):.0f} s SAC on GPU")
+        ax.set_title(f"{e}: {d.get('train_wall_s', float('nan')):.0f} s SAC on an H200")
         ax.set_xlabel("env steps")
         ax.set_ylabel("episode return (MJX)")
         ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=7)
+    for ax in axes[0]:
+        ax.legend(fontsize=7)
     fig.tight_layout()
     os.makedirs(os.path.dirname(out), exist_ok=True)
     fig.savefig(out, dpi=110)
