@@ -181,6 +181,8 @@ def run(args) -> dict:
 def _write_report(run_dir, s, cfg) -> None:
     lines = [f"# qGDP-{s['variant'].upper()} on {s['task']} ({s['profile']} profile)", "",
              f"- dataset: {s['dataset']}, {s['transitions']} transitions",
+             f"- behaviour (the dataset's own normalized score): "
+             f"{'n/a' if s.get('behaviour_score') is None else format(s['behaviour_score'], '.1f')}",
              f"- seeds: {s['seeds']} (base seed {s['seed']}), trained together with vmap",
              f"- critic phase: {cfg.critic_steps} steps, actor phase: {cfg.actor_steps} steps, "
              f"batch {cfg.batch_size}, N = {cfg.num_quantiles} quantiles",
