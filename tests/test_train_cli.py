@@ -28,6 +28,15 @@ def hopper_fixture(tmp_path_factory):
     return path
 
 
+def _bandit_dataset(seed):
+    """128 random transitions (obs 3, action 2), reward = sum of the action."""
+    rng = np.random.default_rng(seed)
+    n = 128
+    obs = rng.normal(size=(n, 3))
+    act = rng.uniform(-1, 1, (n, 2))
+    return make_dataset(obs, act, act.sum(-1), obs, np.zeros(n))
+
+
 def _rows(run_dir):
     with open(os.path.join(run_dir, "metrics.jsonl")) as f:
         return [json.loads(line) for line in f]
@@ -80,11 +89,7 @@ def test_unwritable_output_dir(hopper_fixture, tmp_path, capsys):
 
 
 def test_nan_loss_stops_and_keeps_earlier_checkpoints(tmp_path):
-    rng = np.random.default_rng(0)
-    n = 128
-    obs = rng.normal(size=(n, 3))
-    act = rng.uniform(-1, 1, (n, 2))
-    good = make_dataset(obs, act, act.sum(-1), obs, np.zeros(n))
+    good = _bandit_dataset(0)
     cfg = QGDPConfig(hidden_dim=16, batch_size=32, critic_steps=40, actor_steps=0,
                      steps_per_dispatch=10, num_quantiles=3)
     kw = dict(num_seeds=1, seed=0, checkpoint_dir=str(tmp_path / "ck"), checkpoint_every=1,
@@ -92,7 +97,7 @@ def test_nan_loss_stops_and_keeps_earlier_checkpoints(tmp_path):
     training.train_seeds(cfg, good, stop_after=2, **kw)
     assert checkpoint.latest_step(kw["checkpoint_dir"]) == 2
     # rewards near float32 max: the squared TD error overflows to inf in the next dispatch
-    bad = good.replace(rewards=jnp.full((n,), 3e38, jnp.float32))
+    bad = good.replace(rewards=jnp.full((good.size,), 3e38, jnp.float32))
     with pytest.raises(training.TrainingError, match="non-finite"):
         training.train_seeds(cfg, bad, **kw)
     assert checkpoint.latest_step(kw["checkpoint_dir"]) == 2
@@ -145,11 +150,7 @@ def test_suite_end_to_end_with_grid_eval_on_real_data_format(hopper_fixture, tmp
 def test_chunked_driver_equals_make_train(tmp_path):
     """The driver's dispatches (checkpoints, progress) compute what jax.vmap(make_train) does."""
     from qgdp_jax import make_train
-    rng = np.random.default_rng(1)
-    n = 128
-    obs = rng.normal(size=(n, 3))
-    act = rng.uniform(-1, 1, (n, 2))
-    ds = make_dataset(obs, act, act.sum(-1), obs, np.zeros(n))
+    ds = _bandit_dataset(1)
     cfg = QGDPConfig(hidden_dim=16, batch_size=32, critic_steps=25, actor_steps=15,
                      steps_per_dispatch=10, num_quantiles=3)  # full chunks and a remainder
     res = training.train_seeds(cfg, ds, num_seeds=2, seed=7, checkpoint_dir=str(tmp_path / "ck"),
