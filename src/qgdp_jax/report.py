@@ -66,7 +66,10 @@ def run_row(summary: dict, run_dir: str = "") -> dict:
 
 
 def _fmt(x: tuple | None) -> str:
-    return "–" if x is None else f"{x[0]:.1f} ± {x[1]:.1f}"
+    """mean ± std over seeds; the mean alone for one seed (a std of one value says nothing)."""
+    if x is None:
+        return "–"
+    return f"{x[0]:.1f}" if x[2] == 1 else f"{x[0]:.1f} ± {x[1]:.1f}"
 
 
 def table1(rows: list[dict], paper: dict | None = None,
