@@ -77,6 +77,15 @@ def test_build_load_verify_and_determinism(tmp_path, assets):
     with pytest.raises(datasets.DatasetIntegrityError, match="transitions"):
         datasets.load_arrays(f"{ENV}-medium", 0, root, assets=assets,
                              **dict(KW, transitions=400))
+    # a cache built from another (say, an older release's) artefact is refused with the command
+    # that rebuilds it
+    other = tmp_path / "other_assets"
+    other.mkdir()
+    z = dict(np.load(os.path.join(assets, f"{ENV}_policies.npz")))
+    z["snap_eval"] = z["snap_eval"] + 1.0
+    np.savez_compressed(other / f"{ENV}_policies.npz", **z)
+    with pytest.raises(datasets.DatasetIntegrityError, match=f"build {ENV}-medium --force"):
+        datasets.load_arrays(f"{ENV}-medium", 0, root, assets=str(other), **KW)
 
 
 def test_cli_errors_are_one_line(tmp_path, capsys, monkeypatch):

@@ -301,7 +301,8 @@ def load_arrays(task: str, seed: int = 0, root: str | None = None, *, build_miss
     beh = None if kind == "random" else load_behaviour(env_name, build_kw.get("assets"))
     if beh is not None and stored != beh["sha256"]:
         raise DatasetIntegrityError(f"{path} was generated from another behaviour artefact "
-                                    f"than {beh['path']}; rebuild with --force")
+                                    f"than {beh['path']} (an older release?); rebuild it with "
+                                    f"`python -m experiments.datasets build {task} --force`")
     n = build_kw.get("transitions", 1_000_000)
     want = {"random": n, "medium": n, "expert": n, "medium-expert": 2 * n,
             "medium-replay": int(beh["snap_steps"][beh["medium_index"]]) if beh else None}[kind]
