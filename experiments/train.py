@@ -52,39 +52,37 @@ def _parse_override(items, cfg_fields):
 
 
 def _load_data(args, env_name):
-    """(Dataset, episode_ends, source description, eval backend)."""
-    from qgdp_jax import d4rl_io, datasets
+    """(Dataset, episode_ends, source description, eval backend, behaviour score).
+
+    The behaviour score is the normalized mean return of the dataset's episodes; for generated
+    data the complete episodes only, as ``experiments.datasets info`` reports it (computed from
+    the arrays already read, so the file is read and hashed once)."""
+    import numpy as np
+
+    from qgdp_jax import d4rl_io, datasets, envs
+    from qgdp_jax.data import episode_returns
     from qgdp_jax.evaluation import eval_env_dims
 
     if args.dataset == "generated":
-        ds, ends = datasets.load(args.task, seed=args.data_seed)
-        return ds, ends, f"generated MJX-D4RL dataset (seed {args.data_seed})", "brax"
+        raw = datasets.load_arrays(args.task, seed=args.data_seed)
+        ds, ends = datasets.from_arrays(args.task, raw)
+        return (ds, ends, f"generated MJX-D4RL dataset (seed {args.data_seed})", "brax",
+                datasets.stats(args.task, raw)["normalized_score"])
     # Real (Gymnasium-MuJoCo) data: evaluated in the MJX port of Gymnasium v5, whose dims it must have.
     obs_dim, action_dim = eval_env_dims(env_name, "gym")
     if args.dataset.startswith("minari:"):
         ds, ends = d4rl_io.load_minari(args.dataset[len("minari:"):], obs_dim=obs_dim,
                                        action_dim=action_dim)
-        return ds, ends, args.dataset, "gym"
-    ds, ends = d4rl_io.load_d4rl(args.dataset, obs_dim=obs_dim, action_dim=action_dim)
-    return ds, ends, f"D4RL hdf5 {args.dataset}", "gym"
-
-
-def _behaviour_score(args, env_name, ds, ends, backend) -> float | None:
-    """Normalized mean return of the dataset's episodes (the behaviour policy's score); for
-    generated data the complete episodes only, as ``experiments.datasets info`` reports it."""
-    import numpy as np
-
-    from qgdp_jax import datasets, envs
-    from qgdp_jax.data import episode_returns
+        source = args.dataset
+    else:
+        ds, ends = d4rl_io.load_d4rl(args.dataset, obs_dim=obs_dim, action_dim=action_dim)
+        source = f"D4RL hdf5 {args.dataset}"
     try:
-        if args.dataset == "generated":
-            return datasets.info(args.task, seed=args.data_seed,
-                                 build_missing=False)["normalized_score"]
         ret = episode_returns(np.asarray(ds.rewards), ends)
-        return float(envs.normalized_score(env_name, ret.mean(),
-                                           "mjx" if backend == "brax" else "d4rl"))
+        behaviour = float(envs.normalized_score(env_name, ret.mean(), "d4rl"))
     except (envs.EnvError, ValueError):
-        return None  # no reference scores for this env
+        behaviour = None  # no reference scores for this env
+    return ds, ends, source, "gym", behaviour
 
 
 def _device_kind() -> str:
@@ -121,9 +119,8 @@ def run(args) -> dict:
                    "config": cfg.to_dict()}, f, indent=2)
 
     t0 = time.perf_counter()
-    ds, ends, source, backend = _load_data(args, env_name)
+    ds, ends, source, backend, behaviour = _load_data(args, env_name)
     convention = "antmaze" if env_name.startswith("antmaze") else "locomotion"
-    behaviour = _behaviour_score(args, env_name, ds, ends, backend)
     ds = normalize_rewards(ds, convention, ends)
     data_s = time.perf_counter() - t0
     print(f"data: {source}: {ds.size} transitions, obs {ds.obs_dim}, action {ds.action_dim} "

@@ -315,8 +315,13 @@ def load_arrays(task: str, seed: int = 0, root: str | None = None, *, build_miss
 
 def load(task: str, seed: int = 0, root: str | None = None, **kw) -> tuple[Dataset, np.ndarray]:
     """``(Dataset, episode_ends)`` of a generated task, built and cached on first use."""
+    return from_arrays(task, load_arrays(task, seed, root, **kw))
+
+
+def from_arrays(task: str, raw: dict) -> tuple[Dataset, np.ndarray]:
+    """``(Dataset, episode_ends)`` of raw D4RL-schema arrays of ``task`` (``load_arrays``)."""
     from qgdp_jax.d4rl_io import d4rl_transitions
-    arrays, ends = d4rl_transitions(load_arrays(task, seed, root, **kw))
+    arrays, ends = d4rl_transitions(raw)
     env_name, _ = envs.parse_task(task)
     spec = envs.env_spec(env_name)
     return make_dataset(**arrays, obs_dim=spec.obs_dim, action_dim=spec.action_dim), ends
