@@ -1,12 +1,18 @@
 """Run the paper's locomotion suite (tasks x variants, seeds together) and tabulate it.
 
     python -m experiments.suite run [--tasks table1|T1,T2] [--variants q,geq] [--seeds 3]
-        [--profile paper] [--root runs/suite] [--export OUT.tar.gz] [--wall-budget SECONDS]
-    python -m experiments.suite report [--root runs/suite] [--out docs/results/locomotion_table.md]
+        [--seed-runs 0,1,2] [--profile paper] [--root runs/suite] [--export OUT.tar.gz]
+        [--wall-budget SECONDS]
+    python -m experiments.suite report [--root runs/suite] [--profile paper]
+        [--out docs/results/locomotion_table.md]
 
 ``run`` calls ``experiments.train`` once per (task, variant) with the run folder
-ROOT/TASK/VARIANT/PROFILE-seedsN, so an interrupted suite resumes where it stopped and finished
-runs are skipped. ``--export`` packs the light files of every finished run (no checkpoints)
+ROOT/TASK/VARIANT/PROFILE-seedsN (the N seeds vmapped in one program), or with ``--seed-runs``
+once per (task, variant, listed seed) as a 1-seed run in ROOT/TASK/VARIANT/PROFILE-seedS: on an
+H100 a paper-profile run takes ~5 min with one seed but ~10 min with three (the critic step
+does not stay launch-bound at 3 seeds), so one seed per GPU call is what fits the device's
+10-minute calls. ``report`` pools the seeds of all runs of a (task, variant). An interrupted
+suite resumes where it stopped and finished runs are skipped. ``--export`` packs the light files of every finished run (no checkpoints)
 into one tar.gz after each run, so a GPU call that is cut still returns what finished.
 ``--wall-budget`` starts no new run after that many seconds. ``report`` writes the Table 1 and
 Table 4 analogs (``qgdp_jax.report``) with the paper's numbers beside them.
@@ -53,43 +59,65 @@ def run(a) -> int:
     for t in tasks:
         envs.parse_task(t)  # every name checked before anything runs
     t0 = time.time()
+    if a.seed_runs is not None:
+        try:
+            seed_runs = [int(x) for x in a.seed_runs.split(",") if x != ""]
+        except ValueError:
+            seed_runs = []
+        if not seed_runs or min(seed_runs) < 0 or len(set(seed_runs)) < len(seed_runs):
+            print(f"error: --seed-runs wants distinct seeds >= 0 like 0,1,2, got {a.seed_runs!r}",
+                  file=sys.stderr)
+            return 2
+        # (folder, --seeds, --seed): one 1-seed run per listed seed
+        layouts = [(f"{a.profile}-seed{s}", 1, s) for s in seed_runs]
+    else:
+        layouts = [(f"{a.profile}-seeds{a.seeds}", a.seeds, 0)]
+    t0 = time.time()
     for task in tasks:
         for variant in a.variants.split(","):
-            run_dir = os.path.join(a.root, task, variant, f"{a.profile}-seeds{a.seeds}")
-            if os.path.exists(os.path.join(run_dir, "summary.json")):
-                print(f"[suite] {task} {variant}: done, skipped", flush=True)
-                continue
-            if a.wall_budget and time.time() - t0 > a.wall_budget:
-                print(f"[suite] wall budget {a.wall_budget:.0f} s spent; stopping before "
-                      f"{task} {variant}", flush=True)
-                return 0
-            argv = ["--task", task, "--variant", variant, "--seeds", str(a.seeds),
-                    "--profile", a.profile, "--run-dir", run_dir] + a.train_args
-            print(f"[suite] {task} {variant}: python -m experiments.train {' '.join(argv)}",
-                  flush=True)
-            rc = train.main(argv)
-            if rc:
-                print(f"[suite] {task} {variant} failed (exit {rc})", file=sys.stderr)
-                return rc
-            if a.export:
-                _export(a.root, a.export)
+            for folder, n_seeds, seed in layouts:
+                run_dir = os.path.join(a.root, task, variant, folder)
+                what = f"{task} {variant} {folder}"
+                if os.path.exists(os.path.join(run_dir, "summary.json")):
+                    print(f"[suite] {what}: done, skipped", flush=True)
+                    continue
+                if a.wall_budget and time.time() - t0 > a.wall_budget:
+                    print(f"[suite] wall budget {a.wall_budget:.0f} s spent; stopping before "
+                          f"{what}", flush=True)
+                    return 0
+                argv = ["--task", task, "--variant", variant, "--seeds", str(n_seeds),
+                        "--seed", str(seed), "--profile", a.profile,
+                        "--run-dir", run_dir] + a.train_args
+                print(f"[suite] {what}: python -m experiments.train {' '.join(argv)}", flush=True)
+                rc = train.main(argv)
+                if rc:
+                    print(f"[suite] {what} failed (exit {rc})", file=sys.stderr)
+                    return rc
+                if a.export:
+                    _export(a.root, a.export)
     return 0
 
 
 def report(a) -> int:
     from qgdp_jax import report as rp
-    rows = rp.collect(a.root)
+    rows = [r for r in rp.collect(a.root) if a.profile in (None, r["profile"])]
     if not rows:
-        print(f"error: no finished runs under {a.root}", file=sys.stderr)
+        print(f"error: no finished runs under {a.root}"
+              + (f" with profile {a.profile}" if a.profile else ""), file=sys.stderr)
         return 2
     paper = {}
     if os.path.exists(a.paper):
         with open(a.paper) as f:
             paper = json.load(f)
-    text = ("## Table 1 analog (normalized score, oracle / held-out pair per seed, mean ± std "
-            "over seeds; seeds in brackets)\n\n" + rp.table1(rows, paper.get("table1_diffusion_methods"))
-            + "\n\n## Table 4 analog (runtime)\n\n" + rp.runtime(rows, paper.get("table4_runtime"))
-            + "\n")
+    try:
+        text = ("## Table 1 analog (normalized score, oracle / held-out pair per seed, mean ± std "
+                "over seeds; seeds in brackets)\n\n"
+                + rp.table1(rows, paper.get("table1_diffusion_methods"))
+                + "\n\n## Table 4 analog (runtime)\n\n"
+                + rp.runtime(rows, paper.get("table4_runtime")) + "\n")
+    except ValueError as e:  # mixed profiles or datasets in one table
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     with open(os.path.join(a.root, "rows.json"), "w") as f:
         json.dump(rows, f, indent=1)
     if a.out:
@@ -105,7 +133,9 @@ def main(argv=None) -> int:
     r = sub.add_parser("run")
     r.add_argument("--tasks", default="table1", help="'table1' (the 9 tasks) or a comma list")
     r.add_argument("--variants", default="q,geq")
-    r.add_argument("--seeds", type=int, default=3)
+    r.add_argument("--seeds", type=int, default=3, help="seeds vmapped in one run")
+    r.add_argument("--seed-runs", default=None, metavar="S1,S2",
+                   help="instead: one 1-seed run per listed seed (PROFILE-seedS folders)")
     r.add_argument("--profile", default="paper")
     r.add_argument("--root", default="runs/suite")
     r.add_argument("--export", default=None, help="tar.gz of the finished runs' light files")
@@ -114,6 +144,7 @@ def main(argv=None) -> int:
     q = sub.add_parser("report")
     q.add_argument("--root", default="runs/suite")
     q.add_argument("--out", default=None)
+    q.add_argument("--profile", default=None, help="only runs of this profile")
     q.add_argument("--paper", default=PAPER)
     a = p.parse_args(argv)
     try:

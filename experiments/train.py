@@ -52,7 +52,7 @@ def _parse_override(items, cfg_fields):
 
 
 def _load_data(args, env_name):
-    """(Dataset, episode_ends, source description, eval backend, behaviour score).
+    """(Dataset, episode_ends, source description, eval backend, behaviour score, provenance).
 
     The behaviour score is the normalized mean return of the dataset's episodes; for generated
     data the complete episodes only, as ``experiments.datasets info`` reports it (computed from
@@ -67,7 +67,8 @@ def _load_data(args, env_name):
         raw = datasets.load_arrays(args.task, seed=args.data_seed)
         ds, ends = datasets.from_arrays(args.task, raw)
         return (ds, ends, f"generated MJX-D4RL dataset (seed {args.data_seed})", "brax",
-                datasets.stats(args.task, raw)["normalized_score"])
+                datasets.stats(args.task, raw)["normalized_score"],
+                datasets.provenance(args.task, args.data_seed))
     # Real (Gymnasium-MuJoCo) data: evaluated in the MJX port of Gymnasium v5, whose dims it must have.
     obs_dim, action_dim = eval_env_dims(env_name, "gym")
     if args.dataset.startswith("minari:"):
@@ -82,7 +83,7 @@ def _load_data(args, env_name):
         behaviour = float(envs.normalized_score(env_name, ret.mean(), "d4rl"))
     except (envs.EnvError, ValueError):
         behaviour = None  # no reference scores for this env
-    return ds, ends, source, "gym", behaviour
+    return ds, ends, source, "gym", behaviour, {}
 
 
 def _device_kind() -> str:
@@ -119,7 +120,7 @@ def run(args) -> dict:
                    "config": cfg.to_dict()}, f, indent=2)
 
     t0 = time.perf_counter()
-    ds, ends, source, backend, behaviour = _load_data(args, env_name)
+    ds, ends, source, backend, behaviour, provenance = _load_data(args, env_name)
     convention = "antmaze" if env_name.startswith("antmaze") else "locomotion"
     ds = normalize_rewards(ds, convention, ends)
     data_s = time.perf_counter() - t0
@@ -143,6 +144,7 @@ def run(args) -> dict:
                "phase_seconds": result.phase_seconds, "steps_per_second": result.steps_per_second,
                "resumed_from_dispatch": result.resumed_from,
                "config": cfg.to_dict(), "behaviour_score": behaviour, "data_seconds": data_s,
+               **{f"dataset_{k}": v for k, v in provenance.items()},
                "device_kind": _device_kind(),
                "final": {ph: {k: v for k, v in r.items() if k not in ("per_seed",)}
                          for ph in training.PHASES

@@ -50,6 +50,9 @@ def test_build_load_verify_and_determinism(tmp_path, assets):
     info = datasets.info(f"{ENV}-random", 0, root, assets=assets, **KW)
     assert info["complete_episodes"] == 6 and len(info["sha256"]) == 64
     digest = datasets.verify(path)
+    prov = datasets.provenance(f"{ENV}-random", 0, root)
+    assert prov["sha256"] == digest == info["sha256"] and prov["built_on"] == "cpu:0"
+    assert prov["build_seconds"] > 0
     # same seed -> identical bytes; another seed -> different data
     datasets.build(f"{ENV}-random", 0, root, assets=assets, force=True, **KW)
     assert datasets.verify(path) == digest

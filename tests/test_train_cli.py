@@ -145,6 +145,16 @@ def test_suite_end_to_end_with_grid_eval_on_real_data_format(hopper_fixture, tmp
     text = open(tmp_path / "t.md").read()
     assert "| hopper-medium | " in text and "85.7" in text  # paper Table 1, qGDP-Q hopper-medium
     assert suite.main(["run", "--tasks", "hopper-mediocre", "--root", root]) == 2
+    # one more seed as its own 1-seed run (one GPU call each): the report pools it with the two
+    run1 = argv[:5] + ["--seed-runs", "3"] + argv[7:]
+    assert suite.main(run1) == 0
+    one = json.load(open(os.path.join(root, "hopper-medium", "q", "tiny-seed3", "summary.json")))
+    assert (one["seeds"], one["seed"]) == (1, 3)
+    pooled, = report.merge_runs(report.collect(root))
+    per += [p["full_grid"]["oracle"]["mean"] for p in one["grid"]["per_seed"]]
+    assert pooled["seeds"] == 3 and pooled["oracle"] == pytest.approx((np.mean(per), np.std(per), 3))
+    assert suite.main(run1[:6] + ["1,1"] + run1[7:]) == 2
+    assert suite.main(["report", "--root", root, "--profile", "cpu"]) == 2
 
 
 def test_chunked_driver_equals_make_train(tmp_path):

@@ -355,6 +355,21 @@ def stats(task: str, raw: dict, episode_length: int = envs.EPISODE_LENGTH) -> di
     return out
 
 
+def provenance(task: str, seed: int = 0, root: str | None = None) -> dict:
+    """Which file a generated task is: its sha256 (from the sidecar that ``load_arrays`` has
+    checked; not re-hashed), and the device and seconds of its build. A CPU build and a GPU
+    build of one task differ (1M sets: 100 vs 1000 streams; float rounding in the physics), so
+    results name the file they trained on."""
+    path = dataset_path(task, seed, root)
+    with open(path + ".sha256") as f:
+        out = {"sha256": f.read().split()[0]}
+    if os.path.exists(path + ".build.json"):
+        with open(path + ".build.json") as f:
+            b = json.load(f)
+        out.update(built_on=b.get("device"), build_seconds=b.get("seconds"))
+    return out
+
+
 def info(task: str, seed: int = 0, root: str | None = None, **kw) -> dict:
     path = dataset_path(task, seed, root)
     out = stats(task, load_arrays(task, seed, root, **kw),

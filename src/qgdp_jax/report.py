@@ -31,12 +31,24 @@ def collect(root: str) -> list[dict]:
     return rows
 
 
-def _seed_stats(per_seed: list, grid: str, which: str) -> tuple[float, float, int] | None:
-    vals = [p[grid][which]["mean"] for p in per_seed
+SCORES = {"oracle": ("full_grid", "oracle"), "held_out": ("full_grid", "held_out"),
+          "small_oracle": ("small_grid_table3", "oracle"),
+          "small_held_out": ("small_grid_table3", "held_out")}
+
+
+def _seed_values(per_seed: list, grid: str, which: str) -> list[float]:
+    return [p[grid][which]["mean"] for p in per_seed
             if p.get(grid) and p[grid].get(which) is not None]
+
+
+def _stats(vals: list[float]) -> tuple[float, float, int] | None:
     if not vals:
         return None
     return float(np.mean(vals)), float(np.std(vals)), len(vals)
+
+
+def _seed_stats(per_seed: list, grid: str, which: str) -> tuple[float, float, int] | None:
+    return _stats(_seed_values(per_seed, grid, which))
 
 
 def run_row(summary: dict, run_dir: str = "") -> dict:
@@ -46,11 +58,10 @@ def run_row(summary: dict, run_dir: str = "") -> dict:
     cfg = summary.get("config", {})
     return dict(
         task=summary["task"], variant=summary["variant"], profile=summary["profile"],
-        seeds=summary["seeds"], run_dir=run_dir,
-        oracle=_seed_stats(per, "full_grid", "oracle"),
-        held_out=_seed_stats(per, "full_grid", "held_out"),
-        small_oracle=_seed_stats(per, "small_grid_table3", "oracle"),
-        small_held_out=_seed_stats(per, "small_grid_table3", "held_out"),
+        seeds=summary["seeds"], seed=summary.get("seed"), run_dir=run_dir,
+        **{k: _seed_stats(per, *src) for k, src in SCORES.items()},
+        seed_scores={k: _seed_values(per, *src) for k, src in SCORES.items()},
+        dataset_sha256=summary.get("dataset_sha256"),
         oracle_pairs=[(p["full_grid"]["oracle"]["q"], p["full_grid"]["oracle"]["guidance"])
                       for p in per],
         behaviour_score=summary.get("behaviour_score"),
@@ -65,6 +76,38 @@ def run_row(summary: dict, run_dir: str = "") -> dict:
         resumed=summary.get("resumed_from_dispatch") is not None)
 
 
+def merge_runs(rows: list[dict]) -> list[dict]:
+    """One row per (task, variant, profile): the seeds of every run of it pooled (e.g. one
+    1-seed run per GPU call, ``experiments.suite run --seed-runs 0,1,2``), mean ± std over all.
+
+    Runs of one group must have trained on the same data: ValueError if their dataset sha256s
+    (or, where a summary predates them, their behaviour scores) differ, since a CPU-built and a
+    GPU-built dataset of one task are different files."""
+    groups: dict = {}
+    for r in rows:
+        groups.setdefault((r["task"], r["variant"], r["profile"]), []).append(r)
+    out = []
+    for (task, variant, profile), rs in groups.items():
+        if len(rs) == 1:
+            out.append(dict(rs[0], runs=1))
+            continue
+        shas = {r.get("dataset_sha256") for r in rs} - {None}
+        behs = {None if r["behaviour_score"] is None else round(r["behaviour_score"], 6)
+                for r in rs}
+        if len(shas) > 1 or (not shas and len(behs) > 1):
+            raise ValueError(f"runs of {task} {variant} ({profile}) used different datasets "
+                             f"({', '.join(r['run_dir'] for r in rs)}); report them separately")
+        seed_ids = [(r.get("seed"), r["seeds"]) for r in rs]
+        if len(set(seed_ids)) < len(seed_ids):
+            raise ValueError(f"runs of {task} {variant} ({profile}) repeat a seed: {seed_ids}")
+        pooled = {k: [v for r in rs for v in r["seed_scores"][k]] for k in SCORES}
+        out.append(dict(rs[0], seeds=sum(r["seeds"] for r in rs), runs=len(rs),
+                        run_dir=",".join(r["run_dir"] for r in rs), seed_scores=pooled,
+                        oracle_pairs=[p for r in rs for p in r["oracle_pairs"]],
+                        **{k: _stats(v) for k, v in pooled.items()}))
+    return out
+
+
 def _fmt(x: tuple | None) -> str:
     """mean ± std over seeds; the mean alone for one seed (a std of one value says nothing)."""
     if x is None:
@@ -75,7 +118,12 @@ def _fmt(x: tuple | None) -> str:
 def table1(rows: list[dict], paper: dict | None = None,
            tasks: tuple = TABLE1_TASKS) -> str:
     """Markdown: per task, behaviour score, qGDP-Q / -GeQ oracle and held-out (mean ± std over
-    seeds, seeds in brackets), the Table 3 small-grid oracle, and the paper's Table 1 numbers."""
+    seeds, seeds in brackets), the Table 3 small-grid oracle, and the paper's Table 1 numbers.
+    Runs of one (task, variant) are pooled first (``merge_runs``); one profile per table."""
+    rows = merge_runs(rows)
+    profiles = {r["profile"] for r in rows}
+    if len(profiles) > 1:
+        raise ValueError(f"runs of several profiles ({', '.join(sorted(profiles))}) in one table")
     by = {(r["task"], r["variant"]): r for r in rows}
     cols = paper["columns"] if paper else []
     head = ("| task | behaviour | qGDP-Q oracle | qGDP-Q held-out | qGDP-Q small grid | "

@@ -1,0 +1,58 @@
+"""Pooling of runs into the Table 1 analog (qgdp_jax.report.merge_runs / table1)."""
+import numpy as np
+import pytest
+
+from qgdp_jax import report
+
+
+def _summary(task, seed, seeds, oracles, held, *, profile="paper", sha="a" * 64, beh=8.2):
+    sel = lambda m: {"q": 0.9, "guidance": 1.0, "mean": m, "std": 1.0, "episodes": 10}
+    per = [{"seed_index": i,
+            "full_grid": {"oracle": sel(o), "held_out": dict(sel(h), select_mean=o)},
+            "small_grid_table3": {"oracle": sel(o - 1.0), "held_out": dict(sel(h - 1.0),
+                                                                            select_mean=o)}}
+           for i, (o, h) in enumerate(zip(oracles, held))]
+    s = {"task": task, "variant": "q", "profile": profile, "seeds": seeds, "seed": seed,
+         "behaviour_score": beh, "phase_seconds": {"critic": 200.0, "actor": 80.0},
+         "config": {"critic_steps": 400_000, "actor_steps": 400_000}, "total_seconds": 300.0,
+         "eval_seconds": 30.0, "device_kind": "1x NVIDIA H100 80GB HBM3",
+         "grid": {"per_seed": per, "pairs": [0] * 70, "episodes": 10, "run_s": [13.0],
+                  "compile_s": 14.0}}
+    if sha is not None:
+        s["dataset_sha256"] = sha
+    return s
+
+
+def test_one_seed_runs_pool_into_one_row():
+    rows = [report.run_row(_summary("hopper-medium-replay", s, 1, [o], [h]), f"r{s}")
+            for s, o, h in ((0, 25.0, 23.0), (1, 31.0, 20.0), (2, 16.0, 11.0))]
+    row, = report.merge_runs(rows)
+    assert row["seeds"] == 3 and row["runs"] == 3
+    assert row["oracle"] == pytest.approx((24.0, np.std([25.0, 31.0, 16.0]), 3))
+    assert row["held_out"] == pytest.approx((18.0, np.std([23.0, 20.0, 11.0]), 3))
+    assert row["small_oracle"][0] == pytest.approx(23.0)
+    text = report.table1(rows)
+    line = next(l for l in text.splitlines() if l.startswith("| hopper-medium-replay |"))
+    assert "| 8.2 | 24.0 ± 6.2 (3) | 18.0 ± 5.1 |" in line
+    # a vmapped 2-seed run and a 1-seed run of the same task pool to 3 seeds as well
+    mixed = [report.run_row(_summary("hopper-medium", 0, 2, [10.0, 20.0], [9.0, 19.0])),
+             report.run_row(_summary("hopper-medium", 5, 1, [30.0], [29.0]))]
+    row, = report.merge_runs(mixed)
+    assert row["seeds"] == 3 and row["oracle"][0] == pytest.approx(20.0)
+
+
+def test_pooling_refuses_runs_on_different_data_or_profiles():
+    a = report.run_row(_summary("hopper-medium", 0, 1, [25.0], [23.0], sha="a" * 64))
+    b = report.run_row(_summary("hopper-medium", 1, 1, [31.0], [20.0], sha="b" * 64))
+    with pytest.raises(ValueError, match="different datasets"):
+        report.merge_runs([a, b])
+    # summaries without a dataset sha256 (older runs): told apart by their behaviour score
+    c = report.run_row(_summary("hopper-medium", 0, 1, [25.0], [23.0], sha=None, beh=8.1))
+    d = report.run_row(_summary("hopper-medium", 1, 1, [31.0], [20.0], sha=None, beh=8.2))
+    with pytest.raises(ValueError, match="different datasets"):
+        report.merge_runs([c, d])
+    e = report.run_row(_summary("hopper-medium", 1, 1, [31.0], [20.0], profile="cpu"))
+    with pytest.raises(ValueError, match="several profiles"):
+        report.table1([a, e])
+    with pytest.raises(ValueError, match="repeat a seed"):
+        report.merge_runs([a, dict(a, run_dir="copy")])
