@@ -81,8 +81,8 @@ def merge_runs(rows: list[dict]) -> list[dict]:
     1-seed run per GPU call, ``experiments.suite run --seed-runs 0,1,2``), mean ± std over all.
 
     Runs of one group must have trained on the same data: ValueError if their dataset sha256s
-    (or, where a summary predates them, their behaviour scores) differ, since a CPU-built and a
-    GPU-built dataset of one task are different files."""
+    (where recorded; older summaries lack them) or their behaviour scores differ, since a
+    CPU-built and a GPU-built dataset of one task are different files."""
     groups: dict = {}
     for r in rows:
         groups.setdefault((r["task"], r["variant"], r["profile"]), []).append(r)
@@ -94,7 +94,7 @@ def merge_runs(rows: list[dict]) -> list[dict]:
         shas = {r.get("dataset_sha256") for r in rs} - {None}
         behs = {None if r["behaviour_score"] is None else round(r["behaviour_score"], 6)
                 for r in rs}
-        if len(shas) > 1 or (not shas and len(behs) > 1):
+        if len(shas) > 1 or len(behs) > 1:
             raise ValueError(f"runs of {task} {variant} ({profile}) used different datasets "
                              f"({', '.join(r['run_dir'] for r in rs)}); report them separately")
         seed_ids = [(r.get("seed"), r["seeds"]) for r in rs]
