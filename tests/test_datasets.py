@@ -53,6 +53,7 @@ def test_build_load_verify_and_determinism(tmp_path, assets):
     prov = datasets.provenance(f"{ENV}-random", 0, root)
     assert prov["sha256"] == digest == info["sha256"] and prov["built_on"] == "cpu:0"
     assert prov["build_seconds"] > 0
+    assert prov["recipe"]["num_envs"] == 2 and prov["recipe"]["task"] == f"{ENV}-random"
     # same seed -> identical bytes; another seed -> different data
     datasets.build(f"{ENV}-random", 0, root, assets=assets, force=True, **KW)
     assert datasets.verify(path) == digest

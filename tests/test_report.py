@@ -5,7 +5,12 @@ import pytest
 from qgdp_jax import report
 
 
-def _summary(task, seed, seeds, oracles, held, *, profile="paper", sha="a" * 64, beh=8.2):
+RECIPE = {"task": "hopper-medium-replay", "seed": 0, "num_envs": 128, "artefact_sha256": "f" * 64,
+          "episode_length": 1000, "generator_version": 2}
+
+
+def _summary(task, seed, seeds, oracles, held, *, profile="paper", sha="a" * 64, beh=8.2,
+             recipe=RECIPE):
     sel = lambda m: {"q": 0.9, "guidance": 1.0, "mean": m, "std": 1.0, "episodes": 10}
     per = [{"seed_index": i,
             "full_grid": {"oracle": sel(o), "held_out": dict(sel(h), select_mean=o)},
@@ -20,6 +25,8 @@ def _summary(task, seed, seeds, oracles, held, *, profile="paper", sha="a" * 64,
                   "compile_s": 14.0}}
     if sha is not None:
         s["dataset_sha256"] = sha
+    if recipe is not None:
+        s["dataset_recipe"] = recipe
     return s
 
 
@@ -42,15 +49,28 @@ def test_one_seed_runs_pool_into_one_row():
 
 
 def test_pooling_refuses_runs_on_different_data_or_profiles():
-    a = report.run_row(_summary("hopper-medium", 0, 1, [25.0], [23.0], sha="a" * 64))
-    b = report.run_row(_summary("hopper-medium", 1, 1, [31.0], [20.0], sha="b" * 64))
+    a = report.run_row(_summary("hopper-medium", 0, 1, [25.0], [23.0]))
+    # another file of the same recipe (built on another card: float rounding): pooled, and the
+    # table says so; behaviour is the mean over the two files
+    b = report.run_row(_summary("hopper-medium", 1, 1, [31.0], [20.0], sha="b" * 64, beh=8.4))
+    row, = report.merge_runs([a, b])
+    assert row["files"] == 2 and row["behaviour_score"] == pytest.approx(8.3)
+    assert "| hopper-medium | 8.3 † | 28.0 ± 3.0 (2) |" in report.table1([a, b])
+    assert "† the seeds of this task" in report.table1([a, b])
+    assert "†" not in report.table1([a])
+    # another recipe (say the CPU's 100-stream layout of a 1M set): refused
+    c = report.run_row(_summary("hopper-medium", 2, 1, [31.0], [20.0], sha="c" * 64,
+                                recipe=dict(RECIPE, num_envs=100)))
+    with pytest.raises(ValueError, match="different recipes"):
+        report.merge_runs([a, c])
+    # a summary without a recipe (older runs) pools only with a file of its behaviour score
+    old = report.run_row(_summary("hopper-medium", 3, 1, [20.0], [20.0], sha=None, recipe=None))
+    row, = report.merge_runs([a, old])
+    assert row["files"] == 1 and row["seeds"] == 2
+    old2 = report.run_row(_summary("hopper-medium", 3, 1, [20.0], [20.0], sha=None, recipe=None,
+                                   beh=8.1))
     with pytest.raises(ValueError, match="different datasets"):
-        report.merge_runs([a, b])
-    # summaries without a dataset sha256 (older runs): told apart by their behaviour score
-    c = report.run_row(_summary("hopper-medium", 0, 1, [25.0], [23.0], sha=None, beh=8.1))
-    d = report.run_row(_summary("hopper-medium", 1, 1, [31.0], [20.0], sha=None, beh=8.2))
-    with pytest.raises(ValueError, match="different datasets"):
-        report.merge_runs([c, d])
+        report.merge_runs([a, old2])
     e = report.run_row(_summary("hopper-medium", 1, 1, [31.0], [20.0], profile="cpu"))
     with pytest.raises(ValueError, match="several profiles"):
         report.table1([a, e])

@@ -357,12 +357,17 @@ def stats(task: str, raw: dict, episode_length: int = envs.EPISODE_LENGTH) -> di
 
 def provenance(task: str, seed: int = 0, root: str | None = None) -> dict:
     """Which file a generated task is: its sha256 (from the sidecar that ``load_arrays`` has
-    checked; not re-hashed), and the device and seconds of its build. A CPU build and a GPU
-    build of one task differ (1M sets: 100 vs 1000 streams; float rounding in the physics), so
-    results name the file they trained on."""
+    checked; not re-hashed), its recipe (the hdf5 attributes: task, seed, stream layout,
+    artefact sha256, generator version) and the device and seconds of its build. A CPU build and
+    a GPU build of one task differ (1M sets: 100 vs 1000 streams, another recipe; medium-replay:
+    the same recipe, but float rounding in the physics), so results name the file they used."""
+    import h5py
     path = dataset_path(task, seed, root)
     with open(path + ".sha256") as f:
         out = {"sha256": f.read().split()[0]}
+    with h5py.File(path, "r") as f:  # what it was generated from: equal recipes, same sampling
+        out["recipe"] = {k: (v.item() if hasattr(v, "item") else str(v))
+                         for k, v in sorted(f.attrs.items())}
     if os.path.exists(path + ".build.json"):
         with open(path + ".build.json") as f:
             b = json.load(f)

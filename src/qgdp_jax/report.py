@@ -62,6 +62,7 @@ def run_row(summary: dict, run_dir: str = "") -> dict:
         **{k: _seed_stats(per, *src) for k, src in SCORES.items()},
         seed_scores={k: _seed_values(per, *src) for k, src in SCORES.items()},
         dataset_sha256=summary.get("dataset_sha256"),
+        dataset_recipe=summary.get("dataset_recipe"),
         oracle_pairs=[(p["full_grid"]["oracle"]["q"], p["full_grid"]["oracle"]["guidance"])
                       for p in per],
         behaviour_score=summary.get("behaviour_score"),
@@ -80,29 +81,47 @@ def merge_runs(rows: list[dict]) -> list[dict]:
     """One row per (task, variant, profile): the seeds of every run of it pooled (e.g. one
     1-seed run per GPU call, ``experiments.suite run --seed-runs 0,1,2``), mean ± std over all.
 
-    Runs of one group must have trained on the same data: ValueError if their dataset sha256s
-    (where recorded; older summaries lack them) or their behaviour scores differ, since a
-    CPU-built and a GPU-built dataset of one task are different files."""
+    Runs of one group must have used the same data recipe (the generated file's attributes:
+    artefact, seed, stream layout; ValueError otherwise). Files of one recipe built on different
+    devices may still differ in float rounding: they are pooled, and ``files`` counts them
+    (``behaviour_score`` is then the mean over the files). A summary that predates recorded
+    recipes is matched by its behaviour score instead."""
     groups: dict = {}
     for r in rows:
         groups.setdefault((r["task"], r["variant"], r["profile"]), []).append(r)
     out = []
     for (task, variant, profile), rs in groups.items():
-        if len(rs) == 1:
-            out.append(dict(rs[0], runs=1))
-            continue
-        shas = {r.get("dataset_sha256") for r in rs} - {None}
-        behs = {None if r["behaviour_score"] is None else round(r["behaviour_score"], 6)
-                for r in rs}
-        if len(shas) > 1 or len(behs) > 1:
-            raise ValueError(f"runs of {task} {variant} ({profile}) used different datasets "
-                             f"({', '.join(r['run_dir'] for r in rs)}); report them separately")
+        where = f"{task} {variant} ({profile}): {', '.join(r['run_dir'] for r in rs)}"
+        recipes = {json.dumps(r["dataset_recipe"], sort_keys=True) for r in rs
+                   if r.get("dataset_recipe") is not None}
+        if len(recipes) > 1:
+            raise ValueError(f"runs of {where} used datasets of different recipes (another "
+                             "stream layout, artefact or seed); report them separately")
+        files = {}  # one behaviour score per distinct file
+        for r in rs:
+            if r.get("dataset_recipe") is not None:
+                files[r.get("dataset_sha256")] = r["behaviour_score"]
+        for r in rs:
+            if r.get("dataset_recipe") is None:  # older summary: its file known by its score
+                b = r["behaviour_score"]
+                if any((b is None and x is None) or (b is not None and x is not None
+                                                       and abs(b - x) < 1e-6)
+                       for x in files.values()):
+                    continue
+                if files:
+                    raise ValueError(f"runs of {where} used different datasets (behaviour "
+                                     f"score {b} matches none of {sorted(files.values())}); "
+                                     "report them separately")
+                files[f"score:{b}"] = b
         seed_ids = [(r.get("seed"), r["seeds"]) for r in rs]
         if len(set(seed_ids)) < len(seed_ids):
-            raise ValueError(f"runs of {task} {variant} ({profile}) repeat a seed: {seed_ids}")
+            raise ValueError(f"runs of {where} repeat a seed: {seed_ids}")
+        behs = [b for b in files.values() if b is not None]
         pooled = {k: [v for r in rs for v in r["seed_scores"][k]] for k in SCORES}
         out.append(dict(rs[0], seeds=sum(r["seeds"] for r in rs), runs=len(rs),
-                        run_dir=",".join(r["run_dir"] for r in rs), seed_scores=pooled,
+                        files=len(files), run_dir=",".join(r["run_dir"] for r in rs),
+                        behaviour_score=float(np.mean(behs)) if behs else None,
+                        seed_scores=pooled,
                         oracle_pairs=[p for r in rs for p in r["oracle_pairs"]],
                         **{k: _stats(v) for k, v in pooled.items()}))
     return out
@@ -131,6 +150,7 @@ def table1(rows: list[dict], paper: dict | None = None,
             "paper qGDP-GeQ |")
     out = [head, "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     totals = {v: [] for v in VARIANTS}
+    dagger = False
     for t in tasks:
         cells, beh = [], None
         for v in VARIANTS:
@@ -148,6 +168,9 @@ def table1(rows: list[dict], paper: dict | None = None,
             vals = paper[f"{t}-v2"]
             pq, pg = (f"{vals[cols.index(c)]:.1f}" for c in ("qGDP-Q", "qGDP-GeQ"))
         b = "–" if beh is None else f"{beh:.1f}"
+        if any(by[(t, v)].get("files", 1) > 1 for v in VARIANTS if (t, v) in by):
+            b += " †"
+            dagger = True
         out.append(f"| {t} | {b} | " + " | ".join(cells) + f" | {pq} | {pg} |")
     tot = []
     for v in VARIANTS:
@@ -159,6 +182,9 @@ def table1(rows: list[dict], paper: dict | None = None,
     else:
         ptq = ptg = "–"
     out.append(f"| total (oracle) | | {tot[0]} | | | {tot[1]} | | | {ptq} | {ptg} |")
+    if dagger:
+        out += ["", "† the seeds of this task trained on files of one recipe built on different "
+                    "devices (they differ in float rounding); behaviour: the mean over the files."]
     return "\n".join(out)
 
 
