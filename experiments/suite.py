@@ -12,8 +12,9 @@ once per (task, variant, listed seed) as a 1-seed run in ROOT/TASK/VARIANT/PROFI
 H100 a paper-profile run takes ~5 min with one seed but ~10 min with three (the critic step
 does not stay launch-bound at 3 seeds), so one seed per GPU call is what fits the device's
 10-minute calls. ``report`` pools the seeds of all runs of a (task, variant). An interrupted
-suite resumes where it stopped and finished runs are skipped. ``--export`` packs the light files of every finished run (no checkpoints)
-into one tar.gz after each run, so a GPU call that is cut still returns what finished.
+suite resumes where it stopped and finished runs are skipped. ``--export`` packs the light
+files of every finished run (no checkpoints) into one tar.gz after each run, so a GPU call that
+is cut still returns what finished.
 ``--wall-budget`` starts no new run after that many seconds. ``report`` writes the Table 1 and
 Table 4 analogs (``qgdp_jax.report``) with the paper's numbers beside them.
 """
@@ -58,7 +59,6 @@ def run(a) -> int:
     tasks = _tasks(a.tasks)
     for t in tasks:
         envs.parse_task(t)  # every name checked before anything runs
-    t0 = time.time()
     if a.seed_runs is not None:
         try:
             seed_runs = [int(x) for x in a.seed_runs.split(",") if x != ""]
