@@ -53,6 +53,35 @@ def _finish(res, cfg, record, name):
     print(json.dumps({name: res}), flush=True)
 
 
+def _bench_seeds(args, ds, obs_dim, act_dim, variant, unroll, n_seeds) -> dict:
+    """The full critic-phase and actor steps vmapped over ``n_seeds`` seeds (in_axes as in
+    ``training.train_seeds``): ms per vmapped step and per seed-step."""
+    from qgdp_jax import QGDPConfig, make_agent
+    cfg = QGDPConfig(variant=variant, batch_size=args.batch, scan_unroll=unroll)
+    agent = make_agent(cfg, obs_dim, act_dim)
+    seed_keys = jax.random.split(jax.random.key(0), n_seeds)
+    state = jax.jit(jax.vmap(agent.init))(seed_keys)
+    keys = jax.random.split(jax.random.key(1), n_seeds)
+    steps = args.steps
+    res = {"num_quantiles": cfg.num_quantiles, "scan_unroll": unroll, "seeds": n_seeds}
+    critic = jax.jit(jax.vmap(agent.critic_scan, in_axes=(0, None, 0, None)), static_argnums=3)
+    c_s, best, _ = _timeit(critic, state, ds, keys, steps, repeats=args.repeats, static=(3,))
+    res.update(critic_step_ms=1e3 * best / steps, critic_compile_s=c_s,
+               critic_hlo=_kernel_counts(critic, state, ds, keys, steps))
+    counts = jax.jit(jax.vmap(agent.label_counts, in_axes=(0, None)))(state, ds)
+    actor = jax.jit(jax.vmap(agent.actor_scan, in_axes=(0, None, 0, 0, None)), static_argnums=4)
+    c_s, best, _ = _timeit(actor, state, ds, counts, keys, steps, repeats=args.repeats,
+                           static=(4,))
+    res.update(actor_step_ms=1e3 * best / steps, actor_compile_s=c_s,
+               actor_hlo=_kernel_counts(actor, state, ds, counts, keys, steps))
+    res["critic_ms_per_seed_step"] = res["critic_step_ms"] / n_seeds
+    res["actor_ms_per_seed_step"] = res["actor_step_ms"] / n_seeds
+    res["projected_paper_profile_s"] = (res["critic_step_ms"] * cfg.critic_steps
+                                        + res["actor_step_ms"] * cfg.actor_steps) / 1e3
+    print(json.dumps({f"{variant}_seeds{n_seeds}": res}), flush=True)
+    return res
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--steps", type=int, default=1000, help="steps per scan (>= 1000 for the record)")
@@ -64,6 +93,9 @@ def main(argv=None):
     p.add_argument("--precision", default=None,
                    help="jax_default_matmul_precision (e.g. highest, tensorfloat32); default: jax's")
     p.add_argument("--no-parts", action="store_true", help="only the full steps")
+    p.add_argument("--seeds", default="1",
+                   help="comma-separated seed counts: >1 times the full steps vmapped over that "
+                        "many seeds, as the training driver runs them")
     p.add_argument("--out", default=None, help="write the JSON record here")
     args = p.parse_args(argv)
 
@@ -149,6 +181,11 @@ def main(argv=None):
         _, best, _ = _timeit(jax.jit(fixed_actor), state, key, repeats=args.repeats)
         res["actor_step_fixed_batch_ms"] = 1e3 * best / steps
         _finish(res, cfg, record, f"{variant}_unroll{unroll}")
+    for variant, unroll, n_seeds in [(v, int(u), int(k)) for v in args.variants.split(",")
+                                     for u in args.unroll.split(",")
+                                     for k in args.seeds.split(",") if int(k) > 1]:
+        record["results"][f"{variant}_unroll{unroll}_seeds{n_seeds}"] = _bench_seeds(
+            args, ds, obs_dim, act_dim, variant, unroll, n_seeds)
     if args.out:
         write_json(args.out, record)
     return record

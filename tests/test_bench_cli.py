@@ -1,0 +1,20 @@
+"""experiments.bench runs its vmapped-seeds path (the GPU call that measures how the step cost
+grows with seeds must not be the first place it runs). Timings are not asserted: speed is
+reported by the benchmark itself, on the card it names."""
+import pytest
+
+from experiments import bench
+
+
+@pytest.mark.slow
+def test_bench_times_vmapped_seeds(tmp_path):
+    out = tmp_path / "b.json"
+    rec = bench.main(["--steps", "2", "--repeats", "1", "--batch", "8", "--transitions", "64",
+                      "--variants", "q", "--no-parts", "--seeds", "1,3", "--out", str(out)])
+    one, three = rec["results"]["q_unroll1"], rec["results"]["q_unroll1_seeds3"]
+    assert three["seeds"] == 3 and three["num_quantiles"] == 11
+    assert three["critic_ms_per_seed_step"] == pytest.approx(three["critic_step_ms"] / 3)
+    for r in (one, three):
+        assert r["critic_step_ms"] > 0 and r["actor_step_ms"] > 0
+        assert r["critic_hlo"]["while_loops"] >= 1  # the scan is one compiled loop
+    assert "--seeds 1,3" in rec["command"] and out.exists()
