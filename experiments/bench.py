@@ -53,9 +53,9 @@ def _finish(res, cfg, record, name):
     print(json.dumps({name: res}), flush=True)
 
 
-def _bench_seeds(args, ds, obs_dim, act_dim, variant, unroll, n_seeds) -> dict:
+def _bench_seeds(args, ds, obs_dim, act_dim, variant, unroll, n_seeds, record) -> None:
     """The full critic-phase and actor steps vmapped over ``n_seeds`` seeds (in_axes as in
-    ``training.train_seeds``): ms per vmapped step and per seed-step."""
+    ``training.train_seeds``): ms per vmapped step and per seed-step, into ``record``."""
     from qgdp_jax import QGDPConfig, make_agent
     cfg = QGDPConfig(variant=variant, batch_size=args.batch, scan_unroll=unroll)
     agent = make_agent(cfg, obs_dim, act_dim)
@@ -76,10 +76,7 @@ def _bench_seeds(args, ds, obs_dim, act_dim, variant, unroll, n_seeds) -> dict:
                actor_hlo=_kernel_counts(actor, state, ds, counts, keys, steps))
     res["critic_ms_per_seed_step"] = res["critic_step_ms"] / n_seeds
     res["actor_ms_per_seed_step"] = res["actor_step_ms"] / n_seeds
-    res["projected_paper_profile_s"] = (res["critic_step_ms"] * cfg.critic_steps
-                                        + res["actor_step_ms"] * cfg.actor_steps) / 1e3
-    print(json.dumps({f"{variant}_seeds{n_seeds}": res}), flush=True)
-    return res
+    _finish(res, cfg, record, f"{variant}_unroll{unroll}_seeds{n_seeds}")
 
 
 def main(argv=None):
@@ -184,8 +181,7 @@ def main(argv=None):
     for variant, unroll, n_seeds in [(v, int(u), int(k)) for v in args.variants.split(",")
                                      for u in args.unroll.split(",")
                                      for k in args.seeds.split(",") if int(k) > 1]:
-        record["results"][f"{variant}_unroll{unroll}_seeds{n_seeds}"] = _bench_seeds(
-            args, ds, obs_dim, act_dim, variant, unroll, n_seeds)
+        _bench_seeds(args, ds, obs_dim, act_dim, variant, unroll, n_seeds, record)
     if args.out:
         write_json(args.out, record)
     return record

@@ -376,14 +376,12 @@ def provenance(task: str, seed: int = 0, root: str | None = None) -> dict:
 
 
 def info(task: str, seed: int = 0, root: str | None = None, **kw) -> dict:
-    path = dataset_path(task, seed, root)
     out = stats(task, load_arrays(task, seed, root, **kw),
                 kw.get("episode_length", envs.EPISODE_LENGTH))
-    out.update(seed=seed, path=path, sha256=verify(path))
-    if os.path.exists(path + ".build.json"):
-        with open(path + ".build.json") as f:
-            b = json.load(f)
-        out.update(build_seconds=b.get("seconds"), device=b.get("device"))
+    prov = provenance(task, seed, root)  # load_arrays has checked the sha256: not hashed again
+    out.update(seed=seed, path=dataset_path(task, seed, root), sha256=prov["sha256"])
+    if "built_on" in prov:
+        out.update(build_seconds=prov["build_seconds"], device=prov["built_on"])
     return out
 
 

@@ -77,6 +77,10 @@ def run_row(summary: dict, run_dir: str = "") -> dict:
         resumed=summary.get("resumed_from_dispatch") is not None)
 
 
+def _same_score(a: float | None, b: float | None) -> bool:
+    return (a is None and b is None) or (a is not None and b is not None and abs(a - b) < 1e-6)
+
+
 def merge_runs(rows: list[dict]) -> list[dict]:
     """One row per (task, variant, profile): the seeds of every run of it pooled (e.g. one
     1-seed run per GPU call, ``experiments.suite run --seed-runs 0,1,2``), mean ± std over all.
@@ -97,22 +101,19 @@ def merge_runs(rows: list[dict]) -> list[dict]:
         if len(recipes) > 1:
             raise ValueError(f"runs of {where} used datasets of different recipes (another "
                              "stream layout, artefact or seed); report them separately")
-        files = {}  # one behaviour score per distinct file
+        # one behaviour score per distinct file
+        files = {r.get("dataset_sha256"): r["behaviour_score"] for r in rs
+                 if r.get("dataset_recipe") is not None}
         for r in rs:
-            if r.get("dataset_recipe") is not None:
-                files[r.get("dataset_sha256")] = r["behaviour_score"]
-        for r in rs:
-            if r.get("dataset_recipe") is None:  # older summary: its file known by its score
-                b = r["behaviour_score"]
-                if any((b is None and x is None) or (b is not None and x is not None
-                                                       and abs(b - x) < 1e-6)
-                       for x in files.values()):
-                    continue
-                if files:
-                    raise ValueError(f"runs of {where} used different datasets (behaviour "
-                                     f"score {b} matches none of {sorted(files.values())}); "
-                                     "report them separately")
-                files[f"score:{b}"] = b
+            b = r["behaviour_score"]
+            if r.get("dataset_recipe") is not None or any(_same_score(b, x)
+                                                          for x in files.values()):
+                continue
+            if files:  # an older summary, known by its score, matching no file of the group
+                raise ValueError(f"runs of {where} used different datasets (behaviour "
+                                 f"score {b} matches none of {sorted(files.values())}); "
+                                 "report them separately")
+            files[f"score:{b}"] = b
         seed_ids = [(r.get("seed"), r["seeds"]) for r in rs]
         if len(set(seed_ids)) < len(seed_ids):
             raise ValueError(f"runs of {where} repeat a seed: {seed_ids}")
