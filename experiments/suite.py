@@ -1,13 +1,14 @@
 """Run the paper's locomotion suite (tasks x variants, seeds together) and tabulate it.
 
-    python -m experiments.suite run [--tasks table1|T1,T2] [--variants q,geq] [--seeds 3]
+    python -m experiments.suite run [--tasks table1|T1,T2] [--variants q,geq] [--seeds 3] [--seed 0]
         [--seed-runs 0,1,2] [--profile paper] [--root runs/suite] [--export OUT.tar.gz]
         [--wall-budget SECONDS]
     python -m experiments.suite report [--root runs/suite] [--profile paper]
         [--out docs/results/locomotion_table.md]
 
 ``run`` calls ``experiments.train`` once per (task, variant) with the run folder
-ROOT/TASK/VARIANT/PROFILE-seedsN (the N seeds vmapped in one program), or with ``--seed-runs``
+ROOT/TASK/VARIANT/PROFILE-seedsN[-seedS] (the N seeds vmapped in one program, split from base
+seed S, default 0), or with ``--seed-runs``
 once per (task, variant, listed seed) as a 1-seed run in ROOT/TASK/VARIANT/PROFILE-seedS: on an
 H100 a paper-profile run takes ~5 min with one seed but ~10 min with three (the critic step
 does not stay launch-bound at 3 seeds), so one seed per GPU call is what fits the device's
@@ -70,8 +71,9 @@ def run(a) -> int:
             return 2
         # (folder, --seeds, --seed): one 1-seed run per listed seed
         layouts = [(f"{a.profile}-seed{s}", 1, s) for s in seed_runs]
-    else:
-        layouts = [(f"{a.profile}-seeds{a.seeds}", a.seeds, 0)]
+    else:  # the base seed names the folder unless it is 0 (older folders keep their names)
+        layouts = [(f"{a.profile}-seeds{a.seeds}" + (f"-seed{a.seed}" if a.seed else ""),
+                    a.seeds, a.seed)]
     t0 = time.time()
     for task in tasks:
         for variant in a.variants.split(","):
@@ -134,6 +136,8 @@ def main(argv=None) -> int:
     r.add_argument("--tasks", default="table1", help="'table1' (the 9 tasks) or a comma list")
     r.add_argument("--variants", default="q,geq")
     r.add_argument("--seeds", type=int, default=3, help="seeds vmapped in one run")
+    r.add_argument("--seed", type=int, default=0,
+                   help="base seed of the vmapped run (its seeds are split from this key)")
     r.add_argument("--seed-runs", default=None, metavar="S1,S2",
                    help="instead: one 1-seed run per listed seed (PROFILE-seedS folders)")
     r.add_argument("--profile", default="paper")

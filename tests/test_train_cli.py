@@ -105,6 +105,45 @@ def test_nan_loss_stops_and_keeps_earlier_checkpoints(tmp_path):
     assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(state))
 
 
+def test_ctrl_c_checkpoints_the_last_recorded_dispatch_and_the_rerun_matches(tmp_path,
+                                                                             monkeypatch):
+    """Ctrl-C (or the device script's SIGINT) between checkpoint intervals saves the newest
+    recorded dispatch, so the rerun redoes nothing and ends equal to an uninterrupted run."""
+    ds = _bandit_dataset(0)
+    cfg = QGDPConfig(hidden_dim=16, batch_size=32, critic_steps=40, actor_steps=30,
+                     steps_per_dispatch=10, num_quantiles=3)
+
+    def kw(name):
+        os.makedirs(tmp_path / name, exist_ok=True)
+        return dict(num_seeds=1, seed=0, checkpoint_dir=str(tmp_path / name / "ck"),
+                    checkpoint_every=2, metrics_path=str(tmp_path / name / "m.jsonl"),
+                    progress=False)
+
+    full = training.train_seeds(cfg, ds, **kw("full"))
+    real_append, appended = training._append_row, []
+
+    def append_until_interrupt(path, row):
+        if len(appended) == 3:  # the interrupt arrives while dispatch 3 is being recorded
+            raise KeyboardInterrupt
+        appended.append(row)
+        real_append(path, row)
+
+    monkeypatch.setattr(training, "_append_row", append_until_interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        training.train_seeds(cfg, ds, **kw("part"))
+    monkeypatch.undo()
+    ck = kw("part")["checkpoint_dir"]
+    assert checkpoint.latest_step(ck) == 3  # dispatches 0-2, not the interval's 2
+    assert checkpoint.read_meta(ck, 3)["extra"]["phase"] == "critic"
+    part = training.train_seeds(cfg, ds, **kw("part"))
+    assert part.resumed_from == 3
+    assert [r["chunk"] for r in part.metrics_rows] == list(range(7))
+    for ra, rb in zip(full.metrics_rows, part.metrics_rows):
+        assert ra["per_seed"] == rb["per_seed"]
+    for x, y in zip(jax.tree.leaves(full.state), jax.tree.leaves(part.state)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
 def test_suite_end_to_end_with_grid_eval_on_real_data_format(hopper_fixture, tmp_path):
     """D4RL-format data -> experiments.suite -> train -> checkpoint -> grid evaluation in the
     Gymnasium-v5 MJX port -> tar export and the Table 1 / Table 4 analogs."""

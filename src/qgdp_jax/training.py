@@ -154,46 +154,60 @@ def train_seeds(cfg: QGDPConfig, dataset: Dataset, *, num_seeds: int, seed: int,
     seconds = {p: 0.0 for p in PHASES}
     steps_done = {p: 0 for p in PHASES}
     bars = {}
-    for g in range(start, len(chunks)):
-        if stop_after is not None and g >= stop_after:
-            break
-        phase, c, n = chunks[g]
-        if phase not in bars:
-            for b in bars.values():
-                b.close()
-            before = sum(m for ph, _, m in chunks[:g] if ph == phase)
-            bars[phase] = tqdm(total=totals[phase], initial=before, desc=f"{phase} phase",
-                               unit="step", unit_scale=True, disable=not progress, dynamic_ncols=True)
-        keys = chunk_keys(seed_keys, phase, c)
-        t0 = time.perf_counter()
-        if phase == "critic":
-            state, m = critic_fn(state, dataset, keys, n)
-        else:
-            if counts is None:
-                counts = label_fn(state, dataset)  # frozen critic: labels computed once
-            state, m = actor_fn(state, dataset, counts, keys, n)
-        m = jax.device_get(m)
-        seconds[phase] += time.perf_counter() - t0
-        steps_done[phase] += n
-        if not _finite(m):
-            bad = [k for k, v in m.items() if not np.all(np.isfinite(v))]
-            last = ckpt.latest_step(checkpoint_dir)
-            raise TrainingError(
-                f"non-finite {', '.join(bad)} in the {phase} phase at dispatch {c} "
-                f"(step {c * cfg.steps_per_dispatch + n}); last good checkpoint: "
-                f"{'none' if last is None else os.path.join(checkpoint_dir, str(last))}")
-        row = {"phase": phase, "chunk": g, "phase_step": c * cfg.steps_per_dispatch + n,
-               **{k: float(np.mean(v)) for k, v in m.items()},
-               "per_seed": {k: np.asarray(v).tolist() for k, v in m.items()}}
-        rows.append(row)
-        _append_row(metrics_path, row)
-        bars[phase].update(n)
-        bars[phase].set_postfix({k: f"{row[k]:.3g}" for k in m if k.endswith("loss")})
-        last_of_phase = g + 1 == len(chunks) or chunks[g + 1][0] != phase
-        if (g + 1) % checkpoint_every == 0 or last_of_phase:
-            ckpt.save(checkpoint_dir, g + 1, state, cfg, obs_dim=dataset.obs_dim,
-                      action_dim=dataset.action_dim, num_seeds=num_seeds,
-                      extra=dict(meta_extra, phase=phase, chunk=g + 1))
+
+    def save(n_done: int, st) -> None:
+        ckpt.save(checkpoint_dir, n_done, st, cfg, obs_dim=dataset.obs_dim,
+                  action_dim=dataset.action_dim, num_seeds=num_seeds,
+                  extra=dict(meta_extra, phase=chunks[n_done - 1][0], chunk=n_done))
+
+    # the newest state whose metrics are recorded, and its dispatch count: what Ctrl-C saves
+    recorded, recorded_g, saved_g = state, start, start
+    try:
+        for g in range(start, len(chunks)):
+            if stop_after is not None and g >= stop_after:
+                break
+            phase, c, n = chunks[g]
+            if phase not in bars:
+                for b in bars.values():
+                    b.close()
+                before = sum(m for ph, _, m in chunks[:g] if ph == phase)
+                bars[phase] = tqdm(total=totals[phase], initial=before, desc=f"{phase} phase",
+                                   unit="step", unit_scale=True, disable=not progress, dynamic_ncols=True)
+            keys = chunk_keys(seed_keys, phase, c)
+            t0 = time.perf_counter()
+            if phase == "critic":
+                state, m = critic_fn(state, dataset, keys, n)
+            else:
+                if counts is None:
+                    counts = label_fn(state, dataset)  # frozen critic: labels computed once
+                state, m = actor_fn(state, dataset, counts, keys, n)
+            m = jax.device_get(m)
+            seconds[phase] += time.perf_counter() - t0
+            steps_done[phase] += n
+            if not _finite(m):
+                bad = [k for k, v in m.items() if not np.all(np.isfinite(v))]
+                last = ckpt.latest_step(checkpoint_dir)
+                raise TrainingError(
+                    f"non-finite {', '.join(bad)} in the {phase} phase at dispatch {c} "
+                    f"(step {c * cfg.steps_per_dispatch + n}); last good checkpoint: "
+                    f"{'none' if last is None else os.path.join(checkpoint_dir, str(last))}")
+            row = {"phase": phase, "chunk": g, "phase_step": c * cfg.steps_per_dispatch + n,
+                   **{k: float(np.mean(v)) for k, v in m.items()},
+                   "per_seed": {k: np.asarray(v).tolist() for k, v in m.items()}}
+            rows.append(row)
+            _append_row(metrics_path, row)
+            bars[phase].update(n)
+            bars[phase].set_postfix({k: f"{row[k]:.3g}" for k in m if k.endswith("loss")})
+            last_of_phase = g + 1 == len(chunks) or chunks[g + 1][0] != phase
+            recorded, recorded_g = state, g + 1
+            if (g + 1) % checkpoint_every == 0 or last_of_phase:
+                save(g + 1, state)
+                saved_g = g + 1
+    except KeyboardInterrupt:
+        # checkpoint what is recorded (not the dispatch in flight), so a rerun loses nothing
+        if recorded_g > saved_g and ckpt.latest_step(checkpoint_dir) != recorded_g:
+            save(recorded_g, recorded)
+        raise
     for b in bars.values():
         b.close()
     sps = {p: (steps_done[p] / seconds[p] if seconds[p] > 0 else None) for p in PHASES}
