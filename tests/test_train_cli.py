@@ -193,6 +193,13 @@ def test_suite_end_to_end_with_grid_eval_on_real_data_format(hopper_fixture, tmp
     per += [p["full_grid"]["oracle"]["mean"] for p in one["grid"]["per_seed"]]
     assert pooled["seeds"] == 3 and pooled["oracle"] == pytest.approx((np.mean(per), np.std(per), 3))
     assert suite.main(run1[:6] + ["1,1"] + run1[7:]) == 2
+    # a vmapped run from another base seed gets its own folder and pools as a fourth seed
+    run4 = argv[:6] + ["1", "--seed", "4"] + argv[7:]
+    assert suite.main(run4) == 0
+    four = json.load(open(os.path.join(root, "hopper-medium", "q", "tiny-seeds1-seed4",
+                                       "summary.json")))
+    assert (four["seeds"], four["seed"]) == (1, 4)
+    assert report.merge_runs(report.collect(root))[0]["seeds"] == 4
     assert suite.main(["report", "--root", root, "--profile", "cpu"]) == 2
 
 
