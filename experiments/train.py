@@ -143,6 +143,7 @@ def run(args) -> dict:
                "profile": profile.name, "dataset": source, "transitions": ds.size,
                "phase_seconds": result.phase_seconds, "steps_per_second": result.steps_per_second,
                "resumed_from_dispatch": result.resumed_from,
+               "dispatch_seconds": training.dispatch_seconds(result.metrics_rows),
                "config": cfg.to_dict(), "behaviour_score": behaviour, "data_seconds": data_s,
                **{f"dataset_{k}": v for k, v in provenance.items()},
                "device_kind": _device_kind(),

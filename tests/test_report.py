@@ -76,3 +76,21 @@ def test_pooling_refuses_runs_on_different_data_or_profiles():
         report.table1([a, e])
     with pytest.raises(ValueError, match="repeat a seed"):
         report.merge_runs([a, dict(a, run_dir="copy")])
+
+
+def test_runtime_times_a_resumed_run_by_its_dispatches():
+    """A run resumed across GPU calls: its phase_seconds cover the last process only, so the
+    runtime table uses the summed dispatch times, shows no total, and skips older resumed runs
+    that lack them."""
+    fresh = _summary("hopper-medium-replay", 0, 1, [25.0], [23.0])
+    resumed = dict(_summary("hopper-medium", 0, 3, [1.0, 2.0, 3.0], [1.0, 2.0, 3.0]),
+                   resumed_from_dispatch=120, phase_seconds={"critic": 90.0, "actor": 100.0},
+                   dispatch_seconds={"critic": 416.0, "actor": 108.0})
+    older = dict(_summary("walker2d-medium", 0, 1, [5.0], [5.0]), resumed_from_dispatch=50)
+    text = report.runtime([report.run_row(s) for s in (fresh, resumed, older)])
+    lines = {l.split(" | ")[0][2:]: l for l in text.splitlines()[2:]}
+    assert "| 0.500 | 0.200 | 13.0 + 14.0 | 300 | 300 |" in lines["hopper-medium-replay"]
+    # 416 s / 4e5 steps = 1.040 ms, 108 s / 4e5 = 0.270 ms; total wall time unknown
+    assert "| 3 | 1x NVIDIA H100 80GB HBM3 | 1.040 | 0.270 | 13.0 + 14.0 | – (resumed) | – |" \
+        in lines["hopper-medium"]
+    assert "walker2d-medium" not in lines

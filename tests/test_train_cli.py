@@ -138,6 +138,10 @@ def test_ctrl_c_checkpoints_the_last_recorded_dispatch_and_the_rerun_matches(tmp
     part = training.train_seeds(cfg, ds, **kw("part"))
     assert part.resumed_from == 3
     assert [r["chunk"] for r in part.metrics_rows] == list(range(7))
+    # the dispatch times of both processes add up to the run's training time
+    secs = training.dispatch_seconds(part.metrics_rows)
+    assert set(secs) == {"critic", "actor"} and min(secs.values()) > 0
+    assert secs["critic"] == pytest.approx(sum(r["seconds"] for r in part.metrics_rows[:4]))
     for ra, rb in zip(full.metrics_rows, part.metrics_rows):
         assert ra["per_seed"] == rb["per_seed"]
     for x, y in zip(jax.tree.leaves(full.state), jax.tree.leaves(part.state)):

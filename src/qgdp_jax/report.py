@@ -56,6 +56,10 @@ def run_row(summary: dict, run_dir: str = "") -> dict:
     g = summary["grid"]
     per = g["per_seed"]
     cfg = summary.get("config", {})
+    resumed = summary.get("resumed_from_dispatch") is not None
+    # a resumed run's own phase_seconds cover only its last process; its rows' dispatch times
+    # (dispatch_seconds, recorded since the fourth session) cover all of them
+    phase_s = summary.get("dispatch_seconds") or summary["phase_seconds"]
     return dict(
         task=summary["task"], variant=summary["variant"], profile=summary["profile"],
         seeds=summary["seeds"], seed=summary.get("seed"), run_dir=run_dir,
@@ -67,14 +71,13 @@ def run_row(summary: dict, run_dir: str = "") -> dict:
                       for p in per],
         behaviour_score=summary.get("behaviour_score"),
         devices=g.get("devices"), device_kind=summary.get("device_kind"),
-        critic_s=summary["phase_seconds"].get("critic"),
-        actor_s=summary["phase_seconds"].get("actor"),
+        critic_s=phase_s.get("critic"), actor_s=phase_s.get("actor"),
         eval_s=summary.get("eval_seconds"), eval_run_s=float(np.sum(g.get("run_s", [0.0]))),
         eval_compile_s=g.get("compile_s"), data_s=summary.get("data_seconds"),
-        total_s=summary.get("total_seconds"),
+        total_s=None if resumed else summary.get("total_seconds"),
         critic_steps=cfg.get("critic_steps"), actor_steps=cfg.get("actor_steps"),
         grid_pairs=len(g["pairs"]), episodes=g["episodes"],
-        resumed=summary.get("resumed_from_dispatch") is not None)
+        resumed=resumed, timed=not resumed or bool(summary.get("dispatch_seconds")))
 
 
 def _same_score(a: float | None, b: float | None) -> bool:
@@ -196,13 +199,13 @@ def runtime(rows: list[dict], paper_rt: dict | None = None) -> str:
            "(run + compile) | total s per run | total s per seed |",
            "|---|---|---:|---|---:|---:|---:|---:|---:|"]
     for r in rows:
-        if r["resumed"] or not r["critic_steps"]:
-            continue  # a resumed run's phase times cover only part of the run
+        if not r.get("timed", not r["resumed"]) or not r["critic_steps"]:
+            continue  # an older resumed run's phase times cover only part of the run
         c = 1e3 * r["critic_s"] / r["critic_steps"]
         a = 1e3 * r["actor_s"] / r["actor_steps"]
         dev = r.get("device_kind") or ",".join(r["devices"] or [])
         tot = r["total_s"]
-        per_run = "–" if tot is None else f"{tot:.0f}"
+        per_run = "– (resumed)" if tot is None else f"{tot:.0f}"
         per_seed = "–" if tot is None else f"{tot / r['seeds']:.0f}"
         out.append(f"| {r['task']} | {r['variant']} | {r['seeds']} | {dev} | {c:.3f} | {a:.3f} | "
                    f"{r['eval_run_s']:.1f} + {r['eval_compile_s'] or 0:.1f} | {per_run} | "

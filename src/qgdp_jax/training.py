@@ -182,7 +182,8 @@ def train_seeds(cfg: QGDPConfig, dataset: Dataset, *, num_seeds: int, seed: int,
                     counts = label_fn(state, dataset)  # frozen critic: labels computed once
                 state, m = actor_fn(state, dataset, counts, keys, n)
             m = jax.device_get(m)
-            seconds[phase] += time.perf_counter() - t0
+            dt = time.perf_counter() - t0
+            seconds[phase] += dt
             steps_done[phase] += n
             if not _finite(m):
                 bad = [k for k, v in m.items() if not np.all(np.isfinite(v))]
@@ -191,7 +192,10 @@ def train_seeds(cfg: QGDPConfig, dataset: Dataset, *, num_seeds: int, seed: int,
                     f"non-finite {', '.join(bad)} in the {phase} phase at dispatch {c} "
                     f"(step {c * cfg.steps_per_dispatch + n}); last good checkpoint: "
                     f"{'none' if last is None else os.path.join(checkpoint_dir, str(last))}")
+            # seconds: this dispatch's wall time (with its compile, if first in the process), so
+            # the rows of a run resumed across processes still sum to its whole training time
             row = {"phase": phase, "chunk": g, "phase_step": c * cfg.steps_per_dispatch + n,
+                   "seconds": dt,
                    **{k: float(np.mean(v)) for k, v in m.items()},
                    "per_seed": {k: np.asarray(v).tolist() for k, v in m.items()}}
             rows.append(row)
@@ -212,6 +216,17 @@ def train_seeds(cfg: QGDPConfig, dataset: Dataset, *, num_seeds: int, seed: int,
         b.close()
     sps = {p: (steps_done[p] / seconds[p] if seconds[p] > 0 else None) for p in PHASES}
     return RunResult(state, rows, seconds, sps, done)
+
+
+def dispatch_seconds(rows: list) -> dict | None:
+    """Per phase, the summed wall time of its dispatches (rows' ``seconds``), over every process
+    a resumed run ran in; None when a row predates that field."""
+    if not rows or any("seconds" not in r for r in rows):
+        return None
+    out = {}
+    for r in rows:
+        out[r["phase"]] = out.get(r["phase"], 0.0) + r["seconds"]
+    return out
 
 
 def _read_rows(path: str, upto_chunk: int) -> list:
