@@ -26,7 +26,10 @@ fi
 export PYTHONPATH=$cache/site:$PWD/src PYTHONUNBUFFERED=1 QGDP_DATA_DIR=${QGDP_DATA_DIR:-$cache/data} \
   JAX_COMPILATION_CACHE_DIR=$cache/xla
 out=${OUT:-/tmp}
-{ nvidia-smi --query-gpu=name --format=csv,noheader; date -u; git rev-parse HEAD; } > "$out/card.txt"
+# the device's .git is not the local one, so name the code by a hash of its sources instead
+# (the same command on a local checkout of a commit gives that commit's hash)
+src_hash=$(find src experiments -name '*.py' -o -name '*.sh' | LC_ALL=C sort | xargs sha256sum | sha256sum | cut -c1-16)
+{ nvidia-smi --query-gpu=name --format=csv,noheader; date -u; echo "sources $src_hash"; } > "$out/card.txt"
 end=$((SECONDS + budget))
 for spec in "$@"; do
   left=$((end - SECONDS))

@@ -94,3 +94,29 @@ def test_runtime_times_a_resumed_run_by_its_dispatches():
     assert "| 3 | 1x NVIDIA H100 80GB HBM3 | 1.040 | 0.270 | 13.0 + 14.0 | – (resumed) | – |" \
         in lines["hopper-medium"]
     assert "walker2d-medium" not in lines
+
+
+def test_a_provenance_file_supplies_the_recipe_of_an_older_summary(tmp_path):
+    """collect() takes dataset_recipe from provenance.json beside a summary that predates the
+    record: the older run then pools with a recorded run of that recipe as a second file (†)
+    instead of being refused for its different behaviour score."""
+    import json
+    import os
+    old = _summary("hopper-medium-replay", 0, 1, [25.0], [23.0], sha=None, recipe=None,
+                   beh=8.2177)
+    new = _summary("hopper-medium-replay", 1, 2, [18.0, 30.0], [17.0, 32.0], beh=8.2237)
+    for name, s in (("a", old), ("b", new)):
+        os.makedirs(tmp_path / name)
+        json.dump(s, open(tmp_path / name / "summary.json", "w"))
+    with pytest.raises(ValueError, match="matches none"):
+        report.merge_runs(report.collect(str(tmp_path)))
+    json.dump({"dataset_recipe": RECIPE, "dataset_sha256": None, "how": "same generator"},
+              open(tmp_path / "a" / "provenance.json", "w"))
+    rows = report.collect(str(tmp_path))
+    assert json.load(open(tmp_path / "a" / "summary.json")) == old  # raw file untouched
+    row, = report.merge_runs(rows)
+    assert row["seeds"] == 3 and row["files"] == 2
+    assert row["behaviour_score"] == pytest.approx((8.2177 + 8.2237) / 2)
+    assert row["oracle"] == pytest.approx((np.mean([25.0, 18.0, 30.0]),
+                                           np.std([25.0, 18.0, 30.0]), 3))
+    assert "8.2 †" in report.table1(rows)

@@ -20,13 +20,22 @@ VARIANTS = ("q", "geq")
 
 
 def collect(root: str) -> list[dict]:
-    """One row per ``summary.json`` under ``root`` (any depth) that has a grid evaluation."""
+    """One row per ``summary.json`` under ``root`` (any depth) that has a grid evaluation.
+
+    A summary written before datasets were recorded may have a ``provenance.json`` beside it
+    that supplies ``dataset_recipe`` (and says how it was established); the summary itself is
+    raw output and stays as it was written."""
     rows = []
     for path in sorted(glob.glob(os.path.join(root, "**", "summary.json"), recursive=True)):
         with open(path) as f:
             s = json.load(f)
         if "grid" not in s:
             continue
+        extra = os.path.join(os.path.dirname(path), "provenance.json")
+        if "dataset_recipe" not in s and os.path.exists(extra):
+            with open(extra) as f:
+                prov = json.load(f)
+            s = dict(s, **{k: prov[k] for k in ("dataset_recipe", "dataset_sha256") if k in prov})
         rows.append(run_row(s, os.path.dirname(path)))
     return rows
 
@@ -187,8 +196,9 @@ def table1(rows: list[dict], paper: dict | None = None,
         ptq = ptg = "–"
     out.append(f"| total (oracle) | | {tot[0]} | | | {tot[1]} | | | {ptq} | {ptg} |")
     if dagger:
-        out += ["", "† the seeds of this task trained on files of one recipe built on different "
-                    "devices (they differ in float rounding); behaviour: the mean over the files."]
+        out += ["", "† the seeds of this task trained on different files of one recipe (built on "
+                    "different machines; GPU builds differ in float rounding); behaviour: the mean "
+                    "over the files."]
     return "\n".join(out)
 
 
