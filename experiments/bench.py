@@ -40,10 +40,21 @@ def _timeit(fn, *args, repeats: int, static=()):
 
 def _kernel_counts(jitted, *args) -> dict:
     """Rough launch count of one compiled program: fusions and library calls (gemms) in its
-    optimized HLO. A step that is launch-bound costs about (count x launch overhead)."""
-    text = jitted.lower(*args).compile().as_text() or ""
-    return {"fusions": text.count(" fusion("), "gemm_calls": text.count("custom_call_target=\"__cublas"),
-            "while_loops": text.count(" while(")}
+    optimized HLO. A step that is launch-bound costs about (count x launch overhead). Also
+    XLA's cost analysis of it, which counts a while loop's body once, so for a scan of steps it
+    estimates one step: GFLOP and GB read + written (a bandwidth-bound step costs about
+    GB / the card's bandwidth)."""
+    compiled = jitted.lower(*args).compile()
+    text = compiled.as_text() or ""
+    out = {"fusions": text.count(" fusion("), "gemm_calls": text.count("custom_call_target=\"__cublas"),
+           "while_loops": text.count(" while(")}
+    try:
+        ca = compiled.cost_analysis()
+        ca = ca[0] if isinstance(ca, (list, tuple)) else ca
+        out.update(step_gflop=ca["flops"] / 1e9, step_gbytes=ca["bytes accessed"] / 1e9)
+    except Exception:  # not every backend reports a cost analysis
+        pass
+    return out
 
 
 def _finish(res, cfg, record, name):

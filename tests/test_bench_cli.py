@@ -17,4 +17,8 @@ def test_bench_times_vmapped_seeds(tmp_path):
     for r in (one, three):
         assert r["critic_step_ms"] > 0 and r["actor_step_ms"] > 0
         assert r["critic_hlo"]["while_loops"] >= 1  # the scan is one compiled loop
+    # XLA's per-step cost estimate: three vmapped seeds do three seeds' arithmetic
+    assert three["critic_hlo"]["step_gflop"] == pytest.approx(
+        3 * one["critic_hlo"]["step_gflop"], rel=0.05)
+    assert three["critic_hlo"]["step_gbytes"] > 2 * one["critic_hlo"]["step_gbytes"]
     assert "--seeds 1,3" in rec["command"] and out.exists()
