@@ -8,8 +8,9 @@
 # --profile $PROFILE (default paper)` with, for SEEDS = N@S, one run of N seeds vmapped
 # (`--seeds N --seed S`), or for SEEDS = S1,S2,... one 1-seed run per listed seed
 # (`--seed-runs`); and stops everything BUDGET_S seconds after it started (SIGINT, which makes
-# train checkpoint what it has, then KILL), so a call stays short. Everything that lasts lives under .device_cache/ in the checkout
-# (git-ignored, so the device keeps it while the machine stays warm): the wheels installed once,
+# train checkpoint what it has, then KILL), so a call stays short. Everything that lasts lives
+# under .device_cache/ in the checkout (git-ignored, so the device keeps it while the machine
+# stays warm): the wheels installed once,
 # the generated datasets, the XLA compile cache, and the suite's run folders with their orbax
 # checkpoints. The next call with the same specs on a warm machine therefore skips the install,
 # reuses the datasets and compiled programs, skips finished runs and resumes a cut run from its

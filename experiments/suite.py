@@ -8,14 +8,14 @@
 
 ``run`` calls ``experiments.train`` once per (task, variant) with the run folder
 ROOT/TASK/VARIANT/PROFILE-seedsN[-seedS] (the N seeds vmapped in one program, split from base
-seed S, default 0), or with ``--seed-runs``
-once per (task, variant, listed seed) as a 1-seed run in ROOT/TASK/VARIANT/PROFILE-seedS: on an
-H100 a paper-profile run takes ~5 min with one seed but ~10 min with three (the critic step
-does not stay launch-bound at 3 seeds), so one seed per GPU call is what fits the device's
-10-minute calls. ``report`` pools the seeds of all runs of a (task, variant). An interrupted
-suite resumes where it stopped and finished runs are skipped. ``--export`` packs the light
-files of every finished run (no checkpoints) into one tar.gz after each run, so a GPU call that
-is cut still returns what finished.
+seed S, default 0), or with ``--seed-runs`` once per (task, variant, listed seed) as a 1-seed
+run in ROOT/TASK/VARIANT/PROFILE-seedS. On an H100 a paper-profile run takes ~5 min with one
+seed, ~8 with two and ~10 with three, more than one of the device's short calls;
+``experiments/device_suite.sh`` chains a run over calls of a warm machine. ``report`` pools the
+seeds of all runs of a (task, variant). An interrupted suite resumes where it stopped and
+finished runs are skipped. ``--export`` packs the light files of every finished run (no
+checkpoints) into one tar.gz after each run, so a GPU call that is cut still returns what
+finished.
 ``--wall-budget`` starts no new run after that many seconds. ``report`` writes the Table 1 and
 Table 4 analogs (``qgdp_jax.report``) with the paper's numbers beside them.
 """

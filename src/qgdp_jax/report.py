@@ -209,7 +209,7 @@ def runtime(rows: list[dict], paper_rt: dict | None = None) -> str:
            "(run + compile) | total s per run | total s per seed |",
            "|---|---|---:|---|---:|---:|---:|---:|---:|"]
     for r in rows:
-        if not r.get("timed", not r["resumed"]) or not r["critic_steps"]:
+        if not r["timed"] or not r["critic_steps"]:
             continue  # an older resumed run's phase times cover only part of the run
         c = 1e3 * r["critic_s"] / r["critic_steps"]
         a = 1e3 * r["actor_s"] / r["actor_steps"]

@@ -172,7 +172,8 @@ def train_seeds(cfg: QGDPConfig, dataset: Dataset, *, num_seeds: int, seed: int,
                     b.close()
                 before = sum(m for ph, _, m in chunks[:g] if ph == phase)
                 bars[phase] = tqdm(total=totals[phase], initial=before, desc=f"{phase} phase",
-                                   unit="step", unit_scale=True, disable=not progress, dynamic_ncols=True)
+                                   unit="step", unit_scale=True, disable=not progress,
+                                   dynamic_ncols=True)
             keys = chunk_keys(seed_keys, phase, c)
             t0 = time.perf_counter()
             if phase == "critic":
