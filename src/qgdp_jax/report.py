@@ -67,8 +67,9 @@ def run_row(summary: dict, run_dir: str = "") -> dict:
     cfg = summary.get("config", {})
     resumed = summary.get("resumed_from_dispatch") is not None
     # a resumed run's own phase_seconds cover only its last process; its rows' dispatch times
-    # (dispatch_seconds, recorded since the fourth session) cover all of them
-    phase_s = summary.get("dispatch_seconds") or summary["phase_seconds"]
+    # (dispatch_seconds, recorded since the fourth session) cover all of them, and an older
+    # resumed run has no phase times
+    phase_s = summary.get("dispatch_seconds") or ({} if resumed else summary["phase_seconds"])
     return dict(
         task=summary["task"], variant=summary["variant"], profile=summary["profile"],
         seeds=summary["seeds"], seed=summary.get("seed"), run_dir=run_dir,
@@ -86,7 +87,7 @@ def run_row(summary: dict, run_dir: str = "") -> dict:
         total_s=None if resumed else summary.get("total_seconds"),
         critic_steps=cfg.get("critic_steps"), actor_steps=cfg.get("actor_steps"),
         grid_pairs=len(g["pairs"]), episodes=g["episodes"],
-        resumed=resumed, timed=not resumed or bool(summary.get("dispatch_seconds")))
+        resumed=resumed)
 
 
 def _same_score(a: float | None, b: float | None) -> bool:
@@ -209,8 +210,8 @@ def runtime(rows: list[dict], paper_rt: dict | None = None) -> str:
            "(run + compile) | total s per run | total s per seed |",
            "|---|---|---:|---|---:|---:|---:|---:|---:|"]
     for r in rows:
-        if not r["timed"] or not r["critic_steps"]:
-            continue  # an older resumed run's phase times cover only part of the run
+        if r["critic_s"] is None or not r["critic_steps"]:
+            continue  # an older resumed run: no times for the whole run
         c = 1e3 * r["critic_s"] / r["critic_steps"]
         a = 1e3 * r["actor_s"] / r["actor_steps"]
         dev = r.get("device_kind") or ",".join(r["devices"] or [])

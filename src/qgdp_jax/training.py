@@ -161,7 +161,7 @@ def train_seeds(cfg: QGDPConfig, dataset: Dataset, *, num_seeds: int, seed: int,
                   extra=dict(meta_extra, phase=chunks[n_done - 1][0], chunk=n_done))
 
     # the newest state whose metrics are recorded, and its dispatch count: what Ctrl-C saves
-    recorded, recorded_g, saved_g = state, start, start
+    recorded, recorded_g = state, start
     try:
         for g in range(start, len(chunks)):
             if stop_after is not None and g >= stop_after:
@@ -207,10 +207,9 @@ def train_seeds(cfg: QGDPConfig, dataset: Dataset, *, num_seeds: int, seed: int,
             recorded, recorded_g = state, g + 1
             if (g + 1) % checkpoint_every == 0 or last_of_phase:
                 save(g + 1, state)
-                saved_g = g + 1
     except KeyboardInterrupt:
         # checkpoint what is recorded (not the dispatch in flight), so a rerun loses nothing
-        if recorded_g > saved_g and ckpt.latest_step(checkpoint_dir) != recorded_g:
+        if recorded_g > start and ckpt.latest_step(checkpoint_dir) != recorded_g:
             save(recorded_g, recorded)
         raise
     for b in bars.values():
