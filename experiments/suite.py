@@ -60,6 +60,10 @@ def run(a) -> int:
     tasks = _tasks(a.tasks)
     for t in tasks:
         envs.parse_task(t)  # every name checked before anything runs
+    if a.seed_runs is not None and (a.seeds is not None or a.seed is not None):
+        print("error: --seed-runs gives one 1-seed run per listed seed; it takes no --seeds "
+              "or --seed", file=sys.stderr)
+        return 2
     if a.seed_runs is not None:
         try:
             seed_runs = [int(x) for x in a.seed_runs.split(",") if x != ""]
@@ -72,6 +76,8 @@ def run(a) -> int:
         # (folder, --seeds, --seed): one 1-seed run per listed seed
         layouts = [(f"{a.profile}-seed{s}", 1, s) for s in seed_runs]
     else:  # the base seed names the folder unless it is 0 (older folders keep their names)
+        a.seeds = 3 if a.seeds is None else a.seeds
+        a.seed = 0 if a.seed is None else a.seed
         layouts = [(f"{a.profile}-seeds{a.seeds}" + (f"-seed{a.seed}" if a.seed else ""),
                     a.seeds, a.seed)]
     t0 = time.time()
@@ -135,9 +141,9 @@ def main(argv=None) -> int:
     r = sub.add_parser("run")
     r.add_argument("--tasks", default="table1", help="'table1' (the 9 tasks) or a comma list")
     r.add_argument("--variants", default="q,geq")
-    r.add_argument("--seeds", type=int, default=3, help="seeds vmapped in one run")
-    r.add_argument("--seed", type=int, default=0,
-                   help="base seed of the vmapped run (its seeds are split from this key)")
+    r.add_argument("--seeds", type=int, default=None, help="seeds vmapped in one run (3)")
+    r.add_argument("--seed", type=int, default=None,
+                   help="base seed of the vmapped run, 0 (its seeds are split from this key)")
     r.add_argument("--seed-runs", default=None, metavar="S1,S2",
                    help="instead: one 1-seed run per listed seed (PROFILE-seedS folders)")
     r.add_argument("--profile", default="paper")

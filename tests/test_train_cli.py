@@ -197,6 +197,9 @@ def test_suite_end_to_end_with_grid_eval_on_real_data_format(hopper_fixture, tmp
     per += [p["full_grid"]["oracle"]["mean"] for p in one["grid"]["per_seed"]]
     assert pooled["seeds"] == 3 and pooled["oracle"] == pytest.approx((np.mean(per), np.std(per), 3))
     assert suite.main(run1[:6] + ["1,1"] + run1[7:]) == 2
+    # --seed-runs names its seeds itself: a --seed beside it is refused, not ignored
+    assert suite.main(run1[:7] + ["--seed", "5"] + run1[7:]) == 2
+    assert not os.path.exists(os.path.join(root, "hopper-medium", "q", "tiny-seed5"))
     # a vmapped run from another base seed gets its own folder and pools as a fourth seed
     run4 = argv[:6] + ["1", "--seed", "4"] + argv[7:]
     assert suite.main(run4) == 0
