@@ -18,6 +18,7 @@ import json
 import os
 import sys
 import time
+from typing import Any, NamedTuple
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -51,8 +52,21 @@ def _parse_override(items, cfg_fields):
     return out
 
 
-def _load_data(args, env_name):
-    """(Dataset, episode_ends, source description, eval backend, behaviour score, provenance).
+class LoadedData(NamedTuple):
+    """A task's data as train uses it. source: a one-line description; backend: the evaluation
+    env family ("brax" or "gym"); behaviour: the data's normalized score (None without
+    references); provenance: the generated file's recipe and sha256 ({} for real data)."""
+
+    dataset: Any
+    episode_ends: Any
+    source: str
+    backend: str
+    behaviour: float | None
+    provenance: dict
+
+
+def _load_data(args, env_name) -> LoadedData:
+    """The task's dataset, from the generator's cache or a D4RL / Minari file.
 
     The behaviour score is the normalized mean return of the dataset's episodes; for generated
     data the complete episodes only, as ``experiments.datasets info`` reports it (computed from
@@ -66,9 +80,9 @@ def _load_data(args, env_name):
     if args.dataset == "generated":
         raw = datasets.load_arrays(args.task, seed=args.data_seed)
         ds, ends = datasets.from_arrays(args.task, raw)
-        return (ds, ends, f"generated MJX-D4RL dataset (seed {args.data_seed})", "brax",
-                datasets.stats(args.task, raw)["normalized_score"],
-                datasets.provenance(args.task, args.data_seed))
+        return LoadedData(ds, ends, f"generated MJX-D4RL dataset (seed {args.data_seed})", "brax",
+                          datasets.stats(args.task, raw)["normalized_score"],
+                          datasets.provenance(args.task, args.data_seed))
     # Real (Gymnasium-MuJoCo) data: evaluated in the MJX port of Gymnasium v5, whose dims it must have.
     obs_dim, action_dim = eval_env_dims(env_name, "gym")
     if args.dataset.startswith("minari:"):
@@ -83,7 +97,7 @@ def _load_data(args, env_name):
         behaviour = float(envs.normalized_score(env_name, ret.mean(), "d4rl"))
     except (envs.EnvError, ValueError):
         behaviour = None  # no reference scores for this env
-    return ds, ends, source, "gym", behaviour, {}
+    return LoadedData(ds, ends, source, "gym", behaviour, {})
 
 
 def _device_kind() -> str:
@@ -120,11 +134,11 @@ def run(args) -> dict:
                    "config": cfg.to_dict()}, f, indent=2)
 
     t0 = time.perf_counter()
-    ds, ends, source, backend, behaviour, provenance = _load_data(args, env_name)
+    data = _load_data(args, env_name)
     convention = "antmaze" if env_name.startswith("antmaze") else "locomotion"
-    ds = normalize_rewards(ds, convention, ends)
+    ds = normalize_rewards(data.dataset, convention, data.episode_ends)
     data_s = time.perf_counter() - t0
-    print(f"data: {source}: {ds.size} transitions, obs {ds.obs_dim}, action {ds.action_dim} "
+    print(f"data: {data.source}: {ds.size} transitions, obs {ds.obs_dim}, action {ds.action_dim} "
           f"({data_s:.1f} s)", flush=True)
 
     result = training.train_seeds(
@@ -132,7 +146,7 @@ def run(args) -> dict:
         checkpoint_dir=ckpt_dir,
         checkpoint_every=profile.checkpoint_every,
         metrics_path=os.path.join(run_dir, "metrics.jsonl"),
-        extra_meta={"task": args.task, "backend": backend, "profile": profile.name},
+        extra_meta={"task": args.task, "backend": data.backend, "profile": profile.name},
         progress=not args.no_progress, stop_after=args.stop_after)
     if args.stop_after is not None and len(result.metrics_rows) < len(training.phase_chunks(cfg)):
         print(f"stopped after {args.stop_after} dispatches (--stop-after)", flush=True)
@@ -140,12 +154,12 @@ def run(args) -> dict:
     training.plot_losses(result.metrics_rows, os.path.join(run_dir, "losses.png"))
 
     summary = {"task": args.task, "variant": args.variant, "seeds": args.seeds, "seed": args.seed,
-               "profile": profile.name, "dataset": source, "transitions": ds.size,
+               "profile": profile.name, "dataset": data.source, "transitions": ds.size,
                "phase_seconds": result.phase_seconds, "steps_per_second": result.steps_per_second,
                "resumed_from_dispatch": result.resumed_from,
                "dispatch_seconds": training.dispatch_seconds(result.metrics_rows),
-               "config": cfg.to_dict(), "behaviour_score": behaviour, "data_seconds": data_s,
-               **{f"dataset_{k}": v for k, v in provenance.items()},
+               "config": cfg.to_dict(), "behaviour_score": data.behaviour, "data_seconds": data_s,
+               **{f"dataset_{k}": v for k, v in data.provenance.items()},
                "device_kind": _device_kind(),
                "final": {ph: {k: v for k, v in r.items() if k not in ("per_seed",)}
                          for ph in training.PHASES
