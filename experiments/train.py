@@ -192,6 +192,20 @@ def run(args) -> dict:
     return summary
 
 
+def _wall_time_line(s) -> str:
+    """Phase times over every invocation of the run (its dispatches' own times), so a run that
+    was resumed after its critic phase does not read "critic 0.0 s"; this invocation's apart."""
+    whole = s.get("dispatch_seconds") or s["phase_seconds"]
+    this = s["phase_seconds"]
+    line = ("- wall time: "
+            + ", ".join(f"{ph} {whole.get(ph, 0.0):.1f} s" for ph in ("critic", "actor"))
+            + (f", grid evaluation {s['eval_seconds']:.1f} s" if "eval_seconds" in s else ""))
+    if s.get("resumed_from_dispatch"):
+        line += (f" (resumed at dispatch {s['resumed_from_dispatch']}; this invocation: critic "
+                 f"{this['critic']:.1f} s, actor {this['actor']:.1f} s)")
+    return line
+
+
 def _write_report(run_dir, s, cfg) -> None:
     lines = [f"# qGDP-{s['variant'].upper()} on {s['task']} ({s['profile']} profile)", "",
              f"- dataset: {s['dataset']}, {s['transitions']} transitions",
@@ -200,10 +214,7 @@ def _write_report(run_dir, s, cfg) -> None:
              f"- seeds: {s['seeds']} (base seed {s['seed']}), trained together with vmap",
              f"- critic phase: {cfg.critic_steps} steps, actor phase: {cfg.actor_steps} steps, "
              f"batch {cfg.batch_size}, N = {cfg.num_quantiles} quantiles",
-             f"- wall time (this invocation): critic {s['phase_seconds']['critic']:.1f} s, "
-             f"actor {s['phase_seconds']['actor']:.1f} s"
-             + (f", grid evaluation {s['eval_seconds']:.1f} s" if "eval_seconds" in s else ""),
-             "", "![losses](losses.png)", ""]
+             _wall_time_line(s), "", "![losses](losses.png)", ""]
     for ph, r in s["final"].items():
         lines.append(f"- final {ph} metrics: " + ", ".join(
             f"{k} {v:.4g}" for k, v in r.items() if isinstance(v, float)))

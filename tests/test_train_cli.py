@@ -63,7 +63,12 @@ def test_interrupted_run_resumes_to_the_same_result(hopper_fixture, tmp_path):
     summary = json.load(open(os.path.join(part, "summary.json")))
     assert summary["resumed_from_dispatch"] == 2
     assert os.path.exists(os.path.join(part, "losses.png"))
-    assert os.path.exists(os.path.join(part, "report.md"))
+    # the report's phase times cover both invocations (the dispatches' own times), not the rerun's
+    wall = [l for l in open(os.path.join(part, "report.md")) if l.startswith("- wall time")]
+    whole = summary["dispatch_seconds"]
+    assert len(wall) == 1 and f"critic {whole['critic']:.1f} s" in wall[0]
+    assert "resumed at dispatch 2" in wall[0]
+    assert whole["critic"] > summary["phase_seconds"]["critic"]
 
 
 @pytest.mark.parametrize("argv, needle", [
