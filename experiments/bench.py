@@ -1,7 +1,8 @@
 """Benchmark: ms per critic-phase step and per actor step at batch 2560, inside a lax.scan of
 >= 1000 steps, compile excluded (the first call compiles; the timed calls reuse it).
 
-    python -m experiments.bench [--steps 1000] [--repeats 3] [--out docs/results/bench.json]
+    python -m experiments.bench [--steps 1000] [--repeats 3] [--seeds 1,3]
+        [--critic-pass packed,split] [--out docs/results/bench.json]
 
 Besides the full steps it times parts (batch sampling alone, a step on a fixed batch, the
 label pass over the dataset) so that it is visible where the time goes. Synthetic data with
@@ -64,17 +65,26 @@ def _finish(res, cfg, record, name):
     print(json.dumps({name: res}), flush=True)
 
 
-def _bench_seeds(args, ds, obs_dim, act_dim, variant, unroll, n_seeds, record) -> None:
+def _name(variant, unroll, critic_pass, n_seeds=1) -> str:
+    """Record key; the packed critic pass keeps the older records' names."""
+    return (f"{variant}_unroll{unroll}" + ("" if critic_pass == "packed" else f"_{critic_pass}")
+            + (f"_seeds{n_seeds}" if n_seeds > 1 else ""))
+
+
+def _bench_seeds(args, ds, obs_dim, act_dim, variant, unroll, critic_pass, n_seeds,
+                 record) -> None:
     """The full critic-phase and actor steps vmapped over ``n_seeds`` seeds (in_axes as in
     ``training.train_seeds``): ms per vmapped step and per seed-step, into ``record``."""
     from qgdp_jax import QGDPConfig, make_agent
-    cfg = QGDPConfig(variant=variant, batch_size=args.batch, scan_unroll=unroll)
+    cfg = QGDPConfig(variant=variant, batch_size=args.batch, scan_unroll=unroll,
+                     critic_pass=critic_pass)
     agent = make_agent(cfg, obs_dim, act_dim)
     seed_keys = jax.random.split(jax.random.key(0), n_seeds)
     state = jax.jit(jax.vmap(agent.init))(seed_keys)
     keys = jax.random.split(jax.random.key(1), n_seeds)
     steps = args.steps
-    res = {"num_quantiles": cfg.num_quantiles, "scan_unroll": unroll, "seeds": n_seeds}
+    res = {"num_quantiles": cfg.num_quantiles, "scan_unroll": unroll, "seeds": n_seeds,
+           "critic_pass": critic_pass}
     critic = jax.jit(jax.vmap(agent.critic_scan, in_axes=(0, None, 0, None)), static_argnums=3)
     c_s, best, _ = _timeit(critic, state, ds, keys, steps, repeats=args.repeats, static=(3,))
     res.update(critic_step_ms=1e3 * best / steps, critic_compile_s=c_s,
@@ -87,7 +97,7 @@ def _bench_seeds(args, ds, obs_dim, act_dim, variant, unroll, n_seeds, record) -
                actor_hlo=_kernel_counts(actor, state, ds, counts, keys, steps))
     res["critic_ms_per_seed_step"] = res["critic_step_ms"] / n_seeds
     res["actor_ms_per_seed_step"] = res["actor_step_ms"] / n_seeds
-    _finish(res, cfg, record, f"{variant}_unroll{unroll}_seeds{n_seeds}")
+    _finish(res, cfg, record, _name(variant, unroll, critic_pass, n_seeds))
 
 
 def main(argv=None):
@@ -102,8 +112,11 @@ def main(argv=None):
                    help="jax_default_matmul_precision (e.g. highest, tensorfloat32); default: jax's")
     p.add_argument("--no-parts", action="store_true", help="only the full steps")
     p.add_argument("--seeds", default="1",
-                   help="comma-separated seed counts: >1 times the full steps vmapped over that "
-                        "many seeds, as the training driver runs them")
+                   help="comma-separated seed counts: 1 times the one-seed steps (and parts), "
+                        ">1 the full steps vmapped over that many seeds, as the training driver "
+                        "runs them")
+    p.add_argument("--critic-pass", default="packed",
+                   help="comma-separated QGDPConfig.critic_pass values to time (packed, split)")
     p.add_argument("--out", default=None, help="write the JSON record here")
     args = p.parse_args(argv)
 
@@ -128,14 +141,22 @@ def main(argv=None):
         "matmul_precision": args.precision or "jax default",
         "command": "python -m experiments.bench " + " ".join(argv or os.sys.argv[1:]),
     }
-    for variant, unroll in [(v, int(u)) for v in args.variants.split(",")
-                            for u in args.unroll.split(",")]:
-        cfg = QGDPConfig(variant=variant, batch_size=args.batch, scan_unroll=unroll)
+    passes = args.critic_pass.split(",")
+    for cp in passes:
+        QGDPConfig(critic_pass=cp)  # a bad value fails here, before anything is timed
+    combos = [(v, int(u), cp) for v in args.variants.split(",") for u in args.unroll.split(",")
+              for cp in passes]
+    for variant, unroll, critic_pass in combos:
+        if "1" not in args.seeds.split(","):
+            break  # only vmapped seed counts asked for
+        cfg = QGDPConfig(variant=variant, batch_size=args.batch, scan_unroll=unroll,
+                         critic_pass=critic_pass)
         agent = make_agent(cfg, obs_dim, act_dim)
         state = agent.init(jax.random.key(0))
         key = jax.random.key(1)
         steps = args.steps
-        res = {"num_quantiles": cfg.num_quantiles, "scan_unroll": unroll}
+        res = {"num_quantiles": cfg.num_quantiles, "scan_unroll": unroll,
+               "critic_pass": critic_pass}
 
         # the dataset is an argument, not a closed-over constant (as in the training driver)
         critic = jax.jit(agent.critic_scan, static_argnums=3)
@@ -153,7 +174,7 @@ def main(argv=None):
                                  static=(4,))
             res["actor_hlo"] = _kernel_counts(actor, state, ds, counts, key, steps)
             res.update(actor_step_ms=1e3 * best / steps, actor_compile_s=c_s)
-            _finish(res, cfg, record, f"{variant}_unroll{unroll}")
+            _finish(res, cfg, record, _name(variant, unroll, critic_pass))
             continue
 
         def fixed_critic(s):
@@ -188,11 +209,11 @@ def main(argv=None):
 
         _, best, _ = _timeit(jax.jit(fixed_actor), state, key, repeats=args.repeats)
         res["actor_step_fixed_batch_ms"] = 1e3 * best / steps
-        _finish(res, cfg, record, f"{variant}_unroll{unroll}")
-    for variant, unroll, n_seeds in [(v, int(u), int(k)) for v in args.variants.split(",")
-                                     for u in args.unroll.split(",")
-                                     for k in args.seeds.split(",") if int(k) > 1]:
-        _bench_seeds(args, ds, obs_dim, act_dim, variant, unroll, n_seeds, record)
+        _finish(res, cfg, record, _name(variant, unroll, critic_pass))
+    for variant, unroll, critic_pass in combos:
+        for n_seeds in [int(k) for k in args.seeds.split(",") if int(k) > 1]:
+            _bench_seeds(args, ds, obs_dim, act_dim, variant, unroll, critic_pass, n_seeds,
+                         record)
     if args.out:
         write_json(args.out, record)
     return record

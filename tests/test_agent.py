@@ -227,3 +227,20 @@ def test_state_nets_ignore_the_action_slots(small_cfg, tiny_dataset):
     np.testing.assert_array_equal(k1[2:, 3:], k0[2:, 3:])  # V, quantile: action rows frozen
     assert not np.allclose(k1[2:, :3], k0[2:, :3])  # their state rows do learn
     assert not np.allclose(k1[:2, 3:], k0[:2, 3:])  # the Q nets use the action
+
+
+def test_split_critic_pass_gives_the_packed_pass_updates(small_cfg, tiny_dataset):
+    """critic_pass="split" (frozen members forward-only) trains the same critic as "packed"."""
+    def run(critic_pass):
+        agent = make_agent(small_cfg.replace(critic_pass=critic_pass), 3, 2)
+        state = agent.init(jax.random.key(0))
+        return jax.jit(lambda s, k: agent.critic_scan(s, tiny_dataset, k, 20))(
+            state, jax.random.key(1))
+    (a, ma), (b, mb) = run("packed"), run("split")
+    assert int(b.critic.step) == 20
+    for x, y in zip(jax.tree.leaves((a.critic, ma)), jax.tree.leaves((b.critic, mb))):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=1e-7)
+    assert not _leaves_equal(a.critic.params, make_agent(small_cfg, 3, 2).init(
+        jax.random.key(0)).critic.params)  # the steps did move the params
+    with pytest.raises(ValueError, match="critic_pass"):
+        small_cfg.replace(critic_pass="fused")

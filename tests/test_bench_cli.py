@@ -10,7 +10,8 @@ from experiments import bench
 def test_bench_times_vmapped_seeds(tmp_path):
     out = tmp_path / "b.json"
     rec = bench.main(["--steps", "2", "--repeats", "1", "--batch", "8", "--transitions", "64",
-                      "--variants", "q", "--no-parts", "--seeds", "1,3", "--out", str(out)])
+                      "--variants", "q", "--no-parts", "--seeds", "1,3",
+                      "--critic-pass", "packed,split", "--out", str(out)])
     one, three = rec["results"]["q_unroll1"], rec["results"]["q_unroll1_seeds3"]
     assert three["seeds"] == 3 and three["num_quantiles"] == 11
     assert three["critic_ms_per_seed_step"] == pytest.approx(three["critic_step_ms"] / 3)
@@ -22,3 +23,12 @@ def test_bench_times_vmapped_seeds(tmp_path):
         3 * one["critic_hlo"]["step_gflop"], rel=0.05)
     assert three["critic_hlo"]["step_gbytes"] > 2 * one["critic_hlo"]["step_gbytes"]
     assert "--seeds 1,3" in rec["command"] and out.exists()
+    # the split critic pass skips the backward of the three frozen members: ~29% fewer FLOPs
+    for suffix in ("", "_seeds3"):
+        packed = rec["results"]["q_unroll1" + suffix]
+        split = rec["results"]["q_unroll1_split" + suffix]
+        assert (packed["critic_pass"], split["critic_pass"]) == ("packed", "split")
+        ratio = split["critic_hlo"]["step_gflop"] / packed["critic_hlo"]["step_gflop"]
+        assert 0.6 < ratio < 0.8, ratio
+    with pytest.raises(Exception, match="critic_pass"):
+        bench.main(["--steps", "2", "--critic-pass", "fused", "--transitions", "64"])

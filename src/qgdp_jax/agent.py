@@ -144,7 +144,8 @@ def make_agent(cfg: QGDPConfig, obs_dim: int, action_dim: int) -> Agent:
     # weights get zero gradient and never move; Q and V read only output column 0. Each is thus
     # exactly the paper's separate network, while a critic step runs every layer of all seven
     # forward passes (2 Q, V(s), quantiles(s), 2 target Q, V(s')) as ONE batched matmul: the step
-    # is launch-bound on a GPU, so fewer, larger kernels are what makes it fast.
+    # is launch-bound on a GPU at one seed, so fewer, larger kernels are what makes it fast.
+    # (cfg.critic_pass="split" trades that for no backward pass through the frozen three.)
     zeros_a = lambda s: jnp.concatenate([s, jnp.zeros(s.shape[:-1] + (action_dim,), s.dtype)], -1)
 
     def q_value(target_q, s, a):
@@ -171,14 +172,22 @@ def make_agent(cfg: QGDPConfig, obs_dim: int, action_dim: int) -> Agent:
         frozen = jax.lax.stop_gradient
         # members: Q_1, Q_2, V, Z (trainable) | target Q_1, Q_2, V on s' (frozen)
         v_copy = frozen(members(params, slice(V_MEMBER, V_MEMBER + 1)))
-        stack = stack_trees([params, frozen(target_q), v_copy])
-        inputs = jnp.stack([sa, sa, s0, s0, sa, sa, s0_next])
-        out = apply_members(nets.critic, stack, inputs)  # (7, B, N)
+        trainable_in = jnp.stack([sa, sa, s0, s0])
+        frozen_params = stack_trees([frozen(target_q), v_copy])
+        frozen_in = jnp.stack([sa, sa, s0_next])
+        if cfg.critic_pass == "packed":  # (7, B, N) in one pass
+            out = apply_members(nets.critic, stack_trees([params, frozen_params]),
+                                jnp.concatenate([trainable_in, frozen_in]))
+            out_frozen = frozen(out[NUM_CRITIC_MEMBERS:])
+            out = out[:NUM_CRITIC_MEMBERS]
+        else:  # (4, B, N) with gradients, (3, B, N) forward only: no backward of frozen members
+            out = apply_members(nets.critic, params, trainable_in)
+            out_frozen = frozen(apply_members(nets.critic, frozen_params, frozen_in))
         q = out[Q_MEMBERS, :, 0]
         v = out[V_MEMBER, :, 0]
         z = monotone_quantiles(out[Z_MEMBER])
-        q_target_min = frozen(out[4:6, :, 0].min(0))
-        v_next = frozen(out[6, :, 0])
+        q_target_min = out_frozen[:NUM_Q, :, 0].min(0)
+        v_next = out_frozen[NUM_Q, :, 0]
         target = iql.td_target(batch.rewards, batch.terminals, v_next, cfg.discount)
         loss_q = iql.q_loss(q, target)
         loss_v = iql.value_loss(v, q_target_min, cfg.expectile)

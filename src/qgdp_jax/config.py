@@ -38,6 +38,11 @@ class QGDPConfig:
     # into one loop iteration (a GPU while-loop iteration has a fixed cost; see docs/results/bench.md).
     steps_per_dispatch: int = 1000
     scan_unroll: int = 1
+    # How a critic step runs its seven forward passes (2 Q, V(s), quantiles(s) with gradients;
+    # 2 target Q, V(s') frozen). "packed": one batched matmul per layer over all seven (fewest
+    # kernels; the setting every recorded run used). "split": the four trainable members in one
+    # pass with gradients, the three frozen ones forward-only (29% fewer FLOPs; same gradients).
+    critic_pass: Literal["packed", "split"] = "packed"
     # Networks: 3 hidden layers x 256, Mish (C.1).
     hidden_dim: int = 256
     num_layers: int = 3
@@ -128,5 +133,7 @@ def validate_config(c: QGDPConfig) -> None:
         raise ConfigError(f"need 0 < beta_min < beta_max, got {c.beta_min!r}, {c.beta_max!r}")
     _positive("label_scale", c.label_scale)
     _positive("max_action", c.max_action)
+    if c.critic_pass not in ("packed", "split"):
+        raise ConfigError(f"critic_pass must be 'packed' or 'split', got {c.critic_pass!r}")
     if c.sample_variance not in ("posterior", "beta"):
         raise ConfigError(f"sample_variance must be 'posterior' or 'beta', got {c.sample_variance!r}")
