@@ -48,7 +48,10 @@ def _parse_override(items, cfg_fields):
         k, v = item.split("=", 1)
         if k not in cfg_fields:
             raise ValueError(f"--override: unknown config field {k!r}")
-        out[k] = json.loads(v) if v not in ("q", "geq", "posterior", "beta") else v
+        try:  # numbers, booleans, null as JSON; anything else (variant, critic_pass, ...) as text
+            out[k] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k] = v  # QGDPConfig's validation names a bad value in one line
     return out
 
 

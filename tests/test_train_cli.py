@@ -231,3 +231,20 @@ def test_chunked_driver_equals_make_train(tmp_path):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
     q_rows = [r["per_seed"]["q_loss"] for r in res.metrics_rows if r["phase"] == "critic"]
     np.testing.assert_allclose(np.asarray(q_rows).T, m["critic"]["q_loss"], rtol=1e-4)
+
+
+def test_override_parses_json_values_and_text(tmp_path, capsys):
+    import dataclasses
+    fields = {f.name for f in dataclasses.fields(QGDPConfig)}
+    got = train_cli._parse_override(["critic_pass=split", "batch_size=64", "clip_denoised=false",
+                                     "label_dropout=0.2", "sample_variance=posterior"], fields)
+    assert got == {"critic_pass": "split", "batch_size": 64, "clip_denoised": False,
+                   "label_dropout": 0.2, "sample_variance": "posterior"}
+    assert QGDPConfig(**got).critic_pass == "split"
+    for bad, needle in (("batch_size=abc", "batch_size"), ("critic_pass=fused", "critic_pass"),
+                        ("widht=3", "widht")):
+        rc = train_cli.main(["--task", "hopper-medium", "--override", bad, "--no-progress",
+                             "--run-dir", str(tmp_path / "r")])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert rc == 2 and len(err) == 1 and needle in err[0], (bad, err)
+        assert not (tmp_path / "r").exists()  # refused before anything is written
