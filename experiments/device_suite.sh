@@ -16,6 +16,8 @@
 # reuses the datasets and compiled programs, skips finished runs and resumes a cut run from its
 # last checkpoint. What comes back in $OUT: suite.tar.gz (light files of every finished run),
 # suite_log.txt, card.txt.
+# VARIANTS (default q) and PROFILE (default paper) choose the runs; TRAIN_ARGS (word-split) is
+# passed on to experiments.train, e.g. TRAIN_ARGS="--override critic_pass=split".
 set -u
 budget=$1; shift
 cache=$PWD/.device_cache
@@ -43,7 +45,8 @@ for spec in "$@"; do
   echo "[device_suite] $(date -u +%FT%TZ) ${spec%%:*} ${seed_args[*]} (${left} s left)" >> "$out/suite_log.txt"
   timeout -k 15 -s INT "$left" python -m experiments.suite run --tasks "${spec%%:*}" \
     --variants "${VARIANTS:-q}" "${seed_args[@]}" --profile "${PROFILE:-paper}" \
-    --root "$cache/suite" --export "$out/suite.tar.gz" >> "$out/suite_log.txt" 2>&1
+    --root "$cache/suite" --export "$out/suite.tar.gz" ${TRAIN_ARGS:+-- $TRAIN_ARGS} \
+    >> "$out/suite_log.txt" 2>&1
   echo "[device_suite] exit $? at $(date -u +%FT%TZ)" >> "$out/suite_log.txt"
 done
 date -u >> "$out/card.txt"
