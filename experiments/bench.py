@@ -146,9 +146,8 @@ def main(argv=None):
         QGDPConfig(critic_pass=cp)  # a bad value fails here, before anything is timed
     combos = [(v, int(u), cp) for v in args.variants.split(",") for u in args.unroll.split(",")
               for cp in passes]
-    for variant, unroll, critic_pass in combos:
-        if "1" not in args.seeds.split(","):
-            break  # only vmapped seed counts asked for
+    one_seed = "1" in args.seeds.split(",")  # else only vmapped seed counts were asked for
+    for variant, unroll, critic_pass in (combos if one_seed else []):
         cfg = QGDPConfig(variant=variant, batch_size=args.batch, scan_unroll=unroll,
                          critic_pass=critic_pass)
         agent = make_agent(cfg, obs_dim, act_dim)

@@ -41,7 +41,8 @@ class QGDPConfig:
     # How a critic step runs its seven forward passes (2 Q, V(s), quantiles(s) with gradients;
     # 2 target Q, V(s') frozen). "packed": one batched matmul per layer over all seven (fewest
     # kernels; the setting every recorded run used). "split": the four trainable members in one
-    # pass with gradients, the three frozen ones forward-only (29% fewer FLOPs; same gradients).
+    # pass with gradients, the three frozen ones forward-only (28% fewer FLOPs by XLA's count;
+    # the same gradients).
     critic_pass: Literal["packed", "split"] = "packed"
     # Networks: 3 hidden layers x 256, Mish (C.1).
     hidden_dim: int = 256
