@@ -198,12 +198,14 @@ def run(args) -> dict:
 def _wall_time_line(s) -> str:
     """Phase times over every invocation of the run (its dispatches' own times), so a run that
     was resumed after its critic phase does not read "critic 0.0 s"; this invocation's apart."""
-    whole = s.get("dispatch_seconds") or s["phase_seconds"]
+    from qgdp_jax.report import whole_run_phase_seconds
+    whole = whole_run_phase_seconds(s)
     this = s["phase_seconds"]
-    line = ("- wall time: "
-            + ", ".join(f"{ph} {whole.get(ph, 0.0):.1f} s" for ph in ("critic", "actor"))
+    line = ("- wall time: "  # n/a: resumed from rows that predate their dispatch times
+            + ", ".join(f"{ph} " + (f"{whole.get(ph, 0.0):.1f} s" if whole else "n/a")
+                        for ph in ("critic", "actor"))
             + (f", grid evaluation {s['eval_seconds']:.1f} s" if "eval_seconds" in s else ""))
-    if s.get("resumed_from_dispatch"):
+    if s.get("resumed_from_dispatch") is not None:
         line += (f" (resumed at dispatch {s['resumed_from_dispatch']}; this invocation: critic "
                  f"{this['critic']:.1f} s, actor {this['actor']:.1f} s)")
     return line

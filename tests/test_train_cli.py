@@ -248,3 +248,18 @@ def test_override_parses_json_values_and_text(tmp_path, capsys):
         err = capsys.readouterr().err.strip().splitlines()
         assert rc == 2 and len(err) == 1 and needle in err[0], (bad, err)
         assert not (tmp_path / "r").exists()  # refused before anything is written
+
+
+def test_wall_time_line_never_passes_one_process_off_as_the_whole_run():
+    this = {"critic": 0.0, "actor": 74.6}
+    resumed = {"phase_seconds": this, "resumed_from_dispatch": 400,
+               "dispatch_seconds": {"critic": 192.5, "actor": 74.6}}
+    line = train_cli._wall_time_line(resumed)
+    assert line.startswith("- wall time: critic 192.5 s, actor 74.6 s (resumed at dispatch 400")
+    # resumed from rows without dispatch times: the whole run's times are unknown
+    older = {"phase_seconds": this, "resumed_from_dispatch": 400, "dispatch_seconds": None}
+    assert train_cli._wall_time_line(older).startswith("- wall time: critic n/a, actor n/a (")
+    fresh = {"phase_seconds": {"critic": 5.0, "actor": 2.0}, "resumed_from_dispatch": None,
+             "dispatch_seconds": {"critic": 4.9, "actor": 1.9}, "eval_seconds": 3.0}
+    assert train_cli._wall_time_line(fresh) == ("- wall time: critic 4.9 s, actor 1.9 s, "
+                                                "grid evaluation 3.0 s")

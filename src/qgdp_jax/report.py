@@ -60,16 +60,23 @@ def _seed_stats(per_seed: list, grid: str, which: str) -> tuple[float, float, in
     return _stats(_seed_values(per_seed, grid, which))
 
 
+def whole_run_phase_seconds(summary: dict) -> dict:
+    """{phase: seconds} over the whole run a ``summary.json`` describes; {} when unknown.
+
+    A resumed run's own ``phase_seconds`` cover only its last process; its rows' dispatch times
+    (``dispatch_seconds``, recorded since the fourth session) cover all of them, and an older
+    resumed run has no phase times."""
+    resumed = summary.get("resumed_from_dispatch") is not None
+    return summary.get("dispatch_seconds") or ({} if resumed else summary["phase_seconds"])
+
+
 def run_row(summary: dict, run_dir: str = "") -> dict:
     """Per-seed selections of one run reduced to mean/std over seeds, plus its timings."""
     g = summary["grid"]
     per = g["per_seed"]
     cfg = summary.get("config", {})
     resumed = summary.get("resumed_from_dispatch") is not None
-    # a resumed run's own phase_seconds cover only its last process; its rows' dispatch times
-    # (dispatch_seconds, recorded since the fourth session) cover all of them, and an older
-    # resumed run has no phase times
-    phase_s = summary.get("dispatch_seconds") or ({} if resumed else summary["phase_seconds"])
+    phase_s = whole_run_phase_seconds(summary)
     return dict(
         task=summary["task"], variant=summary["variant"], profile=summary["profile"],
         seeds=summary["seeds"], seed=summary.get("seed"), run_dir=run_dir,
