@@ -23,7 +23,7 @@ def test_bench_times_vmapped_seeds(tmp_path):
         3 * one["critic_hlo"]["step_gflop"], rel=0.05)
     assert three["critic_hlo"]["step_gbytes"] > 2 * one["critic_hlo"]["step_gbytes"]
     assert "--seeds 1,3" in rec["command"] and out.exists()
-    # the split critic pass skips the backward of the three frozen members: ~29% fewer FLOPs
+    # the split critic pass skips the backward of the three frozen members: ~28% fewer FLOPs
     for suffix in ("", "_seeds3"):
         packed = rec["results"]["q_unroll1" + suffix]
         split = rec["results"]["q_unroll1_split" + suffix]
