@@ -172,17 +172,17 @@ def make_agent(cfg: QGDPConfig, obs_dim: int, action_dim: int) -> Agent:
         frozen = jax.lax.stop_gradient
         # members: Q_1, Q_2, V, Z (trainable) | target Q_1, Q_2, V on s' (frozen)
         v_copy = frozen(members(params, slice(V_MEMBER, V_MEMBER + 1)))
-        trainable_in = jnp.stack([sa, sa, s0, s0])
-        frozen_params = stack_trees([frozen(target_q), v_copy])
-        frozen_in = jnp.stack([sa, sa, s0_next])
         if cfg.critic_pass == "packed":  # (7, B, N) in one pass
-            out = apply_members(nets.critic, stack_trees([params, frozen_params]),
-                                jnp.concatenate([trainable_in, frozen_in]))
+            # kept exactly as the recorded runs compiled it: building the same stack another way
+            # (e.g. concatenating the two groups) changed float rounding under the seeds' vmap
+            stack = stack_trees([params, frozen(target_q), v_copy])
+            inputs = jnp.stack([sa, sa, s0, s0, sa, sa, s0_next])
+            out = apply_members(nets.critic, stack, inputs)
             out_frozen = frozen(out[NUM_CRITIC_MEMBERS:])
-            out = out[:NUM_CRITIC_MEMBERS]
         else:  # (4, B, N) with gradients, (3, B, N) forward only: no backward of frozen members
-            out = apply_members(nets.critic, params, trainable_in)
-            out_frozen = frozen(apply_members(nets.critic, frozen_params, frozen_in))
+            out = apply_members(nets.critic, params, jnp.stack([sa, sa, s0, s0]))
+            out_frozen = frozen(apply_members(nets.critic, stack_trees([frozen(target_q), v_copy]),
+                                              jnp.stack([sa, sa, s0_next])))
         q = out[Q_MEMBERS, :, 0]
         v = out[V_MEMBER, :, 0]
         z = monotone_quantiles(out[Z_MEMBER])
