@@ -2,7 +2,8 @@
 >= 1000 steps, compile excluded (the first call compiles; the timed calls reuse it).
 
     python -m experiments.bench [--steps 1000] [--repeats 3] [--seeds 1,3]
-        [--critic-pass packed,split] [--out docs/results/bench.json]
+        [--critic-pass packed,split] [--mish-backward autodiff,recompute]
+        [--out docs/results/bench.json]
 
 Besides the full steps it times parts (batch sampling alone, a step on a fixed batch, the
 label pass over the dataset) so that it is visible where the time goes. Synthetic data with
@@ -65,26 +66,27 @@ def _finish(res, cfg, record, name):
     print(json.dumps({name: res}), flush=True)
 
 
-def _name(variant, unroll, critic_pass, n_seeds=1) -> str:
-    """Record key; the packed critic pass keeps the older records' names."""
+def _name(variant, unroll, critic_pass, mish_backward="autodiff", n_seeds=1) -> str:
+    """Record key; the default settings (packed, autodiff) keep the older records' names."""
     return (f"{variant}_unroll{unroll}" + ("" if critic_pass == "packed" else f"_{critic_pass}")
+            + ("" if mish_backward == "autodiff" else f"_{mish_backward}")
             + (f"_seeds{n_seeds}" if n_seeds > 1 else ""))
 
 
-def _bench_seeds(args, ds, obs_dim, act_dim, variant, unroll, critic_pass, n_seeds,
-                 record) -> None:
+def _bench_seeds(args, ds, obs_dim, act_dim, variant, unroll, critic_pass, mish_backward,
+                 n_seeds, record) -> None:
     """The full critic-phase and actor steps vmapped over ``n_seeds`` seeds (in_axes as in
     ``training.train_seeds``): ms per vmapped step and per seed-step, into ``record``."""
     from qgdp_jax import QGDPConfig, make_agent
     cfg = QGDPConfig(variant=variant, batch_size=args.batch, scan_unroll=unroll,
-                     critic_pass=critic_pass)
+                     critic_pass=critic_pass, mish_backward=mish_backward)
     agent = make_agent(cfg, obs_dim, act_dim)
     seed_keys = jax.random.split(jax.random.key(0), n_seeds)
     state = jax.jit(jax.vmap(agent.init))(seed_keys)
     keys = jax.random.split(jax.random.key(1), n_seeds)
     steps = args.steps
     res = {"num_quantiles": cfg.num_quantiles, "scan_unroll": unroll, "seeds": n_seeds,
-           "critic_pass": critic_pass}
+           "critic_pass": critic_pass, "mish_backward": mish_backward}
     critic = jax.jit(jax.vmap(agent.critic_scan, in_axes=(0, None, 0, None)), static_argnums=3)
     c_s, best, _ = _timeit(critic, state, ds, keys, steps, repeats=args.repeats, static=(3,))
     res.update(critic_step_ms=1e3 * best / steps, critic_compile_s=c_s,
@@ -97,7 +99,7 @@ def _bench_seeds(args, ds, obs_dim, act_dim, variant, unroll, critic_pass, n_see
                actor_hlo=_kernel_counts(actor, state, ds, counts, keys, steps))
     res["critic_ms_per_seed_step"] = res["critic_step_ms"] / n_seeds
     res["actor_ms_per_seed_step"] = res["actor_step_ms"] / n_seeds
-    _finish(res, cfg, record, _name(variant, unroll, critic_pass, n_seeds))
+    _finish(res, cfg, record, _name(variant, unroll, critic_pass, mish_backward, n_seeds))
 
 
 def main(argv=None):
@@ -117,6 +119,9 @@ def main(argv=None):
                         "runs them")
     p.add_argument("--critic-pass", default="packed",
                    help="comma-separated QGDPConfig.critic_pass values to time (packed, split)")
+    p.add_argument("--mish-backward", default="autodiff",
+                   help="comma-separated QGDPConfig.mish_backward values to time "
+                        "(autodiff, recompute)")
     p.add_argument("--out", default=None, help="write the JSON record here")
     args = p.parse_args(argv)
 
@@ -141,21 +146,22 @@ def main(argv=None):
         "matmul_precision": args.precision or "jax default",
         "command": "python -m experiments.bench " + " ".join(argv or os.sys.argv[1:]),
     }
-    passes = args.critic_pass.split(",")
+    passes, backwards = args.critic_pass.split(","), args.mish_backward.split(",")
     for cp in passes:
-        QGDPConfig(critic_pass=cp)  # a bad value fails here, before anything is timed
-    combos = [(v, int(u), cp) for v in args.variants.split(",") for u in args.unroll.split(",")
-              for cp in passes]
+        for mb in backwards:  # a bad value fails here, before anything is timed
+            QGDPConfig(critic_pass=cp, mish_backward=mb)
+    combos = [(v, int(u), cp, mb) for v in args.variants.split(",")
+              for u in args.unroll.split(",") for cp in passes for mb in backwards]
     one_seed = "1" in args.seeds.split(",")  # else only vmapped seed counts were asked for
-    for variant, unroll, critic_pass in (combos if one_seed else []):
+    for variant, unroll, critic_pass, mish_backward in (combos if one_seed else []):
         cfg = QGDPConfig(variant=variant, batch_size=args.batch, scan_unroll=unroll,
-                         critic_pass=critic_pass)
+                         critic_pass=critic_pass, mish_backward=mish_backward)
         agent = make_agent(cfg, obs_dim, act_dim)
         state = agent.init(jax.random.key(0))
         key = jax.random.key(1)
         steps = args.steps
         res = {"num_quantiles": cfg.num_quantiles, "scan_unroll": unroll,
-               "critic_pass": critic_pass}
+               "critic_pass": critic_pass, "mish_backward": mish_backward}
 
         # the dataset is an argument, not a closed-over constant (as in the training driver)
         critic = jax.jit(agent.critic_scan, static_argnums=3)
@@ -173,7 +179,7 @@ def main(argv=None):
                                  static=(4,))
             res["actor_hlo"] = _kernel_counts(actor, state, ds, counts, key, steps)
             res.update(actor_step_ms=1e3 * best / steps, actor_compile_s=c_s)
-            _finish(res, cfg, record, _name(variant, unroll, critic_pass))
+            _finish(res, cfg, record, _name(variant, unroll, critic_pass, mish_backward))
             continue
 
         def fixed_critic(s):
@@ -208,11 +214,11 @@ def main(argv=None):
 
         _, best, _ = _timeit(jax.jit(fixed_actor), state, key, repeats=args.repeats)
         res["actor_step_fixed_batch_ms"] = 1e3 * best / steps
-        _finish(res, cfg, record, _name(variant, unroll, critic_pass))
-    for variant, unroll, critic_pass in combos:
+        _finish(res, cfg, record, _name(variant, unroll, critic_pass, mish_backward))
+    for variant, unroll, critic_pass, mish_backward in combos:
         for n_seeds in [int(k) for k in args.seeds.split(",") if int(k) > 1]:
-            _bench_seeds(args, ds, obs_dim, act_dim, variant, unroll, critic_pass, n_seeds,
-                         record)
+            _bench_seeds(args, ds, obs_dim, act_dim, variant, unroll, critic_pass, mish_backward,
+                         n_seeds, record)
     if args.out:
         write_json(args.out, record)
     return record

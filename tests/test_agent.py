@@ -244,3 +244,44 @@ def test_split_critic_pass_gives_the_packed_pass_updates(small_cfg, tiny_dataset
         jax.random.key(0)).critic.params)  # the steps did move the params
     with pytest.raises(ValueError, match="critic_pass"):
         small_cfg.replace(critic_pass="fused")
+
+
+def test_mish_recompute_has_mish_value_and_gradient():
+    """The custom-VJP Mish (mish_backward="recompute") is Mish with Mish's derivative:
+    at 0, mish(0) = 0 and mish'(0) = tanh(softplus(0)) = tanh(ln 2) = 0.6 exactly; elsewhere
+    its gradient equals autodiff's, including far out in both tails."""
+    from qgdp_jax.networks import mish, mish_recompute
+    assert float(mish_recompute(jnp.float32(0.0))) == 0.0
+    assert float(jax.grad(mish_recompute)(jnp.float32(0.0))) == pytest.approx(0.6, abs=1e-7)
+    x = jnp.concatenate([jnp.linspace(-30.0, 30.0, 601), jnp.array([-80.0, 80.0])])
+    np.testing.assert_array_equal(np.asarray(mish_recompute(x)), np.asarray(mish(x)))
+    g_auto = jax.vmap(jax.grad(mish))(x)
+    g_re = jax.vmap(jax.grad(mish_recompute))(x)
+    assert np.all(np.isfinite(np.asarray(g_re)))
+    np.testing.assert_allclose(np.asarray(g_re), np.asarray(g_auto), rtol=1e-5, atol=1e-6)
+    assert float(g_re[-1]) == pytest.approx(1.0) and abs(float(g_re[0])) < 1e-6  # the tails
+
+
+def test_recompute_mish_backward_gives_the_autodiff_updates(small_cfg, tiny_dataset):
+    """mish_backward="recompute" trains the same critic and policy as "autodiff" (both
+    critic passes), and a bad value is refused in one line."""
+    def run(**kw):
+        agent = make_agent(small_cfg.replace(**kw), 3, 2)
+        state = agent.init(jax.random.key(0))
+        state, _ = jax.jit(lambda s, k: agent.critic_scan(s, tiny_dataset, k, 20))(
+            state, jax.random.key(1))
+        counts = agent.label_counts(state, tiny_dataset)
+        state, _ = jax.jit(lambda s, k: agent.actor_scan(s, tiny_dataset, counts, k, 20))(
+            state, jax.random.key(2))
+        return state
+    ref = run()
+    for kw in ({"mish_backward": "recompute"},
+               {"mish_backward": "recompute", "critic_pass": "split"}):
+        got = run(**kw)
+        assert int(got.actor.step) == 20
+        for x, y in zip(jax.tree.leaves(ref), jax.tree.leaves(got)):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-6)
+    assert not _leaves_equal(ref.actor.params, make_agent(small_cfg, 3, 2).init(
+        jax.random.key(0)).actor.params)
+    with pytest.raises(ValueError, match="mish_backward"):
+        small_cfg.replace(mish_backward="checkpoint")

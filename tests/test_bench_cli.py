@@ -32,3 +32,13 @@ def test_bench_times_vmapped_seeds(tmp_path):
         assert 0.6 < ratio < 0.8, ratio
     with pytest.raises(Exception, match="critic_pass"):
         bench.main(["--steps", "2", "--critic-pass", "fused", "--transitions", "64"])
+    # --mish-backward: a record key per setting, the setting inside it, a bad value refused first
+    rec = bench.main(["--steps", "2", "--repeats", "1", "--batch", "8", "--transitions", "64",
+                      "--variants", "q", "--no-parts", "--seeds", "3", "--critic-pass", "split",
+                      "--mish-backward", "recompute"])
+    (name, res), = rec["results"].items()
+    assert name == "q_unroll1_split_recompute_seeds3"
+    assert (res["critic_pass"], res["mish_backward"]) == ("split", "recompute")
+    assert res["critic_step_ms"] > 0 and res["actor_step_ms"] > 0
+    with pytest.raises(Exception, match="mish_backward"):
+        bench.main(["--steps", "2", "--mish-backward", "remat", "--transitions", "64"])

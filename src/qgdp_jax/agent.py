@@ -87,9 +87,9 @@ class Networks:
 
 
 def make_networks(cfg: QGDPConfig, action_dim: int) -> Networks:
-    h, l = cfg.hidden_dim, cfg.num_layers
-    return Networks(critic=MLP(h, l, cfg.num_quantiles),
-                    eps=EpsNet(action_dim, h, l, cfg.embed_dim, cfg.label_scale))
+    h, l, rm = cfg.hidden_dim, cfg.num_layers, cfg.mish_backward == "recompute"
+    return Networks(critic=MLP(h, l, cfg.num_quantiles, rm),
+                    eps=EpsNet(action_dim, h, l, cfg.embed_dim, cfg.label_scale, rm))
 
 
 class Agent(NamedTuple):

@@ -44,6 +44,11 @@ class QGDPConfig:
     # pass with gradients, the three frozen ones forward-only (28% fewer FLOPs by XLA's count;
     # the same gradients).
     critic_pass: Literal["packed", "split"] = "packed"
+    # Mish's backward pass. "autodiff": jax differentiates x * tanh(softplus(x)) and keeps its
+    # intermediates (the setting every recorded run used). "recompute": a custom VJP that keeps
+    # only the layer's input and recomputes the rest (the same gradient up to float rounding;
+    # fewer activation bytes per step, which is what bounds the multi-seed steps).
+    mish_backward: Literal["autodiff", "recompute"] = "autodiff"
     # Networks: 3 hidden layers x 256, Mish (C.1).
     hidden_dim: int = 256
     num_layers: int = 3
@@ -136,5 +141,7 @@ def validate_config(c: QGDPConfig) -> None:
     _positive("max_action", c.max_action)
     if c.critic_pass not in ("packed", "split"):
         raise ConfigError(f"critic_pass must be 'packed' or 'split', got {c.critic_pass!r}")
+    if c.mish_backward not in ("autodiff", "recompute"):
+        raise ConfigError(f"mish_backward must be 'autodiff' or 'recompute', got {c.mish_backward!r}")
     if c.sample_variance not in ("posterior", "beta"):
         raise ConfigError(f"sample_variance must be 'posterior' or 'beta', got {c.sample_variance!r}")

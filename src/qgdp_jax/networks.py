@@ -16,6 +16,33 @@ def mish(x: jax.Array) -> jax.Array:
     return x * jnp.tanh(jax.nn.softplus(x))
 
 
+@jax.custom_vjp
+def mish_recompute(x: jax.Array) -> jax.Array:
+    """``mish`` whose backward pass keeps only the input x and recomputes the rest from it.
+
+    The same function and (mathematically) the same gradient, tanh(sp) + x (1 - tanh(sp)^2)
+    sigmoid(x) with sp = softplus(x); autodiff of ``mish`` instead saves its intermediates for
+    the backward, i.e. more activation tensors written and read per layer (the steps are
+    memory-bound at several seeds: docs/results/bench.md)."""
+    return mish(x)
+
+
+def _mish_fwd(x):
+    return mish(x), x
+
+
+def _mish_bwd(x, g):
+    t = jnp.tanh(jax.nn.softplus(x))
+    return (g * (t + x * (1.0 - t * t) * jax.nn.sigmoid(x)),)
+
+
+mish_recompute.defvjp(_mish_fwd, _mish_bwd)
+
+
+def _activation(recompute_mish: bool):
+    return mish_recompute if recompute_mish else mish
+
+
 def sinusoidal_embedding(x: jax.Array, dim: int, max_period: float = 10_000.0) -> jax.Array:
     """Transformer-style sinusoidal embedding (DQL's SinusoidalPosEmb).
 
@@ -34,11 +61,13 @@ class MLP(nn.Module):
     hidden_dim: int = 256
     num_layers: int = 3
     out_dim: int = 1
+    recompute_mish: bool = False  # QGDPConfig.mish_backward == "recompute"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
+        act = _activation(self.recompute_mish)
         for _ in range(self.num_layers):
-            x = mish(nn.Dense(self.hidden_dim)(x))
+            x = act(nn.Dense(self.hidden_dim)(x))
         return nn.Dense(self.out_dim)(x)
 
 
@@ -57,10 +86,12 @@ class QuantileMLP(nn.Module):
     num_quantiles: int
     hidden_dim: int = 256
     num_layers: int = 3
+    recompute_mish: bool = False
 
     @nn.compact
     def __call__(self, s: jax.Array) -> jax.Array:
-        return monotone_quantiles(MLP(self.hidden_dim, self.num_layers, self.num_quantiles)(s))
+        return monotone_quantiles(MLP(self.hidden_dim, self.num_layers, self.num_quantiles,
+                                      self.recompute_mish)(s))
 
 
 class EpsNet(nn.Module):
@@ -76,6 +107,7 @@ class EpsNet(nn.Module):
     num_layers: int = 3
     embed_dim: int = 16
     label_scale: float = 10.0
+    recompute_mish: bool = False
 
     @nn.compact
     def __call__(self, a_t, t, label, is_null, s):
@@ -84,20 +116,23 @@ class EpsNet(nn.Module):
         sin = jnp.stack([sinusoidal_embedding(t, self.embed_dim),
                          sinusoidal_embedding(label * self.label_scale, self.embed_dim)])
         embed = nn.vmap(_EmbedMLP, variable_axes={"params": 0}, split_rngs={"params": True},
-                        in_axes=0, out_axes=0, axis_size=2)(self.embed_dim, name="embed")
+                        in_axes=0, out_axes=0, axis_size=2)(self.embed_dim, self.recompute_mish,
+                                                            name="embed")
         t_emb, y_emb = embed(sin)
         null = self.param("null_embedding", nn.initializers.normal(1.0), (self.embed_dim,))
         y_emb = jnp.where(is_null[..., None], null, y_emb)
         h = jnp.concatenate([a_t, t_emb, y_emb, s], axis=-1)
-        return MLP(self.hidden_dim, self.num_layers, self.action_dim)(h)
+        return MLP(self.hidden_dim, self.num_layers, self.action_dim, self.recompute_mish)(h)
 
 
 class _EmbedMLP(nn.Module):
     embed_dim: int
+    recompute_mish: bool = False
 
     @nn.compact
     def __call__(self, x):
-        return nn.Dense(self.embed_dim)(mish(nn.Dense(2 * self.embed_dim)(x)))
+        act = _activation(self.recompute_mish)
+        return nn.Dense(self.embed_dim)(act(nn.Dense(2 * self.embed_dim)(x)))
 
 
 def init_ensemble(module: nn.Module, key: jax.Array, size: int, *example: jax.Array):
