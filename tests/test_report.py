@@ -86,13 +86,16 @@ def test_runtime_times_a_resumed_run_by_its_dispatches():
     resumed = dict(_summary("hopper-medium", 0, 3, [1.0, 2.0, 3.0], [1.0, 2.0, 3.0]),
                    resumed_from_dispatch=120, phase_seconds={"critic": 90.0, "actor": 100.0},
                    dispatch_seconds={"critic": 416.0, "actor": 108.0})
+    resumed["config"] = dict(resumed["config"], critic_pass="split", mish_backward="recompute")
     older = dict(_summary("walker2d-medium", 0, 1, [5.0], [5.0]), resumed_from_dispatch=50)
     text = report.runtime([report.run_row(s) for s in (fresh, resumed, older)])
     lines = {l.split(" | ")[0][2:]: l for l in text.splitlines()[2:]}
-    assert "| 0.500 | 0.200 | 13.0 + 14.0 | 300 | 300 |" in lines["hopper-medium-replay"]
+    # a config without the step keys predates them: the packed pass and autodiff Mish
+    assert "| packed / autodiff | 0.500 | 0.200 | 13.0 + 14.0 | 300 | 300 |" \
+        in lines["hopper-medium-replay"]
     # 416 s / 4e5 steps = 1.040 ms, 108 s / 4e5 = 0.270 ms; total wall time unknown
-    assert "| 3 | 1x NVIDIA H100 80GB HBM3 | 1.040 | 0.270 | 13.0 + 14.0 | – (resumed) | – |" \
-        in lines["hopper-medium"]
+    assert ("| 3 | 1x NVIDIA H100 80GB HBM3 | split / recompute | 1.040 | 0.270 | 13.0 + 14.0 | "
+            "– (resumed) | – |") in lines["hopper-medium"]
     assert "walker2d-medium" not in lines
 
 

@@ -263,3 +263,15 @@ def test_wall_time_line_never_passes_one_process_off_as_the_whole_run():
              "dispatch_seconds": {"critic": 4.9, "actor": 1.9}, "eval_seconds": 3.0}
     assert train_cli._wall_time_line(fresh) == ("- wall time: critic 4.9 s, actor 1.9 s, "
                                                 "grid evaluation 3.0 s")
+
+
+def test_paper_profile_is_table5_with_the_faster_step_implementation():
+    """The paper profile keeps Table 5's hyperparameters and picks the critic pass and Mish
+    backward that the GPU bench found fastest (the same updates as the library defaults)."""
+    from qgdp_jax.training import get_profile
+    cfg = QGDPConfig(**get_profile("paper").config)
+    assert (cfg.batch_size, cfg.critic_steps, cfg.actor_steps, cfg.learning_rate) == (
+        2560, 400_000, 400_000, 3e-4)
+    assert (cfg.num_quantiles, cfg.diffusion_steps, cfg.hidden_dim) == (11, 5, 256)
+    assert (cfg.critic_pass, cfg.mish_backward) == ("split", "recompute")
+    assert (QGDPConfig().critic_pass, QGDPConfig().mish_backward) == ("packed", "autodiff")

@@ -93,6 +93,8 @@ def run_row(summary: dict, run_dir: str = "") -> dict:
         eval_compile_s=g.get("compile_s"), data_s=summary.get("data_seconds"),
         total_s=None if resumed else summary.get("total_seconds"),
         critic_steps=cfg.get("critic_steps"), actor_steps=cfg.get("actor_steps"),
+        # how the steps were computed (the same updates either way; older configs lack the keys)
+        step_impl=(cfg.get("critic_pass", "packed"), cfg.get("mish_backward", "autodiff")),
         grid_pairs=len(g["pairs"]), episodes=g["episodes"],
         resumed=resumed)
 
@@ -213,9 +215,9 @@ def table1(rows: list[dict], paper: dict | None = None,
 def runtime(rows: list[dict], paper_rt: dict | None = None) -> str:
     """Markdown: measured ms per critic / actor step (all seeds of a run step together, so per
     seed is that divided by the number of seeds), grid-evaluation seconds, total per run."""
-    out = ["| task | variant | seeds | device | critic ms/step | actor ms/step | grid eval s "
-           "(run + compile) | total s per run | total s per seed |",
-           "|---|---|---:|---|---:|---:|---:|---:|---:|"]
+    out = ["| task | variant | seeds | device | critic pass / Mish backward | critic ms/step | "
+           "actor ms/step | grid eval s (run + compile) | total s per run | total s per seed |",
+           "|---|---|---:|---|---|---:|---:|---:|---:|---:|"]
     for r in rows:
         if r["critic_s"] is None or not r["critic_steps"]:
             continue  # an older resumed run: no times for the whole run
@@ -225,7 +227,9 @@ def runtime(rows: list[dict], paper_rt: dict | None = None) -> str:
         tot = r["total_s"]
         per_run = "– (resumed)" if tot is None else f"{tot:.0f}"
         per_seed = "–" if tot is None else f"{tot / r['seeds']:.0f}"
-        out.append(f"| {r['task']} | {r['variant']} | {r['seeds']} | {dev} | {c:.3f} | {a:.3f} | "
+        impl = " / ".join(r.get("step_impl") or ("packed", "autodiff"))
+        out.append(f"| {r['task']} | {r['variant']} | {r['seeds']} | {dev} | {impl} | "
+                   f"{c:.3f} | {a:.3f} | "
                    f"{r['eval_run_s']:.1f} + {r['eval_compile_s'] or 0:.1f} | {per_run} | "
                    f"{per_seed} |")
     if paper_rt and "qGDP" in paper_rt:

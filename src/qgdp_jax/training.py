@@ -49,7 +49,12 @@ class Profile:
 
 
 PROFILES = {
-    "paper": Profile("paper", {}, 50, PAPER_Q, PAPER_GUIDANCE, 10, 1000,
+    # The critic pass and Mish backward are not hyperparameters (the same updates either way);
+    # split + recompute ran the 3-seed critic step in 0.694 ms against packed + autodiff's
+    # 0.982 ms on an H200 (docs/results/bench.md). The runs before the sixth session used the
+    # library defaults (packed, autodiff); each run's config.json says which it used.
+    "paper": Profile("paper", dict(critic_pass="split", mish_backward="recompute"), 50,
+                     PAPER_Q, PAPER_GUIDANCE, 10, 1000,
                      "Table 5: batch 2560, 4e5 critic + 4e5 actor steps; 10 q x 7 lambda grid, "
                      "10 episodes of 1000 steps"),
     "cpu": Profile("cpu", dict(batch_size=256, critic_steps=6000, actor_steps=6000,
