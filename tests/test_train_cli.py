@@ -275,3 +275,22 @@ def test_paper_profile_is_table5_with_the_faster_step_implementation():
     assert (cfg.num_quantiles, cfg.diffusion_steps, cfg.hidden_dim) == (11, 5, 256)
     assert (cfg.critic_pass, cfg.mish_backward) == ("split", "recompute")
     assert (QGDPConfig().critic_pass, QGDPConfig().mish_backward) == ("packed", "autodiff")
+
+
+def test_resume_refuses_another_config_and_names_what_differs(tmp_path, small_cfg):
+    """A checkpoint made with another config (e.g. a paper-profile run begun before the
+    profile's critic pass changed) is refused, the message naming each differing field, and the
+    checkpoint is left as it was; the same config resumes from its step."""
+    from qgdp_jax import make_agent
+    agent = make_agent(small_cfg, 3, 2)
+    state = jax.vmap(agent.init)(jax.random.split(jax.random.key(0), 2))
+    d = str(tmp_path / "ckpt")
+    checkpoint.save(d, 7, state, small_cfg, obs_dim=3, action_dim=2, num_seeds=2,
+                    extra={"seed": 0})
+    assert training.check_resumable(d, small_cfg, 2, 0) == 7
+    with pytest.raises(training.TrainingError) as err:
+        training.check_resumable(d, small_cfg.replace(critic_pass="split"), 2, 1)
+    msg = str(err.value)
+    assert "critic_pass 'packed' there, 'split' now" in msg and "seed 0 there, 1 now" in msg
+    assert "mish_backward" not in msg and "\n" not in msg
+    assert checkpoint.latest_step(d) == 7

@@ -81,11 +81,18 @@ def check_resumable(checkpoint_dir: str, cfg: QGDPConfig, num_seeds: int, seed: 
     if done is None:
         return None
     meta = ckpt.read_meta(checkpoint_dir, done)
-    if (QGDPConfig.from_dict(meta["config"]) != cfg or meta.get("num_seeds") != num_seeds
-            or meta["extra"].get("seed") != seed):
+    saved = QGDPConfig.from_dict(meta["config"]).to_dict()
+    differ = [f"{k} {saved[k]!r} there, {v!r} now" for k, v in cfg.to_dict().items()
+              if saved[k] != v]
+    if meta.get("num_seeds") != num_seeds:
+        differ.append(f"seeds {meta.get('num_seeds')!r} there, {num_seeds!r} now")
+    if meta["extra"].get("seed") != seed:
+        differ.append(f"seed {meta['extra'].get('seed')!r} there, {seed!r} now")
+    if differ:  # e.g. a paper-profile run begun before the profile's critic_pass changed
         raise TrainingError(
-            f"checkpoint in {checkpoint_dir} was made with another config/seeds; "
-            "use another --run-dir or delete it")
+            f"checkpoint in {checkpoint_dir} was made with another config/seeds "
+            f"({'; '.join(differ)}); use another --run-dir, delete it, or --override the "
+            "config back")
     return done
 
 
