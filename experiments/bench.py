@@ -2,7 +2,7 @@
 >= 1000 steps, compile excluded (the first call compiles; the timed calls reuse it).
 
     python -m experiments.bench [--steps 1000] [--repeats 3] [--seeds 1,3]
-        [--critic-pass packed,split] [--mish-backward autodiff,recompute]
+        [--critic-pass packed,split] [--mish-backward autodiff,recompute] [--trace]
         [--out docs/results/bench.json]
 
 Besides the full steps it times parts (batch sampling alone, a step on a fixed batch, the
@@ -38,6 +38,53 @@ def _timeit(fn, *args, repeats: int, static=()):
         jax.block_until_ready(exe(*dyn))
         runs.append(time.perf_counter() - t0)
     return compile_s, min(runs), runs
+
+
+def _kernel_profile(run, steps: int, top: int = 12) -> dict | None:
+    """Where one run's time goes, kernel by kernel: ``run()`` once under ``jax.profiler``, then
+    the trace's complete events summed by (timeline line, name), per step of the scan. On a GPU
+    the lines are the device's (streams, XLA ops, modules: a module's one event spans the whole
+    scan, so compare within a line); on the CPU, XLA's own host threads. None if no trace was
+    written, {"error": ...} if the profiler failed."""
+    import collections
+    import glob
+    import gzip
+    import tempfile
+    with tempfile.TemporaryDirectory() as d:
+        try:  # a profiler that cannot start (e.g. no CUPTI) must not cost the timings
+            jax.profiler.start_trace(d)
+            try:
+                run()
+            finally:
+                jax.profiler.stop_trace()
+        except Exception as e:  # noqa: BLE001 - recorded, not raised
+            return {"error": f"{type(e).__name__}: {e}"}
+        files = glob.glob(os.path.join(d, "**", "*.trace.json.gz"), recursive=True)
+        if not files:
+            return None
+        with gzip.open(files[0]) as f:
+            events = json.load(f)["traceEvents"]
+    meta = [e for e in events if e.get("ph") == "M"]
+    procs = {e["pid"]: e["args"]["name"] for e in meta if e.get("name") == "process_name"}
+    lines = {(e["pid"], e.get("tid")): e["args"]["name"] for e in meta
+             if e.get("name") == "thread_name"}
+    device = {p for p, name in procs.items() if name.startswith("/device:")}
+    keep = ((lambda e: e["pid"] in device) if device else
+            (lambda e: lines.get((e["pid"], e.get("tid")), "").startswith("tf_XLA")))
+    total, calls = collections.Counter(), collections.Counter()
+    for e in events:
+        if e.get("ph") == "X" and keep(e):
+            key = (lines.get((e["pid"], e.get("tid")), str(e.get("tid"))), e["name"])
+            total[key] += float(e.get("dur", 0.0))
+            calls[key] += 1
+    out = {"source": "device" if device else "host XLA threads", "steps": steps, "lines": {}}
+    for line in sorted({k[0] for k in total}):
+        keys = sorted((k for k in total if k[0] == line), key=lambda k: -total[k])
+        out["lines"][line] = {
+            "us_per_step": sum(total[k] for k in keys) / steps,
+            "top": [{"name": k[1], "us_per_step": total[k] / steps,
+                     "calls_per_step": calls[k] / steps} for k in keys[:top]]}
+    return out
 
 
 def _kernel_counts(jitted, *args) -> dict:
@@ -91,12 +138,18 @@ def _bench_seeds(args, ds, obs_dim, act_dim, variant, unroll, critic_pass, mish_
     c_s, best, _ = _timeit(critic, state, ds, keys, steps, repeats=args.repeats, static=(3,))
     res.update(critic_step_ms=1e3 * best / steps, critic_compile_s=c_s,
                critic_hlo=_kernel_counts(critic, state, ds, keys, steps))
+    if args.trace:
+        res["critic_kernels"] = _kernel_profile(
+            lambda: jax.block_until_ready(critic(state, ds, keys, steps)), steps)
     counts = jax.jit(jax.vmap(agent.label_counts, in_axes=(0, None)))(state, ds)
     actor = jax.jit(jax.vmap(agent.actor_scan, in_axes=(0, None, 0, 0, None)), static_argnums=4)
     c_s, best, _ = _timeit(actor, state, ds, counts, keys, steps, repeats=args.repeats,
                            static=(4,))
     res.update(actor_step_ms=1e3 * best / steps, actor_compile_s=c_s,
                actor_hlo=_kernel_counts(actor, state, ds, counts, keys, steps))
+    if args.trace:
+        res["actor_kernels"] = _kernel_profile(
+            lambda: jax.block_until_ready(actor(state, ds, counts, keys, steps)), steps)
     res["critic_ms_per_seed_step"] = res["critic_step_ms"] / n_seeds
     res["actor_ms_per_seed_step"] = res["actor_step_ms"] / n_seeds
     _finish(res, cfg, record, _name(variant, unroll, critic_pass, mish_backward, n_seeds))
@@ -122,6 +175,9 @@ def main(argv=None):
     p.add_argument("--mish-backward", default="autodiff",
                    help="comma-separated QGDPConfig.mish_backward values to time "
                         "(autodiff, recompute)")
+    p.add_argument("--trace", action="store_true",
+                   help="also profile one run of each vmapped-seeds scan (jax.profiler) and "
+                        "record its kernels' time per step (critic_kernels, actor_kernels)")
     p.add_argument("--out", default=None, help="write the JSON record here")
     args = p.parse_args(argv)
 

@@ -35,10 +35,19 @@ def test_bench_times_vmapped_seeds(tmp_path):
     # --mish-backward: a record key per setting, the setting inside it, a bad value refused first
     rec = bench.main(["--steps", "2", "--repeats", "1", "--batch", "8", "--transitions", "64",
                       "--variants", "q", "--no-parts", "--seeds", "3", "--critic-pass", "split",
-                      "--mish-backward", "recompute"])
+                      "--mish-backward", "recompute", "--trace"])
     (name, res), = rec["results"].items()
     assert name == "q_unroll1_split_recompute_seeds3"
     assert (res["critic_pass"], res["mish_backward"]) == ("split", "recompute")
     assert res["critic_step_ms"] > 0 and res["actor_step_ms"] > 0
+    # --trace: the profiled scan's kernels, summed per timeline line, per step (here on the
+    # CPU: XLA's host threads); each line's top entries are sorted and sum to at most its total
+    for phase in ("critic_kernels", "actor_kernels"):
+        prof = res[phase]
+        assert prof["source"] == "host XLA threads" and prof["steps"] == 2 and prof["lines"]
+        for line in prof["lines"].values():
+            times = [k["us_per_step"] for k in line["top"]]
+            assert times == sorted(times, reverse=True) and times[0] > 0
+            assert sum(times) <= line["us_per_step"] * (1 + 1e-9)
     with pytest.raises(Exception, match="mish_backward"):
         bench.main(["--steps", "2", "--mish-backward", "remat", "--transitions", "64"])
