@@ -113,27 +113,30 @@ def _finish(res, cfg, record, name):
     print(json.dumps({name: res}), flush=True)
 
 
-def _name(variant, unroll, critic_pass, mish_backward="autodiff", n_seeds=1) -> str:
+def _name(cfg, n_seeds=1) -> str:
     """Record key; the default settings (packed, autodiff) keep the older records' names."""
-    return (f"{variant}_unroll{unroll}" + ("" if critic_pass == "packed" else f"_{critic_pass}")
-            + ("" if mish_backward == "autodiff" else f"_{mish_backward}")
+    return (f"{cfg.variant}_unroll{cfg.scan_unroll}"
+            + ("" if cfg.critic_pass == "packed" else f"_{cfg.critic_pass}")
+            + ("" if cfg.mish_backward == "autodiff" else f"_{cfg.mish_backward}")
             + (f"_seeds{n_seeds}" if n_seeds > 1 else ""))
 
 
-def _bench_seeds(args, ds, obs_dim, act_dim, variant, unroll, critic_pass, mish_backward,
-                 n_seeds, record) -> None:
+def _settings(cfg) -> dict:
+    """The timed configuration's settings, at the head of its record."""
+    return {"num_quantiles": cfg.num_quantiles, "scan_unroll": cfg.scan_unroll,
+            "critic_pass": cfg.critic_pass, "mish_backward": cfg.mish_backward}
+
+
+def _bench_seeds(args, ds, obs_dim, act_dim, cfg, n_seeds, record) -> None:
     """The full critic-phase and actor steps vmapped over ``n_seeds`` seeds (in_axes as in
     ``training.train_seeds``): ms per vmapped step and per seed-step, into ``record``."""
-    from qgdp_jax import QGDPConfig, make_agent
-    cfg = QGDPConfig(variant=variant, batch_size=args.batch, scan_unroll=unroll,
-                     critic_pass=critic_pass, mish_backward=mish_backward)
+    from qgdp_jax import make_agent
     agent = make_agent(cfg, obs_dim, act_dim)
     seed_keys = jax.random.split(jax.random.key(0), n_seeds)
     state = jax.jit(jax.vmap(agent.init))(seed_keys)
     keys = jax.random.split(jax.random.key(1), n_seeds)
     steps = args.steps
-    res = {"num_quantiles": cfg.num_quantiles, "scan_unroll": unroll, "seeds": n_seeds,
-           "critic_pass": critic_pass, "mish_backward": mish_backward}
+    res = dict(_settings(cfg), seeds=n_seeds)
     critic = jax.jit(jax.vmap(agent.critic_scan, in_axes=(0, None, 0, None)), static_argnums=3)
     c_s, best, _ = _timeit(critic, state, ds, keys, steps, repeats=args.repeats, static=(3,))
     res.update(critic_step_ms=1e3 * best / steps, critic_compile_s=c_s,
@@ -152,7 +155,7 @@ def _bench_seeds(args, ds, obs_dim, act_dim, variant, unroll, critic_pass, mish_
             lambda: jax.block_until_ready(actor(state, ds, counts, keys, steps)), steps)
     res["critic_ms_per_seed_step"] = res["critic_step_ms"] / n_seeds
     res["actor_ms_per_seed_step"] = res["actor_step_ms"] / n_seeds
-    _finish(res, cfg, record, _name(variant, unroll, critic_pass, mish_backward, n_seeds))
+    _finish(res, cfg, record, _name(cfg, n_seeds))
 
 
 def main(argv=None):
@@ -202,22 +205,18 @@ def main(argv=None):
         "matmul_precision": args.precision or "jax default",
         "command": "python -m experiments.bench " + " ".join(argv or os.sys.argv[1:]),
     }
-    passes, backwards = args.critic_pass.split(","), args.mish_backward.split(",")
-    for cp in passes:
-        for mb in backwards:  # a bad value fails here, before anything is timed
-            QGDPConfig(critic_pass=cp, mish_backward=mb)
-    combos = [(v, int(u), cp, mb) for v in args.variants.split(",")
-              for u in args.unroll.split(",") for cp in passes for mb in backwards]
+    # every configuration to time, built first, so that a bad value fails before anything runs
+    cfgs = [QGDPConfig(variant=v, batch_size=args.batch, scan_unroll=int(u), critic_pass=cp,
+                       mish_backward=mb)
+            for v in args.variants.split(",") for u in args.unroll.split(",")
+            for cp in args.critic_pass.split(",") for mb in args.mish_backward.split(",")]
     one_seed = "1" in args.seeds.split(",")  # else only vmapped seed counts were asked for
-    for variant, unroll, critic_pass, mish_backward in (combos if one_seed else []):
-        cfg = QGDPConfig(variant=variant, batch_size=args.batch, scan_unroll=unroll,
-                         critic_pass=critic_pass, mish_backward=mish_backward)
+    for cfg in (cfgs if one_seed else []):
         agent = make_agent(cfg, obs_dim, act_dim)
         state = agent.init(jax.random.key(0))
         key = jax.random.key(1)
         steps = args.steps
-        res = {"num_quantiles": cfg.num_quantiles, "scan_unroll": unroll,
-               "critic_pass": critic_pass, "mish_backward": mish_backward}
+        res = _settings(cfg)
 
         # the dataset is an argument, not a closed-over constant (as in the training driver)
         critic = jax.jit(agent.critic_scan, static_argnums=3)
@@ -235,7 +234,7 @@ def main(argv=None):
                                  static=(4,))
             res["actor_hlo"] = _kernel_counts(actor, state, ds, counts, key, steps)
             res.update(actor_step_ms=1e3 * best / steps, actor_compile_s=c_s)
-            _finish(res, cfg, record, _name(variant, unroll, critic_pass, mish_backward))
+            _finish(res, cfg, record, _name(cfg))
             continue
 
         def fixed_critic(s):
@@ -270,11 +269,10 @@ def main(argv=None):
 
         _, best, _ = _timeit(jax.jit(fixed_actor), state, key, repeats=args.repeats)
         res["actor_step_fixed_batch_ms"] = 1e3 * best / steps
-        _finish(res, cfg, record, _name(variant, unroll, critic_pass, mish_backward))
-    for variant, unroll, critic_pass, mish_backward in combos:
+        _finish(res, cfg, record, _name(cfg))
+    for cfg in cfgs:
         for n_seeds in [int(k) for k in args.seeds.split(",") if int(k) > 1]:
-            _bench_seeds(args, ds, obs_dim, act_dim, variant, unroll, critic_pass, mish_backward,
-                         n_seeds, record)
+            _bench_seeds(args, ds, obs_dim, act_dim, cfg, n_seeds, record)
     if args.out:
         write_json(args.out, record)
     return record
