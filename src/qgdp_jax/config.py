@@ -106,6 +106,11 @@ def _positive_int(name: str, value: int) -> None:
         raise ConfigError(f"{name} must be an integer > 0, got {value!r}")
 
 
+def _either(name: str, value: Any, first: str, second: str) -> None:
+    if value not in (first, second):
+        raise ConfigError(f"{name} must be {first!r} or {second!r}, got {value!r}")
+
+
 def validate_config(c: QGDPConfig) -> None:
     """Raise ``ConfigError`` with a one-line message for any out-of-range value."""
     if c.variant not in VARIANTS:
@@ -139,9 +144,6 @@ def validate_config(c: QGDPConfig) -> None:
         raise ConfigError(f"need 0 < beta_min < beta_max, got {c.beta_min!r}, {c.beta_max!r}")
     _positive("label_scale", c.label_scale)
     _positive("max_action", c.max_action)
-    if c.critic_pass not in ("packed", "split"):
-        raise ConfigError(f"critic_pass must be 'packed' or 'split', got {c.critic_pass!r}")
-    if c.mish_backward not in ("autodiff", "recompute"):
-        raise ConfigError(f"mish_backward must be 'autodiff' or 'recompute', got {c.mish_backward!r}")
-    if c.sample_variance not in ("posterior", "beta"):
-        raise ConfigError(f"sample_variance must be 'posterior' or 'beta', got {c.sample_variance!r}")
+    _either("critic_pass", c.critic_pass, "packed", "split")
+    _either("mish_backward", c.mish_backward, "autodiff", "recompute")
+    _either("sample_variance", c.sample_variance, "posterior", "beta")

@@ -86,12 +86,10 @@ class QuantileMLP(nn.Module):
     num_quantiles: int
     hidden_dim: int = 256
     num_layers: int = 3
-    recompute_mish: bool = False
 
     @nn.compact
     def __call__(self, s: jax.Array) -> jax.Array:
-        return monotone_quantiles(MLP(self.hidden_dim, self.num_layers, self.num_quantiles,
-                                      self.recompute_mish)(s))
+        return monotone_quantiles(MLP(self.hidden_dim, self.num_layers, self.num_quantiles)(s))
 
 
 class EpsNet(nn.Module):

@@ -227,8 +227,8 @@ def runtime(rows: list[dict], paper_rt: dict | None = None) -> str:
         tot = r["total_s"]
         per_run = "– (resumed)" if tot is None else f"{tot:.0f}"
         per_seed = "–" if tot is None else f"{tot / r['seeds']:.0f}"
-        impl = " / ".join(r.get("step_impl") or ("packed", "autodiff"))
-        out.append(f"| {r['task']} | {r['variant']} | {r['seeds']} | {dev} | {impl} | "
+        out.append(f"| {r['task']} | {r['variant']} | {r['seeds']} | {dev} | "
+                   f"{' / '.join(r['step_impl'])} | "
                    f"{c:.3f} | {a:.3f} | "
                    f"{r['eval_run_s']:.1f} + {r['eval_compile_s'] or 0:.1f} | {per_run} | "
                    f"{per_seed} |")
