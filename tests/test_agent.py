@@ -170,6 +170,23 @@ def test_eq15_literal_reverse_step():
     np.testing.assert_allclose(m1, m2, rtol=1e-5, atol=1e-6)
 
 
+def test_sample_actions_defaults_are_the_configs():
+    """A direct library call samples as the agent does by default: eq. 15's variance beta_i."""
+    from qgdp_jax.diffusion import make_schedule
+    cfg = QGDPConfig()
+    sch = make_schedule(cfg.diffusion_steps)
+    eps_fn = lambda a, t, y, null, s: 0.3 * a + 0.1 * s[:, :2]
+    s = jax.random.normal(jax.random.key(0), (16, 3))
+    args = (eps_fn, sch, jax.random.key(1), s, 1.0, 1.0, 2)
+    default = sampler.sample_actions(*args)
+    explicit = sampler.sample_actions(*args, clip_denoised=cfg.clip_denoised,
+                                      sample_variance=cfg.sample_variance,
+                                      max_action=cfg.max_action)
+    other = sampler.sample_actions(*args, sample_variance="posterior")
+    np.testing.assert_array_equal(default, explicit)
+    assert cfg.sample_variance == "beta" and not np.allclose(default, other)
+
+
 def test_sampling_is_keyed_bounded_and_grid_vmappable(small_cfg):
     agent = make_agent(small_cfg.replace(max_action=0.5), 3, 2)
     p = agent.init(jax.random.key(0)).actor.params

@@ -58,10 +58,11 @@ def reverse_step(sched: Schedule, a_t, t_index: int | jax.Array, eps, noise, *,
 
 
 def sample_actions(eps_fn, sched: Schedule, key: jax.Array, states: jax.Array, quantile, guidance,
-                   action_dim: int, *, clip_denoised: bool = True, sample_variance: str = "posterior",
+                   action_dim: int, *, clip_denoised: bool = True, sample_variance: str = "beta",
                    max_action: float = 1.0) -> jax.Array:
     """Draw one action per state from the guided reverse chain. states (B, S) -> (B, A),
-    clipped to [-max_action, max_action]. Same key -> same actions."""
+    clipped to [-max_action, max_action]. Same key -> same actions. The defaults are
+    QGDPConfig's (eq. 15's variance beta_i, x0 clipped)."""
     b = states.shape[0]
     k_init, k_steps = jax.random.split(key)
     a = jax.random.normal(k_init, (b, action_dim))
