@@ -31,7 +31,8 @@ from jax.sharding import PartitionSpec as P
 
 from qgdp_jax import devices as dev
 
-# The paper's full grid (§6.1's implementation paragraph: 10 q x 7 lambda) and Table 3's small grid (§6.3).
+# The paper's full grid (§6.1's implementation paragraph: 10 q x 7 lambda) and Table 3's
+# small grid (§6.3).
 PAPER_Q = (0.5, 0.7, 0.8, 0.9, 1.0, 1.1, 1.2, 1.3, 1.5, 2.0)
 PAPER_GUIDANCE = (0.03, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0)
 SMALL_Q = (0.5, 0.7, 0.9, 1.0, 1.1, 1.3, 1.5)

@@ -61,9 +61,10 @@ OUTSIDE_RADIUS = MAX_RING_RADIUS + 2 * POSITION_NOISE
 ACTION_SCALE = 2.5
 MAX_ACTION = 3.2              # in scaled units: the box [-8, 8]^2 in original coordinates
 ANGLE_BINS = 36
-# Reverse-chain variance beta_i (eq. 15 as written) instead of the library default, DQL's
-# posterior variance: with T = 5 the posterior variance under-disperses this data (a behaviour
-# diffusion's samples have mean radius ~2.0 against the data's 2.77; with beta_i ~2.6).
+# Reverse-chain variance beta_i (eq. 15 as written; also QGDPConfig's default), pinned here
+# for every method of the study rather than DQL's posterior variance: with T = 5 the posterior
+# variance under-disperses this data (a behaviour diffusion's samples have mean radius ~2.0
+# against the data's 2.77; with beta_i ~2.6).
 SAMPLE_VARIANCE = "beta"
 
 
