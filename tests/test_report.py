@@ -80,8 +80,8 @@ def test_pooling_refuses_runs_on_different_data_or_profiles():
 
 def test_runtime_times_a_resumed_run_by_its_dispatches():
     """A run resumed across GPU calls: its phase_seconds cover the last process only, so the
-    runtime table uses the summed dispatch times, shows no total, and skips older resumed runs
-    that lack them."""
+    runtime table uses the summed dispatch times, shows their sum plus the grid evaluation as
+    the total (marked ‡), and skips older resumed runs that lack them."""
     fresh = _summary("hopper-medium-replay", 0, 1, [25.0], [23.0])
     resumed = dict(_summary("hopper-medium", 0, 3, [1.0, 2.0, 3.0], [1.0, 2.0, 3.0]),
                    resumed_from_dispatch=120, phase_seconds={"critic": 90.0, "actor": 100.0},
@@ -93,9 +93,15 @@ def test_runtime_times_a_resumed_run_by_its_dispatches():
     # a config without the step keys predates them: the packed pass and autodiff Mish
     assert "| packed / autodiff | 0.500 | 0.200 | 13.0 + 14.0 | 300 | 300 |" \
         in lines["hopper-medium-replay"]
-    # 416 s / 4e5 steps = 1.040 ms, 108 s / 4e5 = 0.270 ms; total wall time unknown
+    # 416 s / 4e5 steps = 1.040 ms, 108 s / 4e5 = 0.270 ms; total 416 + 108 + 30 s of grid
+    # evaluation = 554 s, 185 per seed
     assert ("| 3 | 1x NVIDIA H100 80GB HBM3 | split / recompute | 1.040 | 0.270 | 13.0 + 14.0 | "
-            "– (resumed) | – |") in lines["hopper-medium"]
+            "554 ‡ | 185 ‡ |") in lines["hopper-medium"]
+    assert "‡ a run resumed" in text
+    assert "‡" not in report.runtime([report.run_row(fresh)])
+    # without a finished grid evaluation's time nothing is summed
+    no_eval = {k: v for k, v in resumed.items() if k != "eval_seconds"}
+    assert "– (resumed) | – |" in report.runtime([report.run_row(no_eval)])
     assert "walker2d-medium" not in lines
 
 

@@ -92,6 +92,11 @@ def run_row(summary: dict, run_dir: str = "") -> dict:
         eval_s=summary.get("eval_seconds"), eval_run_s=float(np.sum(g.get("run_s", [0.0]))),
         eval_compile_s=g.get("compile_s"), data_s=summary.get("data_seconds"),
         total_s=None if resumed else summary.get("total_seconds"),
+        # a resumed run's wall time is lost with its processes; what it computed is known: the
+        # dispatches of every invocation plus the grid evaluation that finished
+        compute_s=(phase_s["critic"] + phase_s["actor"] + summary["eval_seconds"]
+                   if {"critic", "actor"} <= phase_s.keys() and "eval_seconds" in summary
+                   else None),
         critic_steps=cfg.get("critic_steps"), actor_steps=cfg.get("actor_steps"),
         # how the steps were computed (the same updates either way; older configs lack the keys)
         step_impl=(cfg.get("critic_pass", "packed"), cfg.get("mish_backward", "autodiff")),
@@ -218,20 +223,28 @@ def runtime(rows: list[dict], paper_rt: dict | None = None) -> str:
     out = ["| task | variant | seeds | device | critic pass / Mish backward | critic ms/step | "
            "actor ms/step | grid eval s (run + compile) | total s per run | total s per seed |",
            "|---|---|---:|---|---|---:|---:|---:|---:|---:|"]
+    footnote = False
     for r in rows:
         if r["critic_s"] is None or not r["critic_steps"]:
             continue  # an older resumed run: no times for the whole run
         c = 1e3 * r["critic_s"] / r["critic_steps"]
         a = 1e3 * r["actor_s"] / r["actor_steps"]
         dev = r.get("device_kind") or ",".join(r["devices"] or [])
-        tot = r["total_s"]
-        per_run = "– (resumed)" if tot is None else f"{tot:.0f}"
-        per_seed = "–" if tot is None else f"{tot / r['seeds']:.0f}"
+        tot, mark = r["total_s"], ""
+        if tot is None and r.get("compute_s") is not None:
+            tot, mark = r["compute_s"], " ‡"
+            footnote = True
+        per_run = "– (resumed)" if tot is None else f"{tot:.0f}{mark}"
+        per_seed = "–" if tot is None else f"{tot / r['seeds']:.0f}{mark}"
         out.append(f"| {r['task']} | {r['variant']} | {r['seeds']} | {dev} | "
                    f"{' / '.join(r['step_impl'])} | "
                    f"{c:.3f} | {a:.3f} | "
                    f"{r['eval_run_s']:.1f} + {r['eval_compile_s'] or 0:.1f} | {per_run} | "
                    f"{per_seed} |")
+    if footnote:
+        out += ["", "‡ a run resumed across device calls: its dispatches' times over every call "
+                    "plus its grid evaluation (wall time, dataset build and start-up of the cut "
+                    "calls are not counted)."]
     if paper_rt and "qGDP" in paper_rt:
         p = paper_rt["qGDP"]
         out += ["", f"Paper (Table 4, qGDP, hardware not stated): critic {p['critic_ms']} ms x "
