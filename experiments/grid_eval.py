@@ -15,7 +15,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import hashlib
 import os
+import shutil
 import sys
 import time
 
@@ -168,6 +170,43 @@ def run(args) -> dict:
                                "num_seeds": meta.get("num_seeds")})
 
 
+def rollout_fingerprint(setup: dict, params) -> str:
+    """A hex digest of a grid rollout's inputs: ``setup`` (JSON-able: task, grid, episodes,
+    steps, seed, agent config, ...) and the actor params' dtypes, shapes and bytes."""
+    import jax
+    import numpy as np
+
+    h = hashlib.sha256(json.dumps(setup, sort_keys=True).encode())
+    for leaf in jax.tree.leaves(params):
+        a = np.asarray(leaf)
+        h.update(f"{a.dtype}{a.shape}".encode())
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()[:32]
+
+
+def _save_partial(path: str, returns, lengths, run_s: float) -> None:
+    import numpy as np
+
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    tmp = path + ".tmp"
+    with open(tmp, "wb") as f:  # written whole, then renamed: a cut save leaves no partial file
+        np.savez(f, returns=np.asarray(returns), lengths=np.asarray(lengths), run_s=run_s)
+    os.replace(tmp, path)
+
+
+def _load_partial(path: str):
+    """The saved seed's arrays, or None if there is none (or it cannot be read: redo it)."""
+    import numpy as np
+
+    if not os.path.exists(path):
+        return None
+    try:
+        with np.load(path) as z:
+            return {k: z[k] for k in ("returns", "lengths", "run_s")}
+    except Exception:  # a damaged file costs one rollout, not the evaluation
+        return None
+
+
 def evaluate_grid(agent, seed_params, task, q_axis=None, l_axis=None, *, episodes=10,
                   report_episodes=None, steps=1000, seed=0, reference="auto", out_dir=None,
                   plots=True, info=None, backend="brax") -> dict:
@@ -205,19 +244,39 @@ def evaluate_grid(agent, seed_params, task, q_axis=None, l_axis=None, *, episode
           f"{evaluator.num_devices} {jax.devices()[0].platform} device(s), {len(seeds)} seed(s)",
           flush=True)
 
-    t0 = time.perf_counter()
-    args0 = evaluator.prepare(seeds[0], qs, lams, keys)
-    exe = evaluator.compile(args0)
-    compile_s = time.perf_counter() - t0
-    print(f"[grid_eval] compiled in {compile_s:.1f} s", flush=True)
+    out_dir = out_dir or os.path.join("runs", "grid_eval", task)
+    os.makedirs(out_dir, exist_ok=True)
+    # Each seed's rollout is kept under OUT/partial/ until grid.json is written, so a call cut
+    # mid-grid (the GPU's budget) redoes only the seeds it had not finished. The file is named
+    # by a hash of everything the rollout depends on, the params' bytes included.
+    partial_dir = os.path.join(out_dir, "partial")
+    setup = dict(task=task, backend=backend, steps=int(steps), episodes=n_sel,
+                 report_episodes=n_rep, seed=int(seed), q=q_axis.tolist(), guidance=l_axis.tolist(),
+                 config=agent.config.to_dict(), obs_dim=agent.obs_dim, action_dim=agent.action_dim,
+                 devices=evaluator.num_devices)
 
+    compile_s, exe = 0.0, None
     try:
         from tqdm import tqdm
     except ImportError:  # pragma: no cover
         tqdm = lambda x, **k: x  # noqa: E731
     returns, lengths, run_s = [], [], []
     for i, params in enumerate(tqdm(seeds, desc="seeds", disable=len(seeds) == 1)):
-        a = args0 if i == 0 else evaluator.prepare(params, qs, lams, keys)
+        cache = os.path.join(partial_dir, f"{rollout_fingerprint(setup, params)}.npz")
+        done = _load_partial(cache)
+        if done is not None:
+            returns.append(done["returns"])
+            lengths.append(done["lengths"])
+            run_s.append(float(done["run_s"]))
+            print(f"[grid_eval] seed {i}: {n_env} episodes from an earlier call ({cache})",
+                  flush=True)
+            continue
+        a = evaluator.prepare(params, qs, lams, keys)
+        if exe is None:
+            t0 = time.perf_counter()
+            exe = evaluator.compile(a)
+            compile_s = time.perf_counter() - t0
+            print(f"[grid_eval] compiled in {compile_s:.1f} s", flush=True)
         t1 = time.perf_counter()
         out = exe(*a[:4])
         jax.block_until_ready(out)
@@ -225,6 +284,7 @@ def evaluate_grid(agent, seed_params, task, q_axis=None, l_axis=None, *, episode
         res = evaluator.finish(out, a)
         returns.append(res.returns)
         lengths.append(res.lengths)
+        _save_partial(cache, res.returns, res.lengths, run_s[-1])
         print(f"[grid_eval] seed {i}: {n_env} episodes in {run_s[-1]:.2f} s "
               f"({n_env * steps / run_s[-1]:.0f} env-steps/s)", flush=True)
     returns = np.stack(returns)  # (seeds, P, E_sel + E_rep)
@@ -270,10 +330,11 @@ def evaluate_grid(agent, seed_params, task, q_axis=None, l_axis=None, *, episode
         "selection": selection, "per_seed": per_seed, "pairs": pairs,
     }
 
-    out_dir = out_dir or os.path.join("runs", "grid_eval", task)
-    os.makedirs(out_dir, exist_ok=True)
-    with open(os.path.join(out_dir, "grid.json"), "w") as f:
+    tmp = os.path.join(out_dir, "grid.json.tmp")
+    with open(tmp, "w") as f:
         json.dump(result, f, indent=1)
+    os.replace(tmp, os.path.join(out_dir, "grid.json"))
+    shutil.rmtree(partial_dir, ignore_errors=True)
 
     nq, nl = len(q_axis), len(l_axis)
     mean_g, std_g = mean_sel.reshape(nq, nl), std_sel.reshape(nq, nl)

@@ -338,3 +338,88 @@ def test_cli_dim_mismatch_and_bad_grid(hopper, capsys, tmp_path):
         assert _cli(argv) == 2, argv
         err = capsys.readouterr().err
         assert msg in err and err.count("\n") == 1 and "Traceback" not in err, (argv, err)
+
+
+# ----------------------------------------------------------------------------- resume
+
+class _CountingEvaluator:
+    """Wraps a GridEvaluator: counts the compiled rollout's calls; raises KeyboardInterrupt
+    (a cut GPU call) on call number ``interrupt_at``."""
+
+    def __init__(self, inner, interrupt_at=None):
+        self.inner, self.interrupt_at, self.calls = inner, interrupt_at, 0
+        self.num_devices = inner.num_devices
+
+    def prepare(self, *a):
+        return self.inner.prepare(*a)
+
+    def finish(self, *a):
+        return self.inner.finish(*a)
+
+    def compile(self, args):
+        exe = self.inner.compile(args)
+
+        def run(*a):
+            self.calls += 1
+            if self.calls == self.interrupt_at:
+                raise KeyboardInterrupt
+            return exe(*a)
+        return run
+
+
+def test_grid_eval_cut_mid_grid_redoes_only_unfinished_seeds(tmp_path, monkeypatch):
+    """evaluate_grid over 2 seeds, cut during the second seed's rollout: the rerun rolls out
+    only that seed and returns what an uncut evaluation returns; the partial files go once
+    grid.json is written; a saved rollout of another setup (fewer steps) or a damaged one is
+    not used."""
+    from experiments import grid_eval
+
+    env = FakeEnv()
+    agent = make_agent(TINY, env.obs_dim, env.action_dim)
+    params = [agent.init(jax.random.key(k)).actor.params for k in (0, 1)]
+    made = []
+
+    def fake_evaluator(agent_, env_, steps, mesh=None, interrupt_at=None):
+        made.append(_CountingEvaluator(ev.GridEvaluator(env_, steps, ev.policy_action(agent_),
+                                                        mesh), interrupt_at))
+        return made[-1]
+
+    monkeypatch.setattr(ev, "make_eval_env", lambda name, steps, backend="brax": env)
+    monkeypatch.setattr(ev, "eval_env_dims", lambda name, backend="brax": (3, 2))
+    kw = dict(q_axis=[0.5, 1.5], l_axis=[0.3, 3.0], episodes=2, steps=12, plots=False)
+    monkeypatch.setattr(ev, "make_grid_evaluator", fake_evaluator)
+    whole = grid_eval.evaluate_grid(agent, params, "hopper-medium", out_dir=str(tmp_path / "a"),
+                                    **kw)
+    assert made[-1].calls == 2
+
+    out = tmp_path / "b"
+    monkeypatch.setattr(ev, "make_grid_evaluator",
+                        lambda *a, **k: fake_evaluator(*a, **k, interrupt_at=2))
+    with pytest.raises(KeyboardInterrupt):
+        grid_eval.evaluate_grid(agent, params, "hopper-medium", out_dir=str(out), **kw)
+    assert len(os.listdir(out / "partial")) == 1 and not (out / "grid.json").exists()
+    monkeypatch.setattr(ev, "make_grid_evaluator", fake_evaluator)
+    resumed = grid_eval.evaluate_grid(agent, params, "hopper-medium", out_dir=str(out), **kw)
+    assert made[-1].calls == 1  # seed 0 came from the cut call's file
+    assert resumed["pairs"] == whole["pairs"] and resumed["per_seed"][0]["full_grid"] == \
+        whole["per_seed"][0]["full_grid"]
+    assert (out / "grid.json").exists() and not (out / "partial").exists()
+
+    # another setup does not match the saved seed; a damaged file is redone
+    with pytest.raises(KeyboardInterrupt):
+        monkeypatch.setattr(ev, "make_grid_evaluator",
+                            lambda *a, **k: fake_evaluator(*a, **k, interrupt_at=2))
+        grid_eval.evaluate_grid(agent, params, "hopper-medium", out_dir=str(out), **kw)
+    monkeypatch.setattr(ev, "make_grid_evaluator", fake_evaluator)
+    grid_eval.evaluate_grid(agent, params, "hopper-medium", out_dir=str(out),
+                            **dict(kw, steps=10))
+    assert made[-1].calls == 2
+    with pytest.raises(KeyboardInterrupt):
+        monkeypatch.setattr(ev, "make_grid_evaluator",
+                            lambda *a, **k: fake_evaluator(*a, **k, interrupt_at=2))
+        grid_eval.evaluate_grid(agent, params, "hopper-medium", out_dir=str(out), **kw)
+    saved, = (out / "partial").iterdir()
+    saved.write_bytes(b"not an npz")
+    monkeypatch.setattr(ev, "make_grid_evaluator", fake_evaluator)
+    again = grid_eval.evaluate_grid(agent, params, "hopper-medium", out_dir=str(out), **kw)
+    assert made[-1].calls == 2 and again["pairs"] == whole["pairs"]
