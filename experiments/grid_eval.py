@@ -14,8 +14,8 @@ small grid. Bad input: a one-line message on stderr and exit code 2.
 from __future__ import annotations
 
 import argparse
-import json
 import hashlib
+import json
 import os
 import shutil
 import sys
@@ -260,10 +260,11 @@ def evaluate_grid(agent, seed_params, task, q_axis=None, l_axis=None, *, episode
         from tqdm import tqdm
     except ImportError:  # pragma: no cover
         tqdm = lambda x, **k: x  # noqa: E731
-    returns, lengths, run_s = [], [], []
+    returns, lengths, run_s, earlier = [], [], [], []
     for i, params in enumerate(tqdm(seeds, desc="seeds", disable=len(seeds) == 1)):
         cache = os.path.join(partial_dir, f"{rollout_fingerprint(setup, params)}.npz")
         done = _load_partial(cache)
+        earlier.append(done is not None)
         if done is not None:
             returns.append(done["returns"])
             lengths.append(done["lengths"])
@@ -304,7 +305,8 @@ def evaluate_grid(agent, seed_params, task, q_axis=None, l_axis=None, *, episode
         per_seed.append({"seed_index": s, "full_grid": ev.selection_report(
             qs, lams, sel[s], rep[s] if n_rep else None),
             "small_grid_table3": ev.selection_report(qs, lams, sel[s], rep[s] if n_rep else None,
-                                                     small), "run_s": run_s[s]})
+                                                     small), "run_s": run_s[s],
+                         "from_earlier_call": earlier[s]})
 
     mean_sel, std_sel = ev.pair_stats(sel_p)
     pairs = []

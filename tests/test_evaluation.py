@@ -401,22 +401,23 @@ def test_grid_eval_cut_mid_grid_redoes_only_unfinished_seeds(tmp_path, monkeypat
     monkeypatch.setattr(ev, "make_grid_evaluator", fake_evaluator)
     resumed = grid_eval.evaluate_grid(agent, params, "hopper-medium", out_dir=str(out), **kw)
     assert made[-1].calls == 1  # seed 0 came from the cut call's file
+    assert [p["from_earlier_call"] for p in resumed["per_seed"]] == [True, False]
     assert resumed["pairs"] == whole["pairs"] and resumed["per_seed"][0]["full_grid"] == \
         whole["per_seed"][0]["full_grid"]
     assert (out / "grid.json").exists() and not (out / "partial").exists()
 
     # another setup does not match the saved seed; a damaged file is redone
+    monkeypatch.setattr(ev, "make_grid_evaluator",
+                        lambda *a, **k: fake_evaluator(*a, **k, interrupt_at=2))
     with pytest.raises(KeyboardInterrupt):
-        monkeypatch.setattr(ev, "make_grid_evaluator",
-                            lambda *a, **k: fake_evaluator(*a, **k, interrupt_at=2))
         grid_eval.evaluate_grid(agent, params, "hopper-medium", out_dir=str(out), **kw)
     monkeypatch.setattr(ev, "make_grid_evaluator", fake_evaluator)
     grid_eval.evaluate_grid(agent, params, "hopper-medium", out_dir=str(out),
                             **dict(kw, steps=10))
     assert made[-1].calls == 2
+    monkeypatch.setattr(ev, "make_grid_evaluator",
+                        lambda *a, **k: fake_evaluator(*a, **k, interrupt_at=2))
     with pytest.raises(KeyboardInterrupt):
-        monkeypatch.setattr(ev, "make_grid_evaluator",
-                            lambda *a, **k: fake_evaluator(*a, **k, interrupt_at=2))
         grid_eval.evaluate_grid(agent, params, "hopper-medium", out_dir=str(out), **kw)
     saved, = (out / "partial").iterdir()
     saved.write_bytes(b"not an npz")

@@ -99,6 +99,11 @@ def test_runtime_times_a_resumed_run_by_its_dispatches():
             "554 ‡ | 185 ‡ |") in lines["hopper-medium"]
     assert "‡ a run resumed" in text
     assert "‡" not in report.runtime([report.run_row(fresh)])
+    # a seed whose grid rollout came from an earlier (cut) call adds its rollout time
+    carried = dict(resumed, grid=dict(resumed["grid"], per_seed=[
+        dict(p, run_s=6.0, from_earlier_call=i == 0)
+        for i, p in enumerate(resumed["grid"]["per_seed"])]))
+    assert "| 560 ‡ | 187 ‡ |" in report.runtime([report.run_row(carried)])
     # without a finished grid evaluation's time nothing is summed
     no_eval = {k: v for k, v in resumed.items() if k != "eval_seconds"}
     assert "– (resumed) | – |" in report.runtime([report.run_row(no_eval)])

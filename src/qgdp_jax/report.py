@@ -93,8 +93,10 @@ def run_row(summary: dict, run_dir: str = "") -> dict:
         eval_compile_s=g.get("compile_s"), data_s=summary.get("data_seconds"),
         total_s=None if resumed else summary.get("total_seconds"),
         # a resumed run's wall time is lost with its processes; what it computed is known: the
-        # dispatches of every invocation plus the grid evaluation that finished
+        # dispatches of every invocation plus the grid evaluation that finished (with the
+        # rollouts of seeds it took from an earlier, cut call)
         compute_s=(phase_s["critic"] + phase_s["actor"] + summary["eval_seconds"]
+                   + sum(p["run_s"] for p in per if p.get("from_earlier_call"))
                    if {"critic", "actor"} <= phase_s.keys() and "eval_seconds" in summary
                    else None),
         critic_steps=cfg.get("critic_steps"), actor_steps=cfg.get("actor_steps"),
@@ -243,8 +245,8 @@ def runtime(rows: list[dict], paper_rt: dict | None = None) -> str:
                    f"{per_seed} |")
     if footnote:
         out += ["", "‡ a run resumed across device calls: its dispatches' times over every call "
-                    "plus its grid evaluation (wall time, dataset build and start-up of the cut "
-                    "calls are not counted)."]
+                    "plus its grid evaluation (dataset builds, each call's start-up and the work "
+                    "a cut call lost are not counted)."]
     if paper_rt and "qGDP" in paper_rt:
         p = paper_rt["qGDP"]
         out += ["", f"Paper (Table 4, qGDP, hardware not stated): critic {p['critic_ms']} ms x "
