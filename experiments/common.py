@@ -6,8 +6,11 @@ import json
 import os
 
 
-def write_json(path: str, obj) -> None:
-    """Write ``obj`` as indented JSON to ``path``, creating its folder."""
+def write_json(path: str, obj, indent: int = 2) -> None:
+    """Write ``obj`` as indented JSON to ``path``, creating its folder. Written to a temporary
+    file and renamed, so a write that fails (or is cut) leaves the earlier file intact."""
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    with open(path, "w") as f:
-        json.dump(obj, f, indent=2)
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=indent)
+    os.replace(tmp, path)

@@ -21,6 +21,8 @@ import shutil
 import sys
 import time
 
+from experiments.common import write_json
+
 
 class _UsageError(Exception):
     pass
@@ -332,10 +334,7 @@ def evaluate_grid(agent, seed_params, task, q_axis=None, l_axis=None, *, episode
         "selection": selection, "per_seed": per_seed, "pairs": pairs,
     }
 
-    tmp = os.path.join(out_dir, "grid.json.tmp")
-    with open(tmp, "w") as f:
-        json.dump(result, f, indent=1)
-    os.replace(tmp, os.path.join(out_dir, "grid.json"))
+    write_json(os.path.join(out_dir, "grid.json"), result, indent=1)
     shutil.rmtree(partial_dir, ignore_errors=True)
 
     nq, nl = len(q_axis), len(l_axis)

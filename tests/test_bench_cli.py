@@ -51,3 +51,20 @@ def test_bench_times_vmapped_seeds(tmp_path):
             assert sum(times) <= line["us_per_step"] * (1 + 1e-9)
     with pytest.raises(Exception, match="mish_backward"):
         bench.main(["--steps", "2", "--mish-backward", "remat", "--transitions", "64"])
+
+
+def test_write_json_keeps_the_earlier_file_when_a_write_fails(tmp_path):
+    """experiments.common.write_json (bench, scaling and grid_eval's records) writes to a
+    temporary file and renames it: an object that cannot be serialized leaves the old file."""
+    import json
+
+    from experiments.common import write_json
+    path = str(tmp_path / "sub" / "record.json")
+    write_json(path, {"a": 1})
+    with pytest.raises(TypeError):
+        write_json(path, {"b": object()})
+    with open(path) as f:
+        assert json.load(f) == {"a": 1}
+    write_json(path, {"c": [1, 2]}, indent=1)
+    with open(path) as f:
+        assert f.read() == '{\n "c": [\n  1,\n  2\n ]\n}'
