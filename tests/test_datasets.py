@@ -68,6 +68,10 @@ def test_build_load_verify_and_determinism(tmp_path, assets):
     me = datasets.load_arrays(f"{ENV}-medium-expert", 0, root, assets=assets, **KW)
     np.testing.assert_array_equal(me["observations"][:200], med["observations"])
     assert me["observations"].shape[0] == 400
+    # the join's build time includes the expert half it had to build first
+    me_prov = datasets.provenance(f"{ENV}-medium-expert", 0, root)
+    expert_prov = datasets.provenance(f"{ENV}-expert", 0, root)
+    assert me_prov["build_seconds"] >= expert_prov["build_seconds"] > 0
 
     # corrupt one byte -> sha256 mismatch on load
     with open(path, "r+b") as f:

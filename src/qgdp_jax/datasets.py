@@ -219,6 +219,7 @@ def build(task: str, seed: int = 0, root: str | None = None, *, force: bool = Fa
     if os.path.exists(path) and os.path.exists(path + ".sha256") and not force:
         return path
     if kind == "medium-expert":
+        t0 = time.time()  # its parts' builds, where this call makes them, count as its own
         parts = [load_arrays(f"{env_name}-{k}", seed, root, transitions=transitions,
                              num_envs=num_envs, episode_length=episode_length, assets=assets,
                              verbose=verbose) for k in ("medium", "expert")]
@@ -226,7 +227,8 @@ def build(task: str, seed: int = 0, root: str | None = None, *, force: bool = Fa
         beh = load_behaviour(env_name, assets)
         _write(path, arrays, dict(task=task, seed=seed, artefact_sha256=beh["sha256"],
                                   episode_length=episode_length,
-                                  generator_version=GENERATOR_VERSION, seconds=0.0,
+                                  generator_version=GENERATOR_VERSION,
+                                  seconds=round(time.time() - t0, 2),
                                   device=str(jax.devices()[0])))
         return path
     num_envs = default_num_envs() if num_envs is None else num_envs
