@@ -1,7 +1,7 @@
 """Benchmark: the paper's 70-pair grid x 10 episodes x 1000 steps on walker2d in one compiled call.
 
     python -m experiments.bench_grid_eval [--env walker2d --pairs 70 --episodes 10 --steps 1000
-                                          --repeats 2 --out DIR]
+                                          --repeats 2 --seeds 1,3 --out DIR]
 
 Untrained agent with paper-size networks (QGDPConfig defaults: 3 x 256 Mish, T = 5, N = 11). The
 cost of a rollout does not depend on the policy's quality: done envs keep being stepped (masked),
@@ -9,6 +9,8 @@ so every env runs all ``--steps`` steps. Measured, compile and run apart (AOT ``
 then ``--repeats`` timed runs, each ``block_until_ready``):
 
   grid      the full evaluator: guided diffusion sampling + env step, P*E envs
+  grid_seedsS  (``--seeds`` S > 1) S seeds' params stacked, S*P*E envs in one rollout, as
+            ``experiments.grid_eval`` scores a run's seeds
   env_only  the same batched, masked, sharded rollout with uniform random actions (physics floor)
   sampling  the sampler alone: ``--steps`` guided reverse chains for P*E fixed states in a scan
 
@@ -50,8 +52,12 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--hidden-dim", type=int, default=256)
     p.add_argument("--skip-sampling", action="store_true")
+    p.add_argument("--skip-env-only", action="store_true")
+    p.add_argument("--seeds", default="1",
+                   help="comma-separated seed counts; S > 1 times S stacked seeds in one rollout")
     p.add_argument("--out", default=os.path.join("docs", "results"))
     a = p.parse_args(argv)
+    seed_counts = [int(x) for x in a.seeds.split(",")]
 
     t_start = time.perf_counter()
     import jax
@@ -87,12 +93,12 @@ def main(argv=None) -> int:
         "python": platform.python_version(),
     }
 
-    def record(name, compile_s, runs, extra=None):
+    def record(name, compile_s, runs, extra=None, seeds=1):
         best = min(runs)
         result[name] = {"compile_s": compile_s, "run_s": runs, "best_run_s": best,
-                        "env_steps_per_s": env_steps / best, **(extra or {})}
+                        "env_steps_per_s": seeds * env_steps / best, **(extra or {})}
         print(f"[bench] {name}: compile {compile_s:.1f} s, runs {[round(r, 3) for r in runs]} s "
-              f"({env_steps / best:,.0f} env-steps/s)", flush=True)
+              f"({seeds * env_steps / best:,.0f} env-steps/s)", flush=True)
 
     # full evaluator
     grid = ev.make_grid_evaluator(agent, env, a.steps)
@@ -103,11 +109,27 @@ def main(argv=None) -> int:
                              "mean_length": float(res.lengths.mean()),
                              "all_finite": bool(np.isfinite(res.returns).all())})
 
+    # several seeds' params stacked: S x P x E envs in one rollout
+    stacked = ev.make_grid_evaluator(agent, env, a.steps, stacked_params=True)
+    for n in (n for n in seed_counts if n > 1):
+        many = jax.tree.map(lambda *xs: jnp.stack(xs), *[
+            agent.init(jax.random.key(k)).actor.params for k in range(n)])
+        s_args = stacked.prepare(many, qs, lams, keys)
+        c, runs, out = _time(stacked.rollout, tuple(s_args[:4]), a.repeats)
+        res_n = stacked.finish(out, s_args)
+        record(f"grid_seeds{n}", c, runs, {
+            "seeds": n, "batch_envs": n * n_env, "per_seed_s": min(runs) / n,
+            "vs_grid_one_seed_x_seeds": min(runs) / (n * result["grid"]["best_run_s"]),
+            # seed 0 is the one-seed grid's agent: its returns should match (same keys)
+            "seed0_max_abs_return_diff": float(np.abs(res_n.returns[0] - res.returns).max()),
+            "all_finite": bool(np.isfinite(res_n.returns).all())}, seeds=n)
+
     # physics floor: same rollout, random actions
-    floor = ev.make_env_rollout(env, spec.action_dim, a.steps)
-    f_args = floor.prepare(None, qs, lams, keys)
-    c, runs, out = _time(floor.rollout, tuple(f_args[:4]), a.repeats)
-    record("env_only", c, runs)
+    if not a.skip_env_only:
+        floor = ev.make_env_rollout(env, spec.action_dim, a.steps)
+        f_args = floor.prepare(None, qs, lams, keys)
+        c, runs, out = _time(floor.rollout, tuple(f_args[:4]), a.repeats)
+        record("env_only", c, runs)
 
     # sampler alone: the same per-env vmapped sampling, on fixed states, steps times
     if not a.skip_sampling:
@@ -127,12 +149,15 @@ def main(argv=None) -> int:
         c, runs, _ = _time(sampling, s_args, a.repeats)
         record("sampling", c, runs)
 
-    g, f = result["grid"]["best_run_s"], result["env_only"]["best_run_s"]
-    result["grid_over_env_only"] = g / f
-    result["targets"] = {"run_s_le_15": g <= 15.0, "grid_over_env_only_le_1.5": g / f <= 1.5,
-                         "paper_sampling_s": 700.0}
+    g = result["grid"]["best_run_s"]
+    result["targets"] = {"run_s_le_15": g <= 15.0, "paper_sampling_s": 700.0}
+    if "env_only" in result:
+        f = result["env_only"]["best_run_s"]
+        result["grid_over_env_only"] = g / f
+        result["targets"]["grid_over_env_only_le_1.5"] = g / f <= 1.5
+        print(f"[bench] grid/env_only = {g / f:.2f}", flush=True)
     result["total_wall_s"] = time.perf_counter() - t_start
-    print(f"[bench] grid/env_only = {g / f:.2f}; total {result['total_wall_s']:.0f} s", flush=True)
+    print(f"[bench] total {result['total_wall_s']:.0f} s", flush=True)
     os.makedirs(a.out, exist_ok=True)
     path = os.path.join(a.out, "bench_grid_eval.json")
     with open(path, "w") as fh:

@@ -51,6 +51,8 @@ def _parser() -> argparse.ArgumentParser:
                         "(policies trained on D4RL/Minari data); auto: the checkpoint's extra.backend")
     p.add_argument("--out", default=None, help="output directory (default runs/grid_eval/TASK)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNGs")
+    p.add_argument("--seeds-per-rollout", type=int, default=None,
+                   help="training seeds rolled out together (default: all in one batch)")
     return p
 
 
@@ -165,6 +167,7 @@ def run(args) -> dict:
     seeds = ev.seed_params(state.actor.params, meta.get("num_seeds"))
     return evaluate_grid(agent, seeds, task, q_axis, l_axis, episodes=n_sel,
                          report_episodes=n_rep, steps=args.steps, seed=args.seed,
+                         seeds_per_rollout=args.seeds_per_rollout,
                          reference=reference, out_dir=args.out, plots=not args.no_plots,
                          backend=backend,
                          info={"checkpoint": os.path.abspath(args.checkpoint),
@@ -211,12 +214,14 @@ def _load_partial(path: str):
 
 def evaluate_grid(agent, seed_params, task, q_axis=None, l_axis=None, *, episodes=10,
                   report_episodes=None, steps=1000, seed=0, reference="auto", out_dir=None,
-                  plots=True, info=None, backend="brax") -> dict:
+                  plots=True, info=None, backend="brax", seeds_per_rollout=None) -> dict:
     """Score ``agent`` with each actor-params tree in ``seed_params`` (one per training seed) on
-    the (q, lambda) grid: one compiled rollout of pairs x (selection + report episodes), reused
-    for every seed. Writes OUT/grid.json (+ PNGs) when ``out_dir`` is given and returns the
-    same dict. Library entry point for training scripts (no checkpoint needed)."""
+    the (q, lambda) grid: one compiled rollout of seeds x pairs x (selection + report episodes)
+    envs (``seeds_per_rollout`` seeds at a time; default all). Writes OUT/grid.json (+ PNGs)
+    when ``out_dir`` is given and returns the same dict. Library entry point for training
+    scripts (no checkpoint needed)."""
     import jax
+    import jax.numpy as jnp
     import numpy as np
 
     from qgdp_jax import envs
@@ -227,6 +232,8 @@ def evaluate_grid(agent, seed_params, task, q_axis=None, l_axis=None, *, episode
     q_axis, l_axis = ev.validate_grid(q_axis, l_axis)
     n_sel = int(episodes)
     n_rep = n_sel if report_episodes is None else int(report_episodes)
+    if seeds_per_rollout is not None and int(seeds_per_rollout) < 1:
+        raise ev.EvaluationError(f"seeds_per_rollout must be >= 1, got {seeds_per_rollout}")
     if n_sel < 1 or n_rep < 0 or steps < 1:
         raise ev.EvaluationError(f"need episodes >= 1, report_episodes >= 0, steps >= 1; got "
                                  f"{n_sel}, {n_rep}, {steps}")
@@ -236,7 +243,7 @@ def evaluate_grid(agent, seed_params, task, q_axis=None, l_axis=None, *, episode
     score, reference, ref_note = _scorer(env_name, reference)
     seeds = list(seed_params)
     env = ev.make_eval_env(env_name, steps, backend)
-    evaluator = ev.make_grid_evaluator(agent, env, steps)
+    evaluator = ev.make_grid_evaluator(agent, env, steps, stacked_params=True)
     qs, lams = ev.grid_pairs(q_axis, l_axis)
     n_pairs = len(qs)
     keys = ev.selection_keys(seed, n_pairs, n_sel, n_rep)
@@ -257,41 +264,42 @@ def evaluate_grid(agent, seed_params, task, q_axis=None, l_axis=None, *, episode
                  config=agent.config.to_dict(), obs_dim=agent.obs_dim, action_dim=agent.action_dim,
                  devices=evaluator.num_devices)
 
-    compile_s, exe = 0.0, None
-    try:
-        from tqdm import tqdm
-    except ImportError:  # pragma: no cover
-        tqdm = lambda x, **k: x  # noqa: E731
-    returns, lengths, run_s, earlier = [], [], [], []
-    for i, params in enumerate(tqdm(seeds, desc="seeds", disable=len(seeds) == 1)):
-        cache = os.path.join(partial_dir, f"{rollout_fingerprint(setup, params)}.npz")
-        done = _load_partial(cache)
-        earlier.append(done is not None)
-        if done is not None:
-            returns.append(done["returns"])
-            lengths.append(done["lengths"])
-            run_s.append(float(done["run_s"]))
-            print(f"[grid_eval] seed {i}: {n_env} episodes from an earlier call ({cache})",
-                  flush=True)
-            continue
-        a = evaluator.prepare(params, qs, lams, keys)
-        if exe is None:
+    # Seeds not saved by an earlier call roll out together, seeds_per_rollout at a time (all by
+    # default): one batch of S x pairs x episodes envs costs about one seed's time on a GPU.
+    caches = [os.path.join(partial_dir, f"{rollout_fingerprint(setup, p)}.npz") for p in seeds]
+    done = [_load_partial(c) for c in caches]
+    earlier = [d is not None for d in done]
+    for i in np.flatnonzero(earlier):
+        print(f"[grid_eval] seed {i}: {n_env} episodes from an earlier call ({caches[i]})",
+              flush=True)
+    todo = [i for i in range(len(seeds)) if done[i] is None]
+    chunk = int(seeds_per_rollout or len(seeds))
+    groups = [todo[j:j + chunk] for j in range(0, len(todo), chunk)]
+    compile_s, exe, exe_size, rollout_s = 0.0, None, 0, []
+    for group in groups:
+        stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *[seeds[i] for i in group])
+        a = evaluator.prepare(stacked, qs, lams, keys)
+        if len(group) != exe_size:  # the last group may be smaller: compiled for its size
             t0 = time.perf_counter()
-            exe = evaluator.compile(a)
-            compile_s = time.perf_counter() - t0
-            print(f"[grid_eval] compiled in {compile_s:.1f} s", flush=True)
+            exe, exe_size = evaluator.compile(a), len(group)
+            dt = time.perf_counter() - t0
+            compile_s += dt
+            print(f"[grid_eval] compiled for {len(group)} seed(s) in {dt:.1f} s", flush=True)
         t1 = time.perf_counter()
         out = exe(*a[:4])
         jax.block_until_ready(out)
-        run_s.append(time.perf_counter() - t1)
+        rollout_s.append(time.perf_counter() - t1)
         res = evaluator.finish(out, a)
-        returns.append(res.returns)
-        lengths.append(res.lengths)
-        _save_partial(cache, res.returns, res.lengths, run_s[-1])
-        print(f"[grid_eval] seed {i}: {n_env} episodes in {run_s[-1]:.2f} s "
-              f"({n_env * steps / run_s[-1]:.0f} env-steps/s)", flush=True)
-    returns = np.stack(returns)  # (seeds, P, E_sel + E_rep)
-    lengths = np.stack(lengths)
+        for k, i in enumerate(group):  # each seed's share of the rollout's time
+            done[i] = {"returns": res.returns[k], "lengths": res.lengths[k],
+                       "run_s": rollout_s[-1] / len(group)}
+            _save_partial(caches[i], res.returns[k], res.lengths[k], done[i]["run_s"])
+        print(f"[grid_eval] seed(s) {group}: {len(group)} x {n_env} episodes in "
+              f"{rollout_s[-1]:.2f} s ({len(group) * n_env * steps / rollout_s[-1]:.0f} "
+              f"env-steps/s)", flush=True)
+    returns = np.stack([d["returns"] for d in done])  # (seeds, P, E_sel + E_rep)
+    lengths = np.stack([d["lengths"] for d in done])
+    run_s = [float(d["run_s"]) for d in done]
     scores = np.asarray(score(returns), np.float64)
 
     def pooled(x):  # (seeds, P, E) -> (P, seeds * E)
@@ -330,7 +338,8 @@ def evaluate_grid(agent, seed_params, task, q_axis=None, l_axis=None, *, episode
         "episodes": n_sel, "report_episodes": n_rep, "steps": steps, "seed": seed,
         "reference": reference, "reference_note": ref_note, "backend": backend,
         "devices": [str(d) for d in jax.devices()], "batch_envs": n_env,
-        "compile_s": compile_s, "run_s": run_s,
+        "compile_s": compile_s, "run_s": run_s, "rollout_s": rollout_s,
+        "seeds_per_rollout": chunk,
         "selection": selection, "per_seed": per_seed, "pairs": pairs,
     }
 

@@ -379,14 +379,15 @@ def test_grid_eval_cut_mid_grid_redoes_only_unfinished_seeds(tmp_path, monkeypat
     params = [agent.init(jax.random.key(k)).actor.params for k in (0, 1)]
     made = []
 
-    def fake_evaluator(agent_, env_, steps, mesh=None, interrupt_at=None):
+    def fake_evaluator(agent_, env_, steps, mesh=None, stacked_params=False, interrupt_at=None):
         made.append(_CountingEvaluator(ev.GridEvaluator(env_, steps, ev.policy_action(agent_),
-                                                        mesh), interrupt_at))
+                                                        mesh, stacked_params), interrupt_at))
         return made[-1]
 
     monkeypatch.setattr(ev, "make_eval_env", lambda name, steps, backend="brax": env)
     monkeypatch.setattr(ev, "eval_env_dims", lambda name, backend="brax": (3, 2))
-    kw = dict(q_axis=[0.5, 1.5], l_axis=[0.3, 3.0], episodes=2, steps=12, plots=False)
+    kw = dict(q_axis=[0.5, 1.5], l_axis=[0.3, 3.0], episodes=2, steps=12, plots=False,
+              seeds_per_rollout=1)  # one rollout per seed, so a cut can fall between seeds
     monkeypatch.setattr(ev, "make_grid_evaluator", fake_evaluator)
     whole = grid_eval.evaluate_grid(agent, params, "hopper-medium", out_dir=str(tmp_path / "a"),
                                     **kw)
@@ -424,3 +425,40 @@ def test_grid_eval_cut_mid_grid_redoes_only_unfinished_seeds(tmp_path, monkeypat
     monkeypatch.setattr(ev, "make_grid_evaluator", fake_evaluator)
     again = grid_eval.evaluate_grid(agent, params, "hopper-medium", out_dir=str(out), **kw)
     assert made[-1].calls == 2 and again["pairs"] == whole["pairs"]
+
+
+def test_grid_eval_seeds_in_one_rollout_equal_seeds_one_by_one(tmp_path, monkeypatch):
+    """3 seeds rolled out in one batch (the default), two then one, or one by one give the
+    same per-seed returns; the number of rollouts and compiles follows seeds_per_rollout."""
+    from experiments import grid_eval
+
+    env = FakeEnv()
+    agent = make_agent(TINY, env.obs_dim, env.action_dim)
+    params = [agent.init(jax.random.key(k)).actor.params for k in (0, 1, 2)]
+    made = []
+
+    def counting(agent_, env_, steps, mesh=None, stacked_params=False):
+        made.append(_CountingEvaluator(ev.GridEvaluator(env_, steps, ev.policy_action(agent_),
+                                                        mesh, stacked_params)))
+        return made[-1]
+
+    monkeypatch.setattr(ev, "make_eval_env", lambda name, steps, backend="brax": env)
+    monkeypatch.setattr(ev, "eval_env_dims", lambda name, backend="brax": (3, 2))
+    monkeypatch.setattr(ev, "make_grid_evaluator", counting)
+    kw = dict(q_axis=[0.5, 1.5], l_axis=[0.3, 3.0], episodes=2, steps=12, plots=False)
+    res = {}
+    for chunk, calls in ((None, 1), (2, 2), (1, 3)):
+        res[chunk] = grid_eval.evaluate_grid(agent, params, "hopper-medium",
+                                             out_dir=str(tmp_path / str(chunk)),
+                                             seeds_per_rollout=chunk, **kw)
+        assert made[-1].calls == calls and len(res[chunk]["rollout_s"]) == calls
+        assert len(res[chunk]["run_s"]) == 3
+    # seeds differ from each other (so the comparison below can tell them apart) ...
+    r1 = np.array([p["select"]["returns"] for p in res[1]["pairs"]])  # (P, seeds, E)
+    assert np.abs(r1[:, 0] - r1[:, 1]).max() > 1e-3
+    for chunk in (None, 2):  # ... and each seed's returns do not depend on its batch
+        r = np.array([p["select"]["returns"] for p in res[chunk]["pairs"]])
+        np.testing.assert_allclose(r, r1, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ev.EvaluationError, match="seeds_per_rollout"):
+        grid_eval.evaluate_grid(agent, params, "hopper-medium", out_dir=str(tmp_path / "x"),
+                                seeds_per_rollout=0, **kw)

@@ -185,24 +185,32 @@ def random_action(action_dim: int, max_action: float = 1.0) -> Callable:
 
 
 class GridEvaluator:
-    """``evaluator(params, qs (P,), lams (P,), keys (P, E)) -> Rollout((P, E) numpy arrays)``.
+    """``evaluator(params, qs (P,), lams (P,), keys (P, E)) -> Rollout((P, E) numpy arrays)``;
+    with ``stacked_params``, params carry a leading seed axis S and the result is (S, P, E).
 
     The jitted, sharded flat rollout is ``self.rollout``; ``prepare`` builds its (padded, placed)
     arguments and ``compile`` AOT-compiles it for them, so compile and run time can be measured
     apart:  ``args = ev.prepare(...); exe = ev.compile(args); out = ev.finish(exe(*args), args)``.
+    Stacked seeds share one rollout (S x P x E envs, the same keys for every seed): the MJX step
+    is latency-bound, so S seeds in one batch cost far less than S rollouts one after another.
     """
 
-    def __init__(self, env, num_steps: int, act: Callable, mesh=None):
+    def __init__(self, env, num_steps: int, act: Callable, mesh=None,
+                 stacked_params: bool = False):
         self.env = env
         self.num_steps = int(num_steps)
         self.mesh = dev.batch_mesh() if mesh is None else mesh
         self.num_devices = int(self.mesh.devices.size)
+        self.stacked_params = bool(stacked_params)
         flat = make_rollout(env, num_steps, act)
         spec = P(dev.AXIS)
+        out_spec = P(None, dev.AXIS) if stacked_params else spec
+        if stacked_params:  # (S, B): each seed's policy on every env of the batch
+            flat = jax.vmap(flat, in_axes=(0, None, None, None))
         self.flat = flat
         self.rollout = jax.jit(jax.shard_map(
             flat, mesh=self.mesh, in_specs=(P(), spec, spec, spec),
-            out_specs=Rollout(spec, spec), check_vma=False))
+            out_specs=Rollout(out_spec, out_spec), check_vma=False))
 
     def prepare(self, params, qs, lams, keys):
         keys = _typed_keys(keys)
@@ -234,8 +242,9 @@ class GridEvaluator:
     def finish(self, out: Rollout, args: "_Args") -> Rollout:
         n_pairs, n_eps = args.shape
         b = n_pairs * n_eps
-        ret = np.asarray(out.returns)[:b].reshape(n_pairs, n_eps)
-        length = np.asarray(out.lengths)[:b].reshape(n_pairs, n_eps)
+        shape = (-1, n_pairs, n_eps) if self.stacked_params else (n_pairs, n_eps)
+        ret = np.asarray(out.returns)[..., :b].reshape(shape)
+        length = np.asarray(out.lengths)[..., :b].reshape(shape)
         return Rollout(ret, length)
 
     def __call__(self, params, qs, lams, keys) -> Rollout:
@@ -251,9 +260,11 @@ class _Args(NamedTuple):
     shape: tuple[int, int]
 
 
-def make_grid_evaluator(agent, env, num_steps: int = 1000, mesh=None) -> GridEvaluator:
-    """Evaluator of ``agent``'s guided policy in ``env`` (a brax-API env, no auto-reset)."""
-    return GridEvaluator(env, num_steps, policy_action(agent), mesh)
+def make_grid_evaluator(agent, env, num_steps: int = 1000, mesh=None,
+                        stacked_params: bool = False) -> GridEvaluator:
+    """Evaluator of ``agent``'s guided policy in ``env`` (a brax-API env, no auto-reset);
+    ``stacked_params``: several seeds' params (leading axis) in one rollout."""
+    return GridEvaluator(env, num_steps, policy_action(agent), mesh, stacked_params)
 
 
 def make_env_rollout(env, action_dim: int, num_steps: int = 1000, mesh=None,
