@@ -275,8 +275,12 @@ def evaluate_grid(agent, seed_params, task, q_axis=None, l_axis=None, *, episode
     todo = [i for i in range(len(seeds)) if done[i] is None]
     chunk = int(seeds_per_rollout or len(seeds))
     groups = [todo[j:j + chunk] for j in range(0, len(todo), chunk)]
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover
+        tqdm = lambda x, **k: x  # noqa: E731
     compile_s, exe, exe_size, rollout_s = 0.0, None, 0, []
-    for group in groups:
+    for group in tqdm(groups, desc="seed groups", disable=len(groups) <= 1):
         stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *[seeds[i] for i in group])
         a = evaluator.prepare(stacked, qs, lams, keys)
         if len(group) != exe_size:  # the last group may be smaller: compiled for its size

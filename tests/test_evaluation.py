@@ -347,7 +347,7 @@ class _CountingEvaluator:
     (a cut GPU call) on call number ``interrupt_at``."""
 
     def __init__(self, inner, interrupt_at=None):
-        self.inner, self.interrupt_at, self.calls = inner, interrupt_at, 0
+        self.inner, self.interrupt_at, self.calls, self.compiles = inner, interrupt_at, 0, 0
         self.num_devices = inner.num_devices
 
     def prepare(self, *a):
@@ -357,6 +357,7 @@ class _CountingEvaluator:
         return self.inner.finish(*a)
 
     def compile(self, args):
+        self.compiles += 1
         exe = self.inner.compile(args)
 
         def run(*a):
@@ -447,11 +448,13 @@ def test_grid_eval_seeds_in_one_rollout_equal_seeds_one_by_one(tmp_path, monkeyp
     monkeypatch.setattr(ev, "make_grid_evaluator", counting)
     kw = dict(q_axis=[0.5, 1.5], l_axis=[0.3, 3.0], episodes=2, steps=12, plots=False)
     res = {}
-    for chunk, calls in ((None, 1), (2, 2), (1, 3)):
+    # (seeds per rollout, rollouts, compiles): 2 + 1 compiles for both batch sizes
+    for chunk, calls, compiles in ((None, 1, 1), (2, 2, 2), (1, 3, 1)):
         res[chunk] = grid_eval.evaluate_grid(agent, params, "hopper-medium",
                                              out_dir=str(tmp_path / str(chunk)),
                                              seeds_per_rollout=chunk, **kw)
         assert made[-1].calls == calls and len(res[chunk]["rollout_s"]) == calls
+        assert made[-1].compiles == compiles
         assert len(res[chunk]["run_s"]) == 3
     # seeds differ from each other (so the comparison below can tell them apart) ...
     r1 = np.array([p["select"]["returns"] for p in res[1]["pairs"]])  # (P, seeds, E)
