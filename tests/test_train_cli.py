@@ -233,6 +233,36 @@ def test_chunked_driver_equals_make_train(tmp_path):
     np.testing.assert_allclose(np.asarray(q_rows).T, m["critic"]["q_loss"], rtol=1e-4)
 
 
+def test_driver_queues_one_dispatch_ahead_within_a_phase(tmp_path, monkeypatch):
+    """Dispatch g + 1 is launched before dispatch g is recorded (the device never waits for the
+    host's bookkeeping), except at the phase boundary: the critic phase's last dispatch is
+    recorded before the actor phase's first is launched, so each phase's time holds its own
+    compile."""
+    ds = _bandit_dataset(2)
+    cfg = QGDPConfig(hidden_dim=16, batch_size=32, critic_steps=30, actor_steps=20,
+                     steps_per_dispatch=10, num_quantiles=3)
+    events = []
+    real_keys, real_append = training.chunk_keys, training._append_row
+
+    def keys_logged(seed_keys, phase, chunk):  # called once per dispatch, just before launch
+        events.append(("launch", phase, chunk))
+        return real_keys(seed_keys, phase, chunk)
+
+    def append_logged(path, row):
+        events.append(("record", row["phase"], row["phase_step"] // 10 - 1))
+        real_append(path, row)
+
+    monkeypatch.setattr(training, "chunk_keys", keys_logged)
+    monkeypatch.setattr(training, "_append_row", append_logged)
+    training.train_seeds(cfg, ds, num_seeds=1, seed=0, checkpoint_dir=str(tmp_path / "ck"),
+                         checkpoint_every=10, metrics_path=str(tmp_path / "m.jsonl"),
+                         progress=False)
+    L, R = "launch", "record"
+    assert events == [(L, "critic", 0), (L, "critic", 1), (R, "critic", 0), (L, "critic", 2),
+                      (R, "critic", 1), (R, "critic", 2),
+                      (L, "actor", 0), (L, "actor", 1), (R, "actor", 0), (R, "actor", 1)]
+
+
 def test_override_parses_json_values_and_text(tmp_path, capsys):
     import dataclasses
     fields = {f.name for f in dataclasses.fields(QGDPConfig)}

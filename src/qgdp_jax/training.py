@@ -16,7 +16,6 @@ import math
 import os
 import time
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from qgdp_jax import checkpoint as ckpt
@@ -113,7 +112,8 @@ def chunk_keys(seed_keys: jax.Array, phase: str, chunk: int) -> jax.Array:
 
 
 def _finite(metrics) -> bool:
-    return all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(metrics))
+    """Host-side (numpy) check of fetched metrics: no eager device ops between dispatches."""
+    return all(bool(np.all(np.isfinite(x))) for x in jax.tree.leaves(metrics))
 
 
 @dataclasses.dataclass
@@ -174,11 +174,52 @@ def train_seeds(cfg: QGDPConfig, dataset: Dataset, *, num_seeds: int, seed: int,
 
     # the newest state whose metrics are recorded, and its dispatch count: what Ctrl-C saves
     recorded, recorded_g = state, start
+    t_mark = time.perf_counter()  # when the previous dispatch was recorded (or the phase began)
+
+    def finish(g: int, st, m) -> None:
+        """Wait for dispatch ``g``'s metrics, check and record them, checkpoint if due."""
+        nonlocal recorded, recorded_g, t_mark
+        phase, c, n = chunks[g]
+        m = jax.device_get(m)
+        now = time.perf_counter()
+        dt, t_mark = now - t_mark, now
+        seconds[phase] += dt
+        steps_done[phase] += n
+        if not _finite(m):
+            bad = [k for k, v in m.items() if not np.all(np.isfinite(v))]
+            last = ckpt.latest_step(checkpoint_dir)
+            raise TrainingError(
+                f"non-finite {', '.join(bad)} in the {phase} phase at dispatch {c} "
+                f"(step {c * cfg.steps_per_dispatch + n}); last good checkpoint: "
+                f"{'none' if last is None else os.path.join(checkpoint_dir, str(last))}")
+        # seconds: this dispatch's wall time (with its compile, if first in the process), so
+        # the rows of a run resumed across processes still sum to its whole training time
+        row = {"phase": phase, "chunk": g, "phase_step": c * cfg.steps_per_dispatch + n,
+               "seconds": dt,
+               **{k: float(np.mean(v)) for k, v in m.items()},
+               "per_seed": {k: np.asarray(v).tolist() for k, v in m.items()}}
+        rows.append(row)
+        _append_row(metrics_path, row)
+        bars[phase].update(n)
+        bars[phase].set_postfix({k: f"{row[k]:.3g}" for k in m if k.endswith("loss")})
+        last_of_phase = g + 1 == len(chunks) or chunks[g + 1][0] != phase
+        recorded, recorded_g = st, g + 1
+        if (g + 1) % checkpoint_every == 0 or last_of_phase:
+            save(g + 1, st)
+
+    # One dispatch stays queued ahead: dispatch g + 1 is launched (asynchronously, on g's
+    # future state) before g's metrics are read, so the device does not wait for the host's
+    # recording and checkpointing. Not across a phase boundary: each phase's time then holds
+    # its own compile. The updates are the same either way.
+    pending = None  # (g, state after dispatch g, its metrics, not yet read)
     try:
         for g in range(start, len(chunks)):
             if stop_after is not None and g >= stop_after:
                 break
             phase, c, n = chunks[g]
+            if pending is not None and chunks[pending[0]][0] != phase:
+                finish(*pending)
+                pending = None
             if phase not in bars:
                 for b in bars.values():
                     b.close()
@@ -186,39 +227,20 @@ def train_seeds(cfg: QGDPConfig, dataset: Dataset, *, num_seeds: int, seed: int,
                 bars[phase] = tqdm(total=totals[phase], initial=before, desc=f"{phase} phase",
                                    unit="step", unit_scale=True, disable=not progress,
                                    dynamic_ncols=True)
+            if pending is None:
+                t_mark = time.perf_counter()
             keys = chunk_keys(seed_keys, phase, c)
-            t0 = time.perf_counter()
             if phase == "critic":
                 state, m = critic_fn(state, dataset, keys, n)
             else:
                 if counts is None:
                     counts = label_fn(state, dataset)  # frozen critic: labels computed once
                 state, m = actor_fn(state, dataset, counts, keys, n)
-            m = jax.device_get(m)
-            dt = time.perf_counter() - t0
-            seconds[phase] += dt
-            steps_done[phase] += n
-            if not _finite(m):
-                bad = [k for k, v in m.items() if not np.all(np.isfinite(v))]
-                last = ckpt.latest_step(checkpoint_dir)
-                raise TrainingError(
-                    f"non-finite {', '.join(bad)} in the {phase} phase at dispatch {c} "
-                    f"(step {c * cfg.steps_per_dispatch + n}); last good checkpoint: "
-                    f"{'none' if last is None else os.path.join(checkpoint_dir, str(last))}")
-            # seconds: this dispatch's wall time (with its compile, if first in the process), so
-            # the rows of a run resumed across processes still sum to its whole training time
-            row = {"phase": phase, "chunk": g, "phase_step": c * cfg.steps_per_dispatch + n,
-                   "seconds": dt,
-                   **{k: float(np.mean(v)) for k, v in m.items()},
-                   "per_seed": {k: np.asarray(v).tolist() for k, v in m.items()}}
-            rows.append(row)
-            _append_row(metrics_path, row)
-            bars[phase].update(n)
-            bars[phase].set_postfix({k: f"{row[k]:.3g}" for k in m if k.endswith("loss")})
-            last_of_phase = g + 1 == len(chunks) or chunks[g + 1][0] != phase
-            recorded, recorded_g = state, g + 1
-            if (g + 1) % checkpoint_every == 0 or last_of_phase:
-                save(g + 1, state)
+            if pending is not None:
+                finish(*pending)
+            pending = (g, state, m)
+        if pending is not None:
+            finish(*pending)
     except KeyboardInterrupt:
         # checkpoint what is recorded (not the dispatch in flight), so a rerun loses nothing
         if recorded_g > start and ckpt.latest_step(checkpoint_dir) != recorded_g:
