@@ -186,13 +186,26 @@ def run(args) -> dict:
             raise RuntimeError(f"grid evaluation failed (exit {rc})")
         summary["eval_seconds"] = time.perf_counter() - t_eval
         with open(os.path.join(grid_dir, "grid.json")) as f:
-            summary["grid"] = json.load(f)
+            summary["grid"] = grid_without_episodes(json.load(f))
     summary["total_seconds"] = time.perf_counter() - t0
     with open(os.path.join(run_dir, "summary.json"), "w") as f:
         json.dump(summary, f, indent=2, default=float)
     _write_report(run_dir, summary, cfg)
     print(f"run folder: {run_dir}", flush=True)
     return summary
+
+
+PER_EPISODE = ("scores", "returns", "lengths")
+
+
+def grid_without_episodes(grid: dict) -> dict:
+    """``grid.json`` without each pair's per-episode arrays (they stay in ``grid/grid.json``):
+    a 3-seed paper-profile summary is ~40 KB instead of ~440 KB. Every run's light files travel
+    to the GPU machine in the repo (64 MiB in all, wheels included), so results must not be
+    stored twice."""
+    pairs = [{k: ({f: x for f, x in v.items() if f not in PER_EPISODE}
+                  if isinstance(v, dict) else v) for k, v in p.items()} for p in grid["pairs"]]
+    return dict(grid, pairs=pairs, per_episode="grid/grid.json")
 
 
 def _wall_time_line(s) -> str:

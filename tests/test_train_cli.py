@@ -172,6 +172,16 @@ def test_suite_end_to_end_with_grid_eval_on_real_data_format(hopper_fixture, tmp
     assert grid["grid"]["q"] == [0.5, 1.0] and grid["grid"]["guidance"] == [0.3, 1.0]
     summary = json.load(open(os.path.join(run_dir, "summary.json")))
     assert summary["grid"]["selection"] and summary["eval_seconds"] > 0
+    # the summary holds grid.json minus the per-episode arrays (stored once, in grid.json)
+    sg = summary["grid"]
+    assert sg["per_episode"] == "grid/grid.json"
+    assert {k: v for k, v in sg.items() if k not in ("pairs", "per_episode")} == \
+        {k: v for k, v in grid.items() if k != "pairs"}
+    assert len(sg["pairs"]) == len(grid["pairs"]) == 4
+    for ps, pg in zip(sg["pairs"], grid["pairs"]):
+        for part in ("select", "report"):
+            assert set(pg[part]) - set(ps[part]) == {"scores", "returns", "lengths"}
+            assert ps[part] == {k: v for k, v in pg[part].items() if k in ps[part]}
     for f in ("report.md", "losses.png", "grid/heatmap.png", "grid/score_vs_q.png"):
         assert os.path.exists(os.path.join(run_dir, f)), f
     # the behaviour score is the D4RL-normalized mean return of the file's 6 episodes
@@ -324,3 +334,4 @@ def test_resume_refuses_another_config_and_names_what_differs(tmp_path, small_cf
     assert "critic_pass 'packed' there, 'split' now" in msg and "seed 0 there, 1 now" in msg
     assert "mish_backward" not in msg and "\n" not in msg
     assert checkpoint.latest_step(d) == 7
+
