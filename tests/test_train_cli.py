@@ -335,3 +335,15 @@ def test_resume_refuses_another_config_and_names_what_differs(tmp_path, small_cf
     assert "mish_backward" not in msg and "\n" not in msg
     assert checkpoint.latest_step(d) == 7
 
+
+def test_short_floats_read_back_to_the_same_float32_in_fewer_characters():
+    rng = np.random.default_rng(0)
+    x = np.concatenate([rng.normal(size=500) * 10.0 ** rng.integers(-30, 30, 500),
+                        [0.0, 1e-45, 3.4e38, 2.1457698345184326]]).astype(np.float32)
+    short = training.short_floats(x)
+    assert all(type(v) is float for v in short)
+    np.testing.assert_array_equal(np.asarray(short, np.float32), x)  # nothing lost
+    assert len(json.dumps(short)) < 0.75 * len(json.dumps(x.tolist()))
+    assert json.dumps(training.short_floats(np.float32(2.1457698345184326))) == "2.1457698"
+    assert training.short_floats(x[:4].reshape(2, 2)) == [short[:2], short[2:4]]
+    assert training.short_floats(np.arange(3)) == [0, 1, 2]  # other dtypes as they are

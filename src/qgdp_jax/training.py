@@ -111,6 +111,18 @@ def chunk_keys(seed_keys: jax.Array, phase: str, chunk: int) -> jax.Array:
     return jax.vmap(lambda k: dispatch_key(k, p, chunk))(seed_keys)
 
 
+def short_floats(x):
+    """A float32 array (or scalar) as Python floats written with the fewest digits that read
+    back to the same float32: ~9 characters a value in metrics.jsonl instead of float64's ~18,
+    nothing lost (run folders travel to the GPU machine in the repo, 64 MiB in all). Other
+    dtypes: ``tolist()`` as is."""
+    a = np.asarray(x)
+    if a.dtype != np.float32:
+        return a.tolist()
+    out = [float(str(v)) for v in a.reshape(-1)]  # numpy's str: shortest unique float32 digits
+    return out[0] if a.ndim == 0 else np.asarray(out, dtype=object).reshape(a.shape).tolist()
+
+
 def _finite(metrics) -> bool:
     """Host-side (numpy) check of fetched metrics: no eager device ops between dispatches."""
     return all(bool(np.all(np.isfinite(x))) for x in jax.tree.leaves(metrics))
@@ -196,8 +208,8 @@ def train_seeds(cfg: QGDPConfig, dataset: Dataset, *, num_seeds: int, seed: int,
         # the rows of a run resumed across processes still sum to its whole training time
         row = {"phase": phase, "chunk": g, "phase_step": c * cfg.steps_per_dispatch + n,
                "seconds": dt,
-               **{k: float(np.mean(v)) for k, v in m.items()},
-               "per_seed": {k: np.asarray(v).tolist() for k, v in m.items()}}
+               **{k: short_floats(np.mean(v)) for k, v in m.items()},
+               "per_seed": {k: short_floats(v) for k, v in m.items()}}
         rows.append(row)
         _append_row(metrics_path, row)
         bars[phase].update(n)
