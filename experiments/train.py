@@ -200,7 +200,7 @@ PER_EPISODE = ("scores", "returns", "lengths")
 
 def grid_without_episodes(grid: dict) -> dict:
     """``grid.json`` without each pair's per-episode arrays (they stay in ``grid/grid.json``):
-    a 3-seed paper-profile summary is ~40 KB instead of ~440 KB. Every run's light files travel
+    a 3-seed paper-profile summary is ~28 KB instead of ~437 KB. Every run's light files travel
     to the GPU machine in the repo (64 MiB in all, wheels included), so results must not be
     stored twice."""
     pairs = [{k: ({f: x for f, x in v.items() if f not in PER_EPISODE}
