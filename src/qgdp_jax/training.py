@@ -123,11 +123,6 @@ def short_floats(x):
     return out[0] if a.ndim == 0 else np.asarray(out, dtype=object).reshape(a.shape).tolist()
 
 
-def _finite(metrics) -> bool:
-    """Host-side (numpy) check of fetched metrics: no eager device ops between dispatches."""
-    return all(bool(np.all(np.isfinite(x))) for x in jax.tree.leaves(metrics))
-
-
 @dataclasses.dataclass
 class RunResult:
     state: AgentState
@@ -197,8 +192,8 @@ def train_seeds(cfg: QGDPConfig, dataset: Dataset, *, num_seeds: int, seed: int,
         dt, t_mark = now - t_mark, now
         seconds[phase] += dt
         steps_done[phase] += n
-        if not _finite(m):
-            bad = [k for k, v in m.items() if not np.all(np.isfinite(v))]
+        bad = [k for k, v in m.items() if not np.all(np.isfinite(v))]  # host-side: no device ops
+        if bad:
             last = ckpt.latest_step(checkpoint_dir)
             raise TrainingError(
                 f"non-finite {', '.join(bad)} in the {phase} phase at dispatch {c} "
