@@ -26,6 +26,8 @@ import os
 import platform
 import time
 
+from experiments.common import write_json
+
 
 def _time(fn, args, repeats):
     import jax
@@ -158,10 +160,7 @@ def main(argv=None) -> int:
         print(f"[bench] grid/env_only = {g / f:.2f}", flush=True)
     result["total_wall_s"] = time.perf_counter() - t_start
     print(f"[bench] total {result['total_wall_s']:.0f} s", flush=True)
-    os.makedirs(a.out, exist_ok=True)
-    path = os.path.join(a.out, "bench_grid_eval.json")
-    with open(path, "w") as fh:
-        json.dump(result, fh, indent=1)
+    write_json(os.path.join(a.out, "bench_grid_eval.json"), result, indent=1)
     print(json.dumps(result))
     return 0
 

@@ -20,6 +20,8 @@ import sys
 import time
 from typing import Any, NamedTuple
 
+from experiments.common import write_json
+
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m experiments.train", description=__doc__.split("\n")[0])
@@ -188,8 +190,8 @@ def run(args) -> dict:
         with open(os.path.join(grid_dir, "grid.json")) as f:
             summary["grid"] = grid_without_episodes(json.load(f))
     summary["total_seconds"] = time.perf_counter() - t0
-    with open(os.path.join(run_dir, "summary.json"), "w") as f:
-        json.dump(summary, f, indent=2, default=float)
+    # atomic: the suite takes a run with a summary.json as finished
+    write_json(os.path.join(run_dir, "summary.json"), summary, default=float)
     _write_report(run_dir, summary, cfg)
     print(f"run folder: {run_dir}", flush=True)
     return summary

@@ -68,3 +68,8 @@ def test_write_json_keeps_the_earlier_file_when_a_write_fails(tmp_path):
     write_json(path, {"c": [1, 2]}, indent=1)
     with open(path) as f:
         assert f.read() == '{\n "c": [\n  1,\n  2\n ]\n}'
+    # default= as in json.dump (train's summary.json holds numpy scalars)
+    import numpy as np
+    write_json(path, {"d": np.float32(1.5)}, default=float)
+    with open(path) as f:
+        assert json.load(f) == {"d": 1.5}
