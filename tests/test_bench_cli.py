@@ -54,7 +54,7 @@ def test_bench_times_vmapped_seeds(tmp_path):
 
 
 def test_write_json_keeps_the_earlier_file_when_a_write_fails(tmp_path):
-    """experiments.common.write_json (bench, scaling and grid_eval's records) writes to a
+    """experiments.common.write_json (bench, scaling, grid_eval, train's summary) writes to a
     temporary file and renames it: an object that cannot be serialized leaves the old file."""
     import json
 
