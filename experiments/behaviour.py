@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from experiments.common import write_json
 from qgdp_jax import envs, sac
 
 
@@ -149,8 +150,7 @@ def _save(out, env_name, snaps, snap_steps, snap_eval, med, cfg, result):
                         hidden=np.asarray(cfg.hidden, np.int64),
                         **{f"actor/{k}": v for k, v in arrays.items()})
     os.replace(tmp, os.path.join(out, f"{env_name}_policies.npz"))
-    with open(os.path.join(out, f"{env_name}_curve.json"), "w") as f:
-        json.dump(result, f, indent=1)
+    write_json(os.path.join(out, f"{env_name}_curve.json"), result, indent=1)
 
 
 

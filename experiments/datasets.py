@@ -17,6 +17,7 @@ import json
 import sys
 import time
 
+from experiments.common import write_json
 from qgdp_jax import d4rl_io, datasets, envs
 from qgdp_jax.data import DataError, episode_returns
 
@@ -120,8 +121,7 @@ def main(argv=None) -> int:
                     out[-1]["info_seconds"] = round(time.time() - t0, 2)
                     print(json.dumps(out[-1]), flush=True)
                     if a.json_out:
-                        with open(a.json_out, "w") as f:
-                            json.dump(out, f, indent=1)
+                        write_json(a.json_out, out, indent=1)
             else:
                 p.error("info needs TASK, --d4rl or --minari")
             print(json.dumps(out, indent=1))

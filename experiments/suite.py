@@ -29,6 +29,8 @@ import sys
 import tarfile
 import time
 
+from experiments.common import write_json
+
 LIGHT = ("summary.json", "config.json", "metrics.jsonl", "report.md", "losses.png",
          "grid/grid.json", "grid/heatmap.png", "grid/score_vs_q.png")
 # the paper's tables (copied from the project's reference folder into the package)
@@ -126,8 +128,7 @@ def report(a) -> int:
     except ValueError as e:  # mixed profiles or datasets in one table
         print(f"error: {e}", file=sys.stderr)
         return 2
-    with open(os.path.join(a.root, "rows.json"), "w") as f:
-        json.dump(rows, f, indent=1)
+    write_json(os.path.join(a.root, "rows.json"), rows, indent=1)
     if a.out:
         with open(a.out, "w") as f:
             f.write(text)

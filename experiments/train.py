@@ -133,10 +133,10 @@ def run(args) -> dict:
         raise PermissionError(f"output directory {run_dir} is not writable")
     ckpt_dir = os.path.abspath(os.path.join(run_dir, "checkpoints"))
     training.check_resumable(ckpt_dir, cfg, args.seeds, args.seed)  # before anything is written
-    with open(os.path.join(run_dir, "config.json"), "w") as f:
-        json.dump({"task": args.task, "variant": args.variant, "seeds": args.seeds,
-                   "seed": args.seed, "profile": profile.name, "dataset": args.dataset,
-                   "config": cfg.to_dict()}, f, indent=2)
+    write_json(os.path.join(run_dir, "config.json"),
+               {"task": args.task, "variant": args.variant, "seeds": args.seeds,
+                "seed": args.seed, "profile": profile.name, "dataset": args.dataset,
+                "config": cfg.to_dict()})
 
     t0 = time.perf_counter()
     data = _load_data(args, env_name)
