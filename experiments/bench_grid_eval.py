@@ -114,8 +114,8 @@ def main(argv=None) -> int:
     # several seeds' params stacked: S x P x E envs in one rollout
     stacked = ev.make_grid_evaluator(agent, env, a.steps, stacked_params=True)
     for n in (n for n in seed_counts if n > 1):
-        many = jax.tree.map(lambda *xs: jnp.stack(xs), *[
-            agent.init(jax.random.key(k)).actor.params for k in range(n)])
+        many = ev.stack_seed_params([agent.init(jax.random.key(k)).actor.params
+                                     for k in range(n)])
         s_args = stacked.prepare(many, qs, lams, keys)
         c, runs, out = _time(stacked.rollout, tuple(s_args[:4]), a.repeats)
         res_n = stacked.finish(out, s_args)

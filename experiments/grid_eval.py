@@ -221,7 +221,6 @@ def evaluate_grid(agent, seed_params, task, q_axis=None, l_axis=None, *, episode
     when ``out_dir`` is given and returns the same dict. Library entry point for training
     scripts (no checkpoint needed)."""
     import jax
-    import jax.numpy as jnp
     import numpy as np
 
     from qgdp_jax import envs
@@ -281,7 +280,7 @@ def evaluate_grid(agent, seed_params, task, q_axis=None, l_axis=None, *, episode
         tqdm = lambda x, **k: x  # noqa: E731
     compile_s, exe, exe_size, rollout_s = 0.0, None, 0, []
     for group in tqdm(groups, desc="seed groups", disable=len(groups) <= 1):
-        stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *[seeds[i] for i in group])
+        stacked = ev.stack_seed_params([seeds[i] for i in group])
         a = evaluator.prepare(stacked, qs, lams, keys)
         if len(group) != exe_size:  # the last group may be smaller: compiled for its size
             t0 = time.perf_counter()

@@ -83,6 +83,8 @@ def test_seed_params_and_episode_keys():
     per = ev.seed_params(tree, 3)
     assert len(per) == 3 and per[1]["w"].tolist() == [2.0, 3.0]
     assert ev.seed_params(tree, None) == [tree]
+    back = ev.stack_seed_params(per)  # the inverse: the seed axis restored
+    assert back["w"].shape == (3, 2) and back["w"].tolist() == tree["w"].tolist()
     k = ev.episode_keys(jax.random.key(0), 4, 3)
     assert k.shape == (4, 3)
     data = jax.random.key_data(k)

@@ -322,6 +322,12 @@ def seed_params(eps_params, num_seeds: int | None) -> list:
     return [jax.tree.map(lambda x, i=i: x[i], eps_params) for i in range(int(num_seeds))]
 
 
+def stack_seed_params(per_seed: list):
+    """The inverse of ``seed_params``: one tree with a leading seed axis, what a
+    ``GridEvaluator(..., stacked_params=True)`` takes."""
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *per_seed)
+
+
 # ----------------------------------------------------------------------------- selection
 
 def pair_stats(scores) -> tuple[np.ndarray, np.ndarray]:
