@@ -198,9 +198,7 @@ def write_references(assets: str = "src/qgdp_jax/assets") -> dict:
                 expert_std=ref["expert_std"], episodes=ref["episodes"],
                 expert_policy=f"behaviour/{env_name}_policies.npz expert snapshot, stochastic",
                 measured_on=ref.get("measured_on", "unknown"))
-    with open(path, "w") as f:
-        json.dump(table, f, indent=1)
-        f.write("\n")
+    write_json(path, table, indent=1)
     return table
 
 

@@ -29,7 +29,7 @@ import sys
 import tarfile
 import time
 
-from experiments.common import write_json
+from experiments.common import write_json, write_text
 
 LIGHT = ("summary.json", "config.json", "metrics.jsonl", "report.md", "losses.png",
          "grid/grid.json", "grid/heatmap.png", "grid/score_vs_q.png")
@@ -130,8 +130,7 @@ def report(a) -> int:
         return 2
     write_json(os.path.join(a.root, "rows.json"), rows, indent=1)
     if a.out:
-        with open(a.out, "w") as f:
-            f.write(text)
+        write_text(a.out, text)
     print(text)
     return 0
 

@@ -11,10 +11,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import time
 from pathlib import Path
+
+from experiments.common import write_json
 
 
 def parse_args(argv=None):
@@ -48,7 +49,7 @@ def main(argv=None) -> list[dict]:
             bar.update(1)
         records, samples, info = toy.run_study(settings, progress)
     train_s = time.time() - t0
-    (args.out / "summary.json").write_text(json.dumps(records, indent=1))
+    write_json(str(args.out / "summary.json"), records, indent=1)
     if not args.no_figures:
         toy.plot_figure1(info["data"], args.out / "figure1.png")
         toy.plot_figure2(info["data"], samples, settings, args.out / "figure2.png")
@@ -58,7 +59,7 @@ def main(argv=None) -> list[dict]:
                 "study_seconds": train_s, "total_seconds": time.time() - t0,
                 "stage_seconds": info["times_s"], "final_losses": info["losses"],
                 "dataset_metrics": info["data_metrics"], "jax_backend": jax.default_backend()}
-    (args.out / "run_info.json").write_text(json.dumps(run_info, indent=1))
+    write_json(str(args.out / "run_info.json"), run_info, indent=1)
     print(f"wrote {len(records)} records to {args.out}/summary.json in {time.time() - t0:.0f} s")
     return records
 

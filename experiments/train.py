@@ -20,7 +20,7 @@ import sys
 import time
 from typing import Any, NamedTuple
 
-from experiments.common import write_json
+from experiments.common import write_json, write_text
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -265,8 +265,7 @@ def _write_report(run_dir, s, cfg) -> None:
                              f"episodes) | {name} | ({h['q']:g}, {h['guidance']:g}) | "
                              f"{h['mean']:.1f} ± {h['std']:.1f} |")
         lines += ["", "![heatmap](grid/heatmap.png)", "", "![score vs q](grid/score_vs_q.png)"]
-    with open(os.path.join(run_dir, "report.md"), "w") as f:
-        f.write("\n".join(lines) + "\n")
+    write_text(os.path.join(run_dir, "report.md"), "\n".join(lines) + "\n")
 
 
 def main(argv=None) -> int:

@@ -67,9 +67,25 @@ def test_write_json_keeps_the_earlier_file_when_a_write_fails(tmp_path):
         assert json.load(f) == {"a": 1}
     write_json(path, {"c": [1, 2]}, indent=1)
     with open(path) as f:
-        assert f.read() == '{\n "c": [\n  1,\n  2\n ]\n}'
+        assert f.read() == '{\n "c": [\n  1,\n  2\n ]\n}\n'
     # default= as in json.dump (train's summary.json holds numpy scalars)
     import numpy as np
     write_json(path, {"d": np.float32(1.5)}, default=float)
     with open(path) as f:
         assert json.load(f) == {"d": 1.5}
+
+
+def test_write_text_keeps_the_earlier_file_when_a_write_fails(tmp_path):
+    """experiments.common.write_text (train's report.md, the suite's tables.md) writes to a
+    temporary file and renames it: a write that fails once the file is open (here, text that is
+    not a str) leaves the old file whole, where writing in place would have emptied it."""
+    from experiments.common import write_text
+    path = str(tmp_path / "report.md")
+    write_text(path, "# old\n")
+    with pytest.raises(TypeError):
+        write_text(path, None)
+    with open(path) as f:
+        assert f.read() == "# old\n"
+    write_text(path, "# new\n")
+    with open(path) as f:
+        assert f.read() == "# new\n"
