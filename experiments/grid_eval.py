@@ -212,6 +212,32 @@ def _load_partial(path: str):
         return None
 
 
+def _load_from_grid_json(path: str, fingerprints: list, n_sel: int, n_rep: int):
+    """Per seed, the arrays of an earlier OUT/grid.json with that seed's rollout fingerprint
+    (a call cut after writing it, while plotting or writing train's summary), or None; and
+    that file's (compile_s, rollout_s)."""
+    import numpy as np
+
+    try:
+        with open(path) as f:
+            g = json.load(f)
+        old = list(g.get("rollout_fingerprints") or [])
+    except (OSError, ValueError, AttributeError):  # none, or unreadable: roll out again
+        return [None] * len(fingerprints), (0.0, [])
+    out = []
+    for fp in fingerprints:
+        if fp not in old:
+            out.append(None)
+            continue
+        j = old.index(fp)
+        parts = [[p["select"][k][j] + (p["report"][k][j] if n_rep else []) for p in g["pairs"]]
+                 for k in ("returns", "lengths")]
+        out.append({"returns": np.asarray(parts[0], np.float32),
+                    "lengths": np.asarray(parts[1], np.int32),
+                    "run_s": float(g["per_seed"][j]["run_s"])})
+    return out, (float(g.get("compile_s", 0.0)), list(g.get("rollout_s", [])))
+
+
 def evaluate_grid(agent, seed_params, task, q_axis=None, l_axis=None, *, episodes=10,
                   report_episodes=None, steps=1000, seed=0, reference="auto", out_dir=None,
                   plots=True, info=None, backend="brax", seeds_per_rollout=None) -> dict:
@@ -265,8 +291,16 @@ def evaluate_grid(agent, seed_params, task, q_axis=None, l_axis=None, *, episode
 
     # Seeds not saved by an earlier call roll out together, seeds_per_rollout at a time (all by
     # default): one batch of S x pairs x episodes envs costs about one seed's time on a GPU.
-    caches = [os.path.join(partial_dir, f"{rollout_fingerprint(setup, p)}.npz") for p in seeds]
+    # So are the seeds of an earlier grid.json with the same fingerprints (a call cut after
+    # writing it, in the plots or train's summary): a resumed run does not roll them out again.
+    fingerprints = [rollout_fingerprint(setup, p) for p in seeds]
+    caches = [os.path.join(partial_dir, f"{fp}.npz") for fp in fingerprints]
+    grid_path = os.path.join(out_dir, "grid.json")
     done = [_load_partial(c) for c in caches]
+    from_grid, grid_timing = _load_from_grid_json(grid_path, fingerprints, n_sel, n_rep)
+    for i, d in enumerate(from_grid):
+        if done[i] is None and d is not None:
+            done[i], caches[i] = d, grid_path
     earlier = [d is not None for d in done]
     for i in np.flatnonzero(earlier):
         print(f"[grid_eval] seed {i}: {n_env} episodes from an earlier call ({caches[i]})",
@@ -300,6 +334,8 @@ def evaluate_grid(agent, seed_params, task, q_axis=None, l_axis=None, *, episode
         print(f"[grid_eval] seed(s) {group}: {len(group)} x {n_env} episodes in "
               f"{rollout_s[-1]:.2f} s ({len(group) * n_env * steps / rollout_s[-1]:.0f} "
               f"env-steps/s)", flush=True)
+    if not groups and all(c == grid_path for c in caches):  # the earlier file, rewritten
+        compile_s, rollout_s = grid_timing
     returns = np.stack([d["returns"] for d in done])  # (seeds, P, E_sel + E_rep)
     lengths = np.stack([d["lengths"] for d in done])
     run_s = [float(d["run_s"]) for d in done]
@@ -342,11 +378,11 @@ def evaluate_grid(agent, seed_params, task, q_axis=None, l_axis=None, *, episode
         "reference": reference, "reference_note": ref_note, "backend": backend,
         "devices": [str(d) for d in jax.devices()], "batch_envs": n_env,
         "compile_s": compile_s, "run_s": run_s, "rollout_s": rollout_s,
-        "seeds_per_rollout": chunk,
+        "seeds_per_rollout": chunk, "rollout_fingerprints": fingerprints,
         "selection": selection, "per_seed": per_seed, "pairs": pairs,
     }
 
-    write_json(os.path.join(out_dir, "grid.json"), result, indent=1)
+    write_json(grid_path, result, indent=1)
     shutil.rmtree(partial_dir, ignore_errors=True)
 
     nq, nl = len(q_axis), len(l_axis)

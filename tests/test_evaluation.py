@@ -410,7 +410,9 @@ def test_grid_eval_cut_mid_grid_redoes_only_unfinished_seeds(tmp_path, monkeypat
         whole["per_seed"][0]["full_grid"]
     assert (out / "grid.json").exists() and not (out / "partial").exists()
 
-    # another setup does not match the saved seed; a damaged file is redone
+    # another setup does not match the saved seed; a damaged file is redone (grid.json, whose
+    # seeds would be reused, removed so that the cut calls below roll out)
+    (out / "grid.json").unlink()
     monkeypatch.setattr(ev, "make_grid_evaluator",
                         lambda *a, **k: fake_evaluator(*a, **k, interrupt_at=2))
     with pytest.raises(KeyboardInterrupt):
@@ -423,11 +425,56 @@ def test_grid_eval_cut_mid_grid_redoes_only_unfinished_seeds(tmp_path, monkeypat
                         lambda *a, **k: fake_evaluator(*a, **k, interrupt_at=2))
     with pytest.raises(KeyboardInterrupt):
         grid_eval.evaluate_grid(agent, params, "hopper-medium", out_dir=str(out), **kw)
+    (out / "grid.json").unlink()
     saved, = (out / "partial").iterdir()
     saved.write_bytes(b"not an npz")
     monkeypatch.setattr(ev, "make_grid_evaluator", fake_evaluator)
     again = grid_eval.evaluate_grid(agent, params, "hopper-medium", out_dir=str(out), **kw)
     assert made[-1].calls == 2 and again["pairs"] == whole["pairs"]
+
+
+def test_grid_eval_reuses_the_seeds_of_an_earlier_grid_json(tmp_path, monkeypatch):
+    """A call cut after grid.json is written (in the plots, or train's summary) and rerun
+    rolls nothing out: the same seeds come back from grid.json, with its timings; a grid.json
+    of other params or another setup is not used."""
+    import json
+
+    from experiments import grid_eval
+
+    env = FakeEnv()
+    agent = make_agent(TINY, env.obs_dim, env.action_dim)
+    params = [agent.init(jax.random.key(k)).actor.params for k in (0, 1)]
+    made = []
+
+    def fake_evaluator(agent_, env_, steps, mesh=None, stacked_params=False):
+        made.append(_CountingEvaluator(ev.GridEvaluator(env_, steps, ev.policy_action(agent_),
+                                                        mesh, stacked_params)))
+        return made[-1]
+
+    monkeypatch.setattr(ev, "make_eval_env", lambda name, steps, backend="brax": env)
+    monkeypatch.setattr(ev, "eval_env_dims", lambda name, backend="brax": (3, 2))
+    monkeypatch.setattr(ev, "make_grid_evaluator", fake_evaluator)
+    kw = dict(q_axis=[0.5, 1.5], l_axis=[0.3, 3.0], episodes=2, report_episodes=1, steps=12,
+              plots=False, out_dir=str(tmp_path))
+    first = grid_eval.evaluate_grid(agent, params, "hopper-medium", **kw)
+    assert made[-1].calls == 1 and len(first["rollout_fingerprints"]) == 2
+    with open(tmp_path / "grid.json") as f:
+        on_disk = json.load(f)
+    again = grid_eval.evaluate_grid(agent, params, "hopper-medium", **kw)
+    assert made[-1].compiles == 0 and made[-1].calls == 0
+    assert [p["from_earlier_call"] for p in again["per_seed"]] == [True, True]
+    strip = lambda g: {**g, "per_seed": [dict(p, from_earlier_call=None) for p in g["per_seed"]]}  # noqa: E731
+    assert strip(again) == strip(on_disk)  # pairs, selections, timings as in the earlier file
+
+    # seed 1 trained on: only it rolls out; another episode count matches no seed
+    params2 = [params[0], jax.tree.map(lambda x: x + 1e-3, params[1])]
+    mixed = grid_eval.evaluate_grid(agent, params2, "hopper-medium", **kw)
+    assert made[-1].calls == 1
+    assert [p["from_earlier_call"] for p in mixed["per_seed"]] == [True, False]
+    assert mixed["pairs"] != first["pairs"] and mixed["per_seed"][0]["full_grid"] == \
+        first["per_seed"][0]["full_grid"]
+    grid_eval.evaluate_grid(agent, params2, "hopper-medium", **dict(kw, report_episodes=2))
+    assert made[-1].calls == 1
 
 
 def test_grid_eval_seeds_in_one_rollout_equal_seeds_one_by_one(tmp_path, monkeypatch):
