@@ -370,6 +370,26 @@ class _CountingEvaluator:
         return run
 
 
+def _patched_grid_eval(monkeypatch, num_seeds):
+    """A tiny agent, ``num_seeds`` actor-params trees, and evaluate_grid patched to roll out on
+    FakeEnv through _CountingEvaluators, appended to the returned list ``made`` as they are
+    made; setting ``cut["at"] = n`` makes the next ones raise KeyboardInterrupt at call n."""
+    env = FakeEnv()
+    agent = make_agent(TINY, env.obs_dim, env.action_dim)
+    params = [agent.init(jax.random.key(k)).actor.params for k in range(num_seeds)]
+    made, cut = [], {"at": None}
+
+    def counting(agent_, env_, steps, mesh=None, stacked_params=False):
+        made.append(_CountingEvaluator(ev.GridEvaluator(env_, steps, ev.policy_action(agent_),
+                                                        mesh, stacked_params), cut["at"]))
+        return made[-1]
+
+    monkeypatch.setattr(ev, "make_eval_env", lambda name, steps, backend="brax": env)
+    monkeypatch.setattr(ev, "eval_env_dims", lambda name, backend="brax": (3, 2))
+    monkeypatch.setattr(ev, "make_grid_evaluator", counting)
+    return agent, params, made, cut
+
+
 def test_grid_eval_cut_mid_grid_redoes_only_unfinished_seeds(tmp_path, monkeypatch):
     """evaluate_grid over 2 seeds, cut during the second seed's rollout: the rerun rolls out
     only that seed and returns what an uncut evaluation returns; the partial files go once
@@ -377,32 +397,19 @@ def test_grid_eval_cut_mid_grid_redoes_only_unfinished_seeds(tmp_path, monkeypat
     not used."""
     from experiments import grid_eval
 
-    env = FakeEnv()
-    agent = make_agent(TINY, env.obs_dim, env.action_dim)
-    params = [agent.init(jax.random.key(k)).actor.params for k in (0, 1)]
-    made = []
-
-    def fake_evaluator(agent_, env_, steps, mesh=None, stacked_params=False, interrupt_at=None):
-        made.append(_CountingEvaluator(ev.GridEvaluator(env_, steps, ev.policy_action(agent_),
-                                                        mesh, stacked_params), interrupt_at))
-        return made[-1]
-
-    monkeypatch.setattr(ev, "make_eval_env", lambda name, steps, backend="brax": env)
-    monkeypatch.setattr(ev, "eval_env_dims", lambda name, backend="brax": (3, 2))
+    agent, params, made, cut = _patched_grid_eval(monkeypatch, 2)
     kw = dict(q_axis=[0.5, 1.5], l_axis=[0.3, 3.0], episodes=2, steps=12, plots=False,
               seeds_per_rollout=1)  # one rollout per seed, so a cut can fall between seeds
-    monkeypatch.setattr(ev, "make_grid_evaluator", fake_evaluator)
     whole = grid_eval.evaluate_grid(agent, params, "hopper-medium", out_dir=str(tmp_path / "a"),
                                     **kw)
     assert made[-1].calls == 2
 
     out = tmp_path / "b"
-    monkeypatch.setattr(ev, "make_grid_evaluator",
-                        lambda *a, **k: fake_evaluator(*a, **k, interrupt_at=2))
+    cut["at"] = 2
     with pytest.raises(KeyboardInterrupt):
         grid_eval.evaluate_grid(agent, params, "hopper-medium", out_dir=str(out), **kw)
     assert len(os.listdir(out / "partial")) == 1 and not (out / "grid.json").exists()
-    monkeypatch.setattr(ev, "make_grid_evaluator", fake_evaluator)
+    cut["at"] = None
     resumed = grid_eval.evaluate_grid(agent, params, "hopper-medium", out_dir=str(out), **kw)
     assert made[-1].calls == 1  # seed 0 came from the cut call's file
     assert [p["from_earlier_call"] for p in resumed["per_seed"]] == [True, False]
@@ -413,22 +420,20 @@ def test_grid_eval_cut_mid_grid_redoes_only_unfinished_seeds(tmp_path, monkeypat
     # another setup does not match the saved seed; a damaged file is redone (grid.json, whose
     # seeds would be reused, removed so that the cut calls below roll out)
     (out / "grid.json").unlink()
-    monkeypatch.setattr(ev, "make_grid_evaluator",
-                        lambda *a, **k: fake_evaluator(*a, **k, interrupt_at=2))
+    cut["at"] = 2
     with pytest.raises(KeyboardInterrupt):
         grid_eval.evaluate_grid(agent, params, "hopper-medium", out_dir=str(out), **kw)
-    monkeypatch.setattr(ev, "make_grid_evaluator", fake_evaluator)
+    cut["at"] = None
     grid_eval.evaluate_grid(agent, params, "hopper-medium", out_dir=str(out),
                             **dict(kw, steps=10))
     assert made[-1].calls == 2
-    monkeypatch.setattr(ev, "make_grid_evaluator",
-                        lambda *a, **k: fake_evaluator(*a, **k, interrupt_at=2))
+    cut["at"] = 2
     with pytest.raises(KeyboardInterrupt):
         grid_eval.evaluate_grid(agent, params, "hopper-medium", out_dir=str(out), **kw)
     (out / "grid.json").unlink()
     saved, = (out / "partial").iterdir()
     saved.write_bytes(b"not an npz")
-    monkeypatch.setattr(ev, "make_grid_evaluator", fake_evaluator)
+    cut["at"] = None
     again = grid_eval.evaluate_grid(agent, params, "hopper-medium", out_dir=str(out), **kw)
     assert made[-1].calls == 2 and again["pairs"] == whole["pairs"]
 
@@ -441,19 +446,7 @@ def test_grid_eval_reuses_the_seeds_of_an_earlier_grid_json(tmp_path, monkeypatc
 
     from experiments import grid_eval
 
-    env = FakeEnv()
-    agent = make_agent(TINY, env.obs_dim, env.action_dim)
-    params = [agent.init(jax.random.key(k)).actor.params for k in (0, 1)]
-    made = []
-
-    def fake_evaluator(agent_, env_, steps, mesh=None, stacked_params=False):
-        made.append(_CountingEvaluator(ev.GridEvaluator(env_, steps, ev.policy_action(agent_),
-                                                        mesh, stacked_params)))
-        return made[-1]
-
-    monkeypatch.setattr(ev, "make_eval_env", lambda name, steps, backend="brax": env)
-    monkeypatch.setattr(ev, "eval_env_dims", lambda name, backend="brax": (3, 2))
-    monkeypatch.setattr(ev, "make_grid_evaluator", fake_evaluator)
+    agent, params, made, _ = _patched_grid_eval(monkeypatch, 2)
     kw = dict(q_axis=[0.5, 1.5], l_axis=[0.3, 3.0], episodes=2, report_episodes=1, steps=12,
               plots=False, out_dir=str(tmp_path))
     first = grid_eval.evaluate_grid(agent, params, "hopper-medium", **kw)
@@ -463,7 +456,8 @@ def test_grid_eval_reuses_the_seeds_of_an_earlier_grid_json(tmp_path, monkeypatc
     again = grid_eval.evaluate_grid(agent, params, "hopper-medium", **kw)
     assert made[-1].compiles == 0 and made[-1].calls == 0
     assert [p["from_earlier_call"] for p in again["per_seed"]] == [True, True]
-    strip = lambda g: {**g, "per_seed": [dict(p, from_earlier_call=None) for p in g["per_seed"]]}  # noqa: E731
+    def strip(g):  # all but the flags that say where each seed came from
+        return {**g, "per_seed": [dict(p, from_earlier_call=None) for p in g["per_seed"]]}
     assert strip(again) == strip(on_disk)  # pairs, selections, timings as in the earlier file
 
     # seed 1 trained on: only it rolls out; another episode count matches no seed
@@ -482,19 +476,7 @@ def test_grid_eval_seeds_in_one_rollout_equal_seeds_one_by_one(tmp_path, monkeyp
     same per-seed returns; the number of rollouts and compiles follows seeds_per_rollout."""
     from experiments import grid_eval
 
-    env = FakeEnv()
-    agent = make_agent(TINY, env.obs_dim, env.action_dim)
-    params = [agent.init(jax.random.key(k)).actor.params for k in (0, 1, 2)]
-    made = []
-
-    def counting(agent_, env_, steps, mesh=None, stacked_params=False):
-        made.append(_CountingEvaluator(ev.GridEvaluator(env_, steps, ev.policy_action(agent_),
-                                                        mesh, stacked_params)))
-        return made[-1]
-
-    monkeypatch.setattr(ev, "make_eval_env", lambda name, steps, backend="brax": env)
-    monkeypatch.setattr(ev, "eval_env_dims", lambda name, backend="brax": (3, 2))
-    monkeypatch.setattr(ev, "make_grid_evaluator", counting)
+    agent, params, made, _ = _patched_grid_eval(monkeypatch, 3)
     kw = dict(q_axis=[0.5, 1.5], l_axis=[0.3, 3.0], episodes=2, steps=12, plots=False)
     res = {}
     # (seeds per rollout, rollouts, compiles): 2 + 1 compiles for both batch sizes
