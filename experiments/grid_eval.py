@@ -212,30 +212,28 @@ def _load_partial(path: str):
         return None
 
 
-def _load_from_grid_json(path: str, fingerprints: list, n_sel: int, n_rep: int):
+def _load_from_grid_json(path: str, fingerprints: list, with_report: bool):
     """Per seed, the arrays of an earlier OUT/grid.json with that seed's rollout fingerprint
     (a call cut after writing it, while plotting or writing train's summary), or None; and
-    that file's (compile_s, rollout_s)."""
+    that file's (compile_s, rollout_s). A missing or unreadable file gives Nones."""
     import numpy as np
 
+    out = [None] * len(fingerprints)
     try:
         with open(path) as f:
             g = json.load(f)
         old = list(g.get("rollout_fingerprints") or [])
-    except (OSError, ValueError, AttributeError):  # none, or unreadable: roll out again
-        return [None] * len(fingerprints), (0.0, [])
-    out = []
-    for fp in fingerprints:
-        if fp not in old:
-            out.append(None)
-            continue
-        j = old.index(fp)
-        parts = [[p["select"][k][j] + (p["report"][k][j] if n_rep else []) for p in g["pairs"]]
-                 for k in ("returns", "lengths")]
-        out.append({"returns": np.asarray(parts[0], np.float32),
-                    "lengths": np.asarray(parts[1], np.int32),
-                    "run_s": float(g["per_seed"][j]["run_s"])})
-    return out, (float(g.get("compile_s", 0.0)), list(g.get("rollout_s", [])))
+        for i, fp in enumerate(fingerprints):
+            if fp in old:
+                j = old.index(fp)
+                parts = [[p["select"][k][j] + (p["report"][k][j] if with_report else [])
+                          for p in g["pairs"]] for k in ("returns", "lengths")]
+                out[i] = {"returns": np.asarray(parts[0], np.float32),
+                          "lengths": np.asarray(parts[1], np.int32),
+                          "run_s": float(g["per_seed"][j]["run_s"])}
+        return out, (float(g.get("compile_s", 0.0)), list(g.get("rollout_s", [])))
+    except (OSError, ValueError, AttributeError, KeyError, IndexError, TypeError):
+        return [None] * len(fingerprints), (0.0, [])  # roll out again
 
 
 def evaluate_grid(agent, seed_params, task, q_axis=None, l_axis=None, *, episodes=10,
@@ -291,13 +289,13 @@ def evaluate_grid(agent, seed_params, task, q_axis=None, l_axis=None, *, episode
 
     # Seeds not saved by an earlier call roll out together, seeds_per_rollout at a time (all by
     # default): one batch of S x pairs x episodes envs costs about one seed's time on a GPU.
-    # So are the seeds of an earlier grid.json with the same fingerprints (a call cut after
-    # writing it, in the plots or train's summary): a resumed run does not roll them out again.
+    # Seeds in an earlier grid.json with the same fingerprints (a call cut after writing it, in
+    # the plots or train's summary) count as saved too: a resumed run does not redo them.
     fingerprints = [rollout_fingerprint(setup, p) for p in seeds]
     caches = [os.path.join(partial_dir, f"{fp}.npz") for fp in fingerprints]
     grid_path = os.path.join(out_dir, "grid.json")
     done = [_load_partial(c) for c in caches]
-    from_grid, grid_timing = _load_from_grid_json(grid_path, fingerprints, n_sel, n_rep)
+    from_grid, grid_timing = _load_from_grid_json(grid_path, fingerprints, n_rep > 0)
     for i, d in enumerate(from_grid):
         if done[i] is None and d is not None:
             done[i], caches[i] = d, grid_path

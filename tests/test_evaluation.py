@@ -441,7 +441,7 @@ def test_grid_eval_cut_mid_grid_redoes_only_unfinished_seeds(tmp_path, monkeypat
 def test_grid_eval_reuses_the_seeds_of_an_earlier_grid_json(tmp_path, monkeypatch):
     """A call cut after grid.json is written (in the plots, or train's summary) and rerun
     rolls nothing out: the same seeds come back from grid.json, with its timings; a grid.json
-    of other params or another setup is not used."""
+    of other params or another setup, or a damaged one, is not used."""
     import json
 
     from experiments import grid_eval
@@ -469,6 +469,11 @@ def test_grid_eval_reuses_the_seeds_of_an_earlier_grid_json(tmp_path, monkeypatc
         first["per_seed"][0]["full_grid"]
     grid_eval.evaluate_grid(agent, params2, "hopper-medium", **dict(kw, report_episodes=2))
     assert made[-1].calls == 1
+    # a damaged grid.json (cut text; the right fingerprints over no pairs) is rolled out again
+    for damaged in ('{"rollout_fingerprints": [', json.dumps(dict(on_disk, pairs=[{}]))):
+        (tmp_path / "grid.json").write_text(damaged)
+        redone = grid_eval.evaluate_grid(agent, params, "hopper-medium", **kw)
+        assert made[-1].calls == 1 and redone["pairs"] == first["pairs"]
 
 
 def test_grid_eval_seeds_in_one_rollout_equal_seeds_one_by_one(tmp_path, monkeypatch):
