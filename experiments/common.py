@@ -2,18 +2,27 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 
 
-def write_text(path: str, text: str) -> None:
-    """Write ``text`` to ``path``, creating its folder. Written to a temporary file and renamed,
-    so a write that fails (or is cut) leaves the earlier file intact."""
+@contextlib.contextmanager
+def atomic_open(path: str, mode: str = "w"):
+    """Open a temporary file beside ``path`` (creating its folder) and rename it to ``path``
+    when the block ends without an error, so a write that fails (or is cut) leaves the earlier
+    file intact."""
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        f.write(text)
+    with open(tmp, mode) as f:
+        yield f
     os.replace(tmp, path)
+
+
+def write_text(path: str, text: str) -> None:
+    """Write ``text`` to ``path`` through ``atomic_open``."""
+    with atomic_open(path) as f:
+        f.write(text)
 
 
 def write_json(path: str, obj, indent: int = 2, default=None) -> None:

@@ -21,7 +21,7 @@ import shutil
 import sys
 import time
 
-from experiments.common import write_json
+from experiments.common import atomic_open, write_json
 
 
 class _UsageError(Exception):
@@ -192,11 +192,8 @@ def rollout_fingerprint(setup: dict, params) -> str:
 def _save_partial(path: str, returns, lengths, run_s: float) -> None:
     import numpy as np
 
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    tmp = path + ".tmp"
-    with open(tmp, "wb") as f:  # written whole, then renamed: a cut save leaves no partial file
+    with atomic_open(path, "wb") as f:  # a cut save leaves no partial file
         np.savez(f, returns=np.asarray(returns), lengths=np.asarray(lengths), run_s=run_s)
-    os.replace(tmp, path)
 
 
 def _load_partial(path: str):

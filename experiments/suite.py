@@ -29,7 +29,7 @@ import sys
 import tarfile
 import time
 
-from experiments.common import write_json, write_text
+from experiments.common import atomic_open, write_json, write_text
 
 LIGHT = ("summary.json", "config.json", "metrics.jsonl", "report.md", "losses.png",
          "grid/grid.json", "grid/heatmap.png", "grid/score_vs_q.png")
@@ -44,8 +44,7 @@ def _tasks(spec: str) -> list[str]:
 
 
 def _export(root: str, path: str) -> None:
-    tmp = path + ".tmp"
-    with tarfile.open(tmp, "w:gz") as tar:
+    with atomic_open(path, "wb") as out, tarfile.open(fileobj=out, mode="w:gz") as tar:
         for dirpath, _, files in os.walk(root):
             if "summary.json" not in files:
                 continue
@@ -53,7 +52,6 @@ def _export(root: str, path: str) -> None:
                 f = os.path.join(dirpath, name)
                 if os.path.exists(f):
                     tar.add(f, arcname=os.path.relpath(f, root))
-    os.replace(tmp, path)
 
 
 def run(a) -> int:

@@ -89,3 +89,16 @@ def test_write_text_keeps_the_earlier_file_when_a_write_fails(tmp_path):
     write_text(path, "# new\n")
     with open(path) as f:
         assert f.read() == "# new\n"
+    # atomic_open (under write_text, the suite's export, grid_eval's partial files): a block
+    # that raises after writing leaves the earlier bytes; one that ends replaces them
+    from experiments.common import atomic_open
+    with pytest.raises(RuntimeError):
+        with atomic_open(path, "wb") as f:
+            f.write(b"half")
+            raise RuntimeError("cut")
+    with open(path) as f:
+        assert f.read() == "# new\n"
+    with atomic_open(path, "wb") as f:
+        f.write(b"whole")
+    with open(path, "rb") as f:
+        assert f.read() == b"whole"
