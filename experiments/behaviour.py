@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.common import write_json
+from experiments.common import atomic_open, write_json
 from qgdp_jax import envs, sac
 
 
@@ -142,14 +142,14 @@ def _save(out, env_name, snaps, snap_steps, snap_eval, med, cfg, result):
     still leaves its latest state)."""
     os.makedirs(out, exist_ok=True)
     arrays = {name: np.stack([s[name] for s in snaps]) for name in snaps[0]}
-    tmp = os.path.join(out, f".{env_name}_policies.npz")
-    np.savez_compressed(tmp, snap_steps=np.asarray(snap_steps, np.int64),
-                        snap_eval=np.asarray(snap_eval, np.float64),
-                        medium_index=np.int64(med), expert_index=np.int64(len(snaps) - 1),
-                        num_envs=np.int64(cfg.num_envs), warmup_steps=np.int64(cfg.warmup_steps),
-                        hidden=np.asarray(cfg.hidden, np.int64),
-                        **{f"actor/{k}": v for k, v in arrays.items()})
-    os.replace(tmp, os.path.join(out, f"{env_name}_policies.npz"))
+    with atomic_open(os.path.join(out, f"{env_name}_policies.npz"), "wb") as f:
+        np.savez_compressed(f, snap_steps=np.asarray(snap_steps, np.int64),
+                            snap_eval=np.asarray(snap_eval, np.float64),
+                            medium_index=np.int64(med), expert_index=np.int64(len(snaps) - 1),
+                            num_envs=np.int64(cfg.num_envs),
+                            warmup_steps=np.int64(cfg.warmup_steps),
+                            hidden=np.asarray(cfg.hidden, np.int64),
+                            **{f"actor/{k}": v for k, v in arrays.items()})
     write_json(os.path.join(out, f"{env_name}_curve.json"), result, indent=1)
 
 

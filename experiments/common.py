@@ -2,21 +2,9 @@
 
 from __future__ import annotations
 
-import contextlib
 import json
-import os
 
-
-@contextlib.contextmanager
-def atomic_open(path: str, mode: str = "w"):
-    """Open a temporary file beside ``path`` (creating its folder) and rename it to ``path``
-    when the block ends without an error, so a write that fails (or is cut) leaves the earlier
-    file intact."""
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = path + ".tmp"
-    with open(tmp, mode) as f:
-        yield f
-    os.replace(tmp, path)
+from qgdp_jax.files import atomic_open  # noqa: F401  (re-exported for the CLIs)
 
 
 def write_text(path: str, text: str) -> None:

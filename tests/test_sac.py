@@ -1,10 +1,13 @@
-"""The batched snapshot scorer used by experiments.behaviour equals per-snapshot rollouts."""
+"""The batched snapshot scorer used by experiments.behaviour equals per-snapshot rollouts; the
+behaviour artefact it saves round-trips."""
 
+import os
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from qgdp_jax import sac
 
@@ -40,3 +43,30 @@ def test_snapshot_evaluator_matches_single_rollouts():
         want = single(sac.params_from_numpy(snaps[i]), k)
         np.testing.assert_allclose(got[i], np.asarray(want), rtol=1e-5, atol=1e-5)
     assert not np.allclose(got[0], got[1])  # distinct snapshots really were evaluated apart
+
+
+def test_behaviour_save_round_trips_and_a_failed_save_keeps_the_earlier_artefact(tmp_path,
+                                                                                  monkeypatch):
+    # experiments.behaviour._save writes ENV_policies.npz through atomic_open at every snapshot:
+    # load_behaviour reads back what was saved, and a save that fails leaves the earlier file
+    from types import SimpleNamespace
+
+    from experiments import behaviour
+    from qgdp_jax.datasets import load_behaviour
+    cfg = SimpleNamespace(num_envs=4, warmup_steps=10, hidden=(8, 8))
+    snaps = [{"w": np.full((2, 3), float(i), np.float32)} for i in range(2)]
+    behaviour._save(str(tmp_path), "toy", snaps, [100, 200], [1.5, 2.5], 0, cfg, {"ok": 1})
+    assert sorted(os.listdir(tmp_path)) == ["toy_curve.json", "toy_policies.npz"]
+    got = load_behaviour("toy", str(tmp_path))
+    np.testing.assert_array_equal(got["actor"]["w"], np.stack([s["w"] for s in snaps]))
+    assert list(got["snap_steps"]) == [100, 200] and got["expert_index"] == 1
+    assert got["hidden"] == (8, 8) and got["num_envs"] == 4
+    before = (tmp_path / "toy_policies.npz").read_bytes()
+
+    def fail(*a, **k):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(np, "savez_compressed", fail)
+    with pytest.raises(OSError):
+        behaviour._save(str(tmp_path), "toy", snaps + snaps, [1, 2, 3, 4], [0.0] * 4, 0, cfg, {})
+    assert (tmp_path / "toy_policies.npz").read_bytes() == before

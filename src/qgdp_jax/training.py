@@ -24,6 +24,7 @@ from qgdp_jax.config import QGDPConfig
 from qgdp_jax.data import Dataset
 from qgdp_jax.devices import batch_mesh, replicate, shard_leading
 from qgdp_jax.evaluation import PAPER_GUIDANCE, PAPER_Q, SMALL_GUIDANCE, SMALL_Q
+from qgdp_jax.files import atomic_open
 
 PHASES = ("critic", "actor")
 
@@ -290,11 +291,9 @@ def _read_rows(path: str, upto_chunk: int) -> list:
 
 
 def _write_rows(path: str, rows: list) -> None:
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
+    with atomic_open(path) as f:
         for r in rows:
             f.write(json.dumps(r) + "\n")
-    os.replace(tmp, path)
 
 
 def _append_row(path: str, row: dict) -> None:
