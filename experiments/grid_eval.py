@@ -372,6 +372,9 @@ def evaluate_grid(agent, seed_params, task, q_axis=None, l_axis=None, *, episode
         "episodes": n_sel, "report_episodes": n_rep, "steps": steps, "seed": seed,
         "reference": reference, "reference_note": ref_note, "backend": backend,
         "devices": [str(d) for d in jax.devices()], "batch_envs": n_env,
+        # --xla_gpu_deterministic_ops=true makes a GPU evaluation bitwise reproducible
+        # (docs/results/locomotion.md); without it the same keys give other scores
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "compile_s": compile_s, "run_s": run_s, "rollout_s": rollout_s,
         "seeds_per_rollout": chunk, "rollout_fingerprints": fingerprints,
         "selection": selection, "per_seed": per_seed, "pairs": pairs,

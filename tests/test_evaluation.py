@@ -449,8 +449,11 @@ def test_grid_eval_reuses_the_seeds_of_an_earlier_grid_json(tmp_path, monkeypatc
     agent, params, made, _ = _patched_grid_eval(monkeypatch, 2)
     kw = dict(q_axis=[0.5, 1.5], l_axis=[0.3, 3.0], episodes=2, report_episodes=1, steps=12,
               plots=False, out_dir=str(tmp_path))
+    # (set once jax has started, so it is only recorded: grid.json names the XLA flags it ran with)
+    monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_deterministic_ops=true")
     first = grid_eval.evaluate_grid(agent, params, "hopper-medium", **kw)
     assert made[-1].calls == 1 and len(first["rollout_fingerprints"]) == 2
+    assert first["xla_flags"] == "--xla_gpu_deterministic_ops=true"
     with open(tmp_path / "grid.json") as f:
         on_disk = json.load(f)
     again = grid_eval.evaluate_grid(agent, params, "hopper-medium", **kw)
