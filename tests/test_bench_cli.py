@@ -1,6 +1,8 @@
 """experiments.bench runs its vmapped-seeds path (the GPU call that measures how the step cost
 grows with seeds must not be the first place it runs). Timings are not asserted: speed is
 reported by the benchmark itself, on the card it names."""
+import os
+
 import pytest
 
 from experiments import bench
@@ -98,6 +100,7 @@ def test_write_text_keeps_the_earlier_file_when_a_write_fails(tmp_path):
             raise RuntimeError("cut")
     with open(path) as f:
         assert f.read() == "# new\n"
+    assert not os.path.exists(path + ".tmp")
     with atomic_open(path, "wb") as f:
         f.write(b"whole")
     with open(path, "rb") as f:

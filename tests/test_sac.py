@@ -70,3 +70,4 @@ def test_behaviour_save_round_trips_and_a_failed_save_keeps_the_earlier_artefact
     with pytest.raises(OSError):
         behaviour._save(str(tmp_path), "toy", snaps + snaps, [1, 2, 3, 4], [0.0] * 4, 0, cfg, {})
     assert (tmp_path / "toy_policies.npz").read_bytes() == before
+    assert sorted(os.listdir(tmp_path)) == ["toy_curve.json", "toy_policies.npz"]
