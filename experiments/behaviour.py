@@ -139,8 +139,7 @@ def _score_and_save(env_name, out, env, actor, spec, snaps, snap_steps, curve, c
 
 def _save(out, env_name, snaps, snap_steps, snap_eval, med, cfg, result):
     """Write ENV_policies.npz and ENV_curve.json (called at every snapshot, so a killed run
-    still leaves its latest state)."""
-    os.makedirs(out, exist_ok=True)
+    still leaves its latest state). Both writes create ``out``."""
     arrays = {name: np.stack([s[name] for s in snaps]) for name in snaps[0]}
     with atomic_open(os.path.join(out, f"{env_name}_policies.npz"), "wb") as f:
         np.savez_compressed(f, snap_steps=np.asarray(snap_steps, np.int64),

@@ -55,19 +55,20 @@ def test_behaviour_save_round_trips_and_a_failed_save_keeps_the_earlier_artefact
     from qgdp_jax.datasets import load_behaviour
     cfg = SimpleNamespace(num_envs=4, warmup_steps=10, hidden=(8, 8))
     snaps = [{"w": np.full((2, 3), float(i), np.float32)} for i in range(2)]
-    behaviour._save(str(tmp_path), "toy", snaps, [100, 200], [1.5, 2.5], 0, cfg, {"ok": 1})
-    assert sorted(os.listdir(tmp_path)) == ["toy_curve.json", "toy_policies.npz"]
-    got = load_behaviour("toy", str(tmp_path))
+    out = tmp_path / "new"  # a folder that does not exist yet
+    behaviour._save(str(out), "toy", snaps, [100, 200], [1.5, 2.5], 0, cfg, {"ok": 1})
+    assert sorted(os.listdir(out)) == ["toy_curve.json", "toy_policies.npz"]
+    got = load_behaviour("toy", str(out))
     np.testing.assert_array_equal(got["actor"]["w"], np.stack([s["w"] for s in snaps]))
     assert list(got["snap_steps"]) == [100, 200] and got["expert_index"] == 1
     assert got["hidden"] == (8, 8) and got["num_envs"] == 4
-    before = (tmp_path / "toy_policies.npz").read_bytes()
+    before = (out / "toy_policies.npz").read_bytes()
 
     def fail(*a, **k):
         raise OSError("disk full")
 
     monkeypatch.setattr(np, "savez_compressed", fail)
     with pytest.raises(OSError):
-        behaviour._save(str(tmp_path), "toy", snaps + snaps, [1, 2, 3, 4], [0.0] * 4, 0, cfg, {})
-    assert (tmp_path / "toy_policies.npz").read_bytes() == before
-    assert sorted(os.listdir(tmp_path)) == ["toy_curve.json", "toy_policies.npz"]
+        behaviour._save(str(out), "toy", snaps + snaps, [1, 2, 3, 4], [0.0] * 4, 0, cfg, {})
+    assert (out / "toy_policies.npz").read_bytes() == before
+    assert sorted(os.listdir(out)) == ["toy_curve.json", "toy_policies.npz"]
