@@ -203,6 +203,9 @@ def main(argv=None):
         "batch_size": args.batch, "steps_per_scan": args.steps, "repeats": args.repeats,
         "transitions": n, "obs_dim": obs_dim, "action_dim": act_dim, "results": {},
         "matmul_precision": args.precision or "jax default",
+        # XLA's flags change what is compiled (e.g. --xla_gpu_deterministic_ops), so the record
+        # names them, as grid.json does
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "command": "python -m experiments.bench " + " ".join(argv or os.sys.argv[1:]),
     }
     # every configuration to time, built first, so that a bad value fails before anything runs

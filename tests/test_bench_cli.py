@@ -9,8 +9,13 @@ from experiments import bench
 
 
 @pytest.mark.slow
-def test_bench_times_vmapped_seeds(tmp_path):
+def test_bench_times_vmapped_seeds(tmp_path, monkeypatch):
+    import jax
+
     out = tmp_path / "b.json"
+    # (set once jax has started, so it is only recorded: the record names the XLA flags)
+    jax.devices()
+    monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_deterministic_ops=true")
     rec = bench.main(["--steps", "2", "--repeats", "1", "--batch", "8", "--transitions", "64",
                       "--variants", "q", "--no-parts", "--seeds", "1,3",
                       "--critic-pass", "packed,split", "--out", str(out)])
@@ -25,6 +30,7 @@ def test_bench_times_vmapped_seeds(tmp_path):
         3 * one["critic_hlo"]["step_gflop"], rel=0.05)
     assert three["critic_hlo"]["step_gbytes"] > 2 * one["critic_hlo"]["step_gbytes"]
     assert "--seeds 1,3" in rec["command"] and out.exists()
+    assert rec["xla_flags"] == "--xla_gpu_deterministic_ops=true"
     # the split critic pass skips the backward of the three frozen members: ~28% fewer FLOPs
     for suffix in ("", "_seeds3"):
         packed = rec["results"]["q_unroll1" + suffix]
