@@ -184,6 +184,13 @@ def test_suite_end_to_end_with_grid_eval_on_real_data_format(hopper_fixture, tmp
             assert ps[part] == {k: v for k, v in pg[part].items() if k in ps[part]}
     for f in ("report.md", "losses.png", "grid/heatmap.png", "grid/score_vs_q.png"):
         assert os.path.exists(os.path.join(run_dir, f)), f
+    # report.md's grid cells pool both seeds' selection episodes, and its caption says so
+    text = open(os.path.join(run_dir, "report.md")).read()
+    assert f"over 2 seeds × {grid['episodes']} selection episodes per pair, pooled" in text
+    first = grid["pairs"][0]
+    scores = np.asarray(first["select"]["scores"])
+    assert scores.size == 2 * grid["episodes"]
+    assert f"| {first['q']:g} | {scores.mean():.1f} ± {scores.std():.1f} |" in text
     # the behaviour score is the D4RL-normalized mean return of the file's 6 episodes
     from qgdp_jax.d4rl_io import load_d4rl
     ds, ends = load_d4rl(hopper_fixture)
