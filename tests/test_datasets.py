@@ -120,3 +120,40 @@ def test_cli_info_json_on_d4rl_file(tmp_path, capsys):
     out = json.loads(capsys.readouterr().out)
     assert out["transitions"] == 10 and out["episodes"] == 2
     assert out["max_return"] == sum(range(5, 10)) and out["min_return"] == sum(range(5))
+
+
+def test_a_failed_dataset_write_keeps_the_earlier_file_and_its_sidecars(tmp_path, monkeypatch):
+    """datasets._write writes the hdf5 to a temporary path and renames it once its sha256 is
+    taken: a write that fails midway (here, after the file is half written) leaves the earlier
+    file, its .sha256 and .build.json as they were, and no temporary file."""
+    from qgdp_jax import d4rl_io
+    path = str(tmp_path / "sub" / "hopper-random-seed0.hdf5")
+    n = 6
+    arrays = dict(observations=np.zeros((n, 11)), actions=np.zeros((n, 3)), rewards=np.ones(n),
+                  next_observations=np.zeros((n, 11)), terminals=np.zeros(n),
+                  timeouts=np.eye(n)[-1])
+    datasets._write(path, arrays, dict(task="hopper-random", seed=0, seconds=1.5, device="cpu:0"))
+    digest = datasets.verify(path)
+    before = {s: open(path + s, "rb").read() for s in ("", ".sha256", ".build.json")}
+    assert json.loads(before[".build.json"]) == {"seconds": 1.5, "device": "cpu:0"}
+
+    real = d4rl_io.write_d4rl_hdf5
+
+    def half_then_fail(p, arrs, attrs=None):
+        real(p, {"observations": arrs["observations"]}, attrs)
+        raise OSError("disk full")
+
+    monkeypatch.setattr(d4rl_io, "write_d4rl_hdf5", half_then_fail)
+    with pytest.raises(OSError, match="disk full"):
+        datasets._write(path, dict(arrays, rewards=np.zeros(n)),
+                        dict(task="hopper-random", seed=0, seconds=9.0, device="cuda:0"))
+    assert {s: open(path + s, "rb").read() for s in before} == before
+    assert datasets.verify(path) == digest
+    assert sorted(os.listdir(tmp_path / "sub")) == sorted(
+        os.path.basename(path + s) for s in before)
+    monkeypatch.undo()
+    # a write that ends replaces all three
+    datasets._write(path, dict(arrays, rewards=np.zeros(n)),
+                    dict(task="hopper-random", seed=0, seconds=9.0, device="cuda:0"))
+    assert datasets.verify(path) != digest
+    assert json.load(open(path + ".build.json"))["device"] == "cuda:0"

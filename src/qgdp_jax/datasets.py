@@ -43,7 +43,7 @@ import numpy as np
 
 from qgdp_jax import envs
 from qgdp_jax.data import DataError, Dataset, episode_returns, make_dataset
-from qgdp_jax.files import atomic_open
+from qgdp_jax.files import atomic_open, atomic_path
 
 GENERATOR_VERSION = 1
 CHUNK = 50  # env steps per jitted scan call
@@ -260,14 +260,14 @@ _VOLATILE = ("seconds", "device")  # kept out of the hdf5 so its bytes (and sha2
 
 def _write(path: str, arrays: dict, attrs: dict) -> None:
     from qgdp_jax.d4rl_io import write_d4rl_hdf5
-    tmp = path + ".tmp"
-    write_d4rl_hdf5(tmp, arrays, attrs={k: v for k, v in attrs.items() if k not in _VOLATILE})
-    with atomic_open(path + ".build.json") as f:
-        json.dump({k: attrs[k] for k in _VOLATILE if k in attrs}, f)
-    digest = sha256_file(tmp)
-    os.replace(tmp, path)
+    # the sidecars follow the file: a failed write leaves the earlier file and its sidecars
+    with atomic_path(path) as tmp:
+        write_d4rl_hdf5(tmp, arrays, attrs={k: v for k, v in attrs.items() if k not in _VOLATILE})
+        digest = sha256_file(tmp)
     with atomic_open(path + ".sha256") as f:
         f.write(f"{digest}  {os.path.basename(path)}\n")
+    with atomic_open(path + ".build.json") as f:
+        json.dump({k: attrs[k] for k in _VOLATILE if k in attrs}, f)
 
 
 def verify(path: str) -> str:
