@@ -242,15 +242,16 @@ def _write_report(run_dir, s, cfg) -> None:
     if g:
         lams = g["grid"]["guidance"]
         cell = {(p["q"], p["guidance"]): p["select"] for p in g["pairs"]}
-        # a cell pools every seed's selection episodes (as the oracle and held-out rows do)
-        k = g.get("num_seeds") or 1
+        # a cell pools every seed's selection episodes (as the oracle and held-out rows do);
+        # run_s holds one entry per evaluated seed
+        k = len(g["run_s"])
         pooled = (f"{g['episodes']} selection episodes per pair" if k == 1 else
                   f"{k} seeds × {g['episodes']} selection episodes per pair, pooled")
         lines += ["", "## Grid evaluation", "",
                   f"Normalized score ({g['reference']} references, {g['backend']} env), mean ± std "
                   f"over {pooled}, {g['steps']} steps; "
                   f"compile {g['compile_s']:.1f} s, run {sum(g['run_s']):.1f} s "
-                  f"({len(g['run_s'])} seed(s)).", "",
+                  f"({k} seed(s)).", "",
                   "| q \\ λ | " + " | ".join(f"{l:g}" for l in lams) + " |",
                   "|---" * (len(lams) + 1) + "|"]
         for q in g["grid"]["q"]:
