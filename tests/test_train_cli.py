@@ -1,5 +1,6 @@
 """make train's driver: resume gives the same final result, bad input fails cleanly."""
 
+import dataclasses
 import json
 import os
 
@@ -108,6 +109,39 @@ def test_nan_loss_stops_and_keeps_earlier_checkpoints(tmp_path):
     assert checkpoint.latest_step(kw["checkpoint_dir"]) == 2
     state, _, _ = checkpoint.restore(kw["checkpoint_dir"])
     assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(state))
+
+
+def test_a_second_run_of_the_same_config_in_one_process_compiles_nothing(tmp_path):
+    """Runs share their jitted phase functions per (config, dims): another seed run of a suite
+    in the same process reuses the first run's XLA programs; another config gets its own."""
+    ds = _bandit_dataset(0)
+    cfg = QGDPConfig(hidden_dim=16, batch_size=32, critic_steps=20, actor_steps=20,
+                     steps_per_dispatch=10, num_quantiles=3)
+    compiles = []
+
+    def listen(name, secs, **kw):
+        if name == "/jax/core/compile/backend_compile_duration":
+            compiles.append(secs)
+
+    def run(seed):
+        out = tmp_path / f"seed{seed}"
+        return training.train_seeds(cfg, ds, num_seeds=1, seed=seed,
+                                    checkpoint_dir=str(out / "ck"), checkpoint_every=1,
+                                    metrics_path=str(out / "m.jsonl"), progress=False)
+
+    first = run(0)
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        second = run(1)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert compiles == []
+    # the same programs, another seed's keys: a different agent, not a copy of the first
+    assert not all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(first.state),
+                                                        jax.tree.leaves(second.state)))
+    fns = training.phase_fns(cfg, ds.obs_dim, ds.action_dim)
+    assert training.phase_fns(dataclasses.replace(cfg), 3, 2) is fns
+    assert training.phase_fns(dataclasses.replace(cfg, hidden_dim=8), 3, 2) is not fns
 
 
 def test_ctrl_c_checkpoints_the_last_recorded_dispatch_and_the_rerun_matches(tmp_path,

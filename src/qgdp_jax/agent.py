@@ -18,6 +18,7 @@ All functions are pure (inputs are never modified) and compose under jit and vma
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -114,8 +115,13 @@ class Agent(NamedTuple):
     sample: Callable
 
 
+@functools.lru_cache(maxsize=16)
 def make_agent(cfg: QGDPConfig, obs_dim: int, action_dim: int) -> Agent:
-    """Build the agent's pure functions. Shapes: observations (B, obs_dim), actions (B, action_dim)."""
+    """Build the agent's pure functions. Shapes: observations (B, obs_dim), actions (B, action_dim).
+
+    Cached per (config, dims): the agent is immutable, and handing out the same function objects
+    lets programs jitted around them (grid evaluators, training phases) be reused in a process.
+    """
     if obs_dim < 1 or action_dim < 1:
         raise ValueError(f"obs_dim and action_dim must be >= 1, got {obs_dim}, {action_dim}")
     nets = make_networks(cfg, action_dim)

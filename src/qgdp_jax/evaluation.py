@@ -21,6 +21,8 @@ batch it runs in, on padding or on the number of devices.
 
 from __future__ import annotations
 
+import collections
+import functools
 import math
 from typing import Any, Callable, NamedTuple, Sequence
 
@@ -260,11 +262,31 @@ class _Args(NamedTuple):
     shape: tuple[int, int]
 
 
+_EVALUATORS: collections.OrderedDict = collections.OrderedDict()
+_MAX_EVALUATORS = 4
+
+
 def make_grid_evaluator(agent, env, num_steps: int = 1000, mesh=None,
                         stacked_params: bool = False) -> GridEvaluator:
     """Evaluator of ``agent``'s guided policy in ``env`` (a brax-API env, no auto-reset);
-    ``stacked_params``: several seeds' params (leading axis) in one rollout."""
-    return GridEvaluator(env, num_steps, policy_action(agent), mesh, stacked_params)
+    ``stacked_params``: several seeds' params (leading axis) in one rollout.
+
+    The same (agent, env, settings) get the same evaluator, so a second grid evaluation in a
+    process (another seed run of a suite) reuses its compiled rollout: jit and AOT compiles
+    are cached on the function object. Agents and envs are keyed by identity (``make_agent``
+    and ``make_eval_env`` are cached, so equal inputs give the same objects); an entry holds
+    its agent and env, so their ids cannot be reused while it is cached.
+    """
+    key = (id(agent), id(env), num_steps, mesh, bool(stacked_params))
+    hit = _EVALUATORS.get(key)
+    if hit is not None:
+        _EVALUATORS.move_to_end(key)
+        return hit[2]
+    evaluator = GridEvaluator(env, num_steps, policy_action(agent), mesh, stacked_params)
+    _EVALUATORS[key] = (agent, env, evaluator)
+    while len(_EVALUATORS) > _MAX_EVALUATORS:
+        _EVALUATORS.popitem(last=False)
+    return evaluator
 
 
 def make_env_rollout(env, action_dim: int, num_steps: int = 1000, mesh=None,
@@ -278,9 +300,11 @@ def make_env_rollout(env, action_dim: int, num_steps: int = 1000, mesh=None,
 BACKENDS = ("brax", "gym")
 
 
+@functools.lru_cache(maxsize=4)
 def make_eval_env(env_name: str, num_steps: int, backend: str = "brax"):
     """The env a policy is scored in: brax's MJX env (``"brax"``, for datasets generated there)
-    or the MJX port of Gymnasium v5 (``"gym"``, for policies trained on D4RL/Minari data)."""
+    or the MJX port of Gymnasium v5 (``"gym"``, for policies trained on D4RL/Minari data).
+    Cached (envs are immutable), so evaluators built on it can be reused in a process."""
     if backend == "gym":
         from qgdp_jax import gym_mjx
         return gym_mjx.make_gym_env(env_name, episode_length=num_steps)

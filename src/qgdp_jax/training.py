@@ -11,10 +11,13 @@ with the same state and metrics as one that was never interrupted (same machine,
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import os
 import time
+from typing import Any, Callable, NamedTuple
+
 import jax
 import numpy as np
 
@@ -133,6 +136,28 @@ class RunResult:
     resumed_from: int | None
 
 
+class PhaseFns(NamedTuple):
+    """The agent of one (config, shapes) and its jitted, seed-vmapped phase functions."""
+    agent: Any
+    init: Callable      # (S,) keys -> AgentState with a leading seed axis
+    critic: Callable    # (state, dataset, (S,) keys, num_steps) -> (state, metrics)
+    actor: Callable     # (state, dataset, counts, (S,) keys, num_steps) -> (state, metrics)
+    labels: Callable    # (state, dataset) -> counts
+
+
+@functools.lru_cache(maxsize=8)
+def phase_fns(cfg: QGDPConfig, obs_dim: int, action_dim: int) -> PhaseFns:
+    """Cached per (config, dims): jit keys its compiled programs on the function object, so a
+    second run of the same config in one process (another seed run of a suite, a rerun, a
+    resume) reuses the first run's compiles instead of recompiling identical programs."""
+    agent = make_agent(cfg, obs_dim, action_dim)
+    return PhaseFns(
+        agent, jax.jit(jax.vmap(agent.init)),
+        jax.jit(jax.vmap(agent.critic_scan, in_axes=(0, None, 0, None)), static_argnums=3),
+        jax.jit(jax.vmap(agent.actor_scan, in_axes=(0, None, 0, 0, None)), static_argnums=4),
+        jax.jit(jax.vmap(agent.label_counts, in_axes=(0, None))))
+
+
 def train_seeds(cfg: QGDPConfig, dataset: Dataset, *, num_seeds: int, seed: int,
                 checkpoint_dir: str, checkpoint_every: int, metrics_path: str,
                 extra_meta: dict | None = None, progress: bool = True,
@@ -145,23 +170,21 @@ def train_seeds(cfg: QGDPConfig, dataset: Dataset, *, num_seeds: int, seed: int,
     """
     from tqdm.auto import tqdm
 
-    agent = make_agent(cfg, dataset.obs_dim, dataset.action_dim)
+    fns = phase_fns(cfg, dataset.obs_dim, dataset.action_dim)
     n_dev = len(jax.devices())
     mesh = batch_mesh() if n_dev > 1 and num_seeds % n_dev == 0 else None
     seed_keys = jax.random.split(jax.random.key(seed), num_seeds)
     if mesh is not None:
         dataset = replicate(dataset, mesh)
 
-    critic_fn = jax.jit(jax.vmap(agent.critic_scan, in_axes=(0, None, 0, None)), static_argnums=3)
-    actor_fn = jax.jit(jax.vmap(agent.actor_scan, in_axes=(0, None, 0, 0, None)), static_argnums=4)
-    label_fn = jax.jit(jax.vmap(agent.label_counts, in_axes=(0, None)))
+    critic_fn, actor_fn, label_fn = fns.critic, fns.actor, fns.labels
 
     chunks = phase_chunks(cfg)
     done = check_resumable(checkpoint_dir, cfg, num_seeds, seed)
     if done is not None:
         state, _, _ = ckpt.restore(checkpoint_dir, done)
     else:
-        state = jax.jit(jax.vmap(agent.init))(seed_keys)
+        state = fns.init(seed_keys)
     if mesh is not None:
         state = shard_leading(state, mesh)
     start = done or 0
