@@ -185,24 +185,15 @@ def test_raw_uint32_keys_and_bad_shapes(fake_setup):
         ev.make_grid_evaluator(agent, env, num_steps=0)
 
 
-def test_the_same_agent_and_env_reuse_one_compiled_rollout(fake_setup):
+def test_the_same_agent_and_env_reuse_one_compiled_rollout(fake_setup, backend_compiles):
     """A second grid evaluation in a process (another seed run of a suite) gets the first's
     evaluator back and compiles nothing; other settings or another env get their own."""
     env, agent, params, qs, lams, keys, _, evaluator = fake_setup
     assert make_agent(TINY, env.obs_dim, env.action_dim) is agent
     evaluator.compile(evaluator.prepare(params, qs, lams, keys))
-    compiles = []
-
-    def listen(name, secs, **kw):
-        if name == "/jax/core/compile/backend_compile_duration":
-            compiles.append(secs)
-
-    jax.monitoring.register_event_duration_secs_listener(listen)
-    try:
+    with backend_compiles() as compiles:
         again = ev.make_grid_evaluator(make_agent(TINY, 3, 2), env, num_steps=12)
         again.compile(again.prepare(params, qs, lams, keys))
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listen)
     assert again is evaluator and compiles == []
     assert ev.make_grid_evaluator(agent, env, num_steps=11) is not evaluator
     assert ev.make_grid_evaluator(agent, FakeEnv(), num_steps=12) is not evaluator

@@ -111,18 +111,13 @@ def test_nan_loss_stops_and_keeps_earlier_checkpoints(tmp_path):
     assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(state))
 
 
-def test_a_second_run_of_the_same_config_in_one_process_compiles_nothing(tmp_path):
+def test_a_second_run_of_the_same_config_in_one_process_compiles_nothing(tmp_path,
+                                                                         backend_compiles):
     """Runs share their jitted phase functions per (config, dims): another seed run of a suite
     in the same process reuses the first run's XLA programs; another config gets its own."""
     ds = _bandit_dataset(0)
     cfg = QGDPConfig(hidden_dim=16, batch_size=32, critic_steps=20, actor_steps=20,
                      steps_per_dispatch=10, num_quantiles=3)
-    compiles = []
-
-    def listen(name, secs, **kw):
-        if name == "/jax/core/compile/backend_compile_duration":
-            compiles.append(secs)
-
     def run(seed):
         out = tmp_path / f"seed{seed}"
         return training.train_seeds(cfg, ds, num_seeds=1, seed=seed,
@@ -130,11 +125,8 @@ def test_a_second_run_of_the_same_config_in_one_process_compiles_nothing(tmp_pat
                                     metrics_path=str(out / "m.jsonl"), progress=False)
 
     first = run(0)
-    jax.monitoring.register_event_duration_secs_listener(listen)
-    try:
+    with backend_compiles() as compiles:
         second = run(1)
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listen)
     assert compiles == []
     # the same programs, another seed's keys: a different agent, not a copy of the first
     assert not all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(first.state),

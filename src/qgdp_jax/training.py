@@ -16,7 +16,7 @@ import json
 import math
 import os
 import time
-from typing import Any, Callable, NamedTuple
+from typing import Callable, NamedTuple
 
 import jax
 import numpy as np
@@ -137,8 +137,7 @@ class RunResult:
 
 
 class PhaseFns(NamedTuple):
-    """The agent of one (config, shapes) and its jitted, seed-vmapped phase functions."""
-    agent: Any
+    """The jitted, seed-vmapped phase functions of one (config, dims)."""
     init: Callable      # (S,) keys -> AgentState with a leading seed axis
     critic: Callable    # (state, dataset, (S,) keys, num_steps) -> (state, metrics)
     actor: Callable     # (state, dataset, counts, (S,) keys, num_steps) -> (state, metrics)
@@ -152,7 +151,7 @@ def phase_fns(cfg: QGDPConfig, obs_dim: int, action_dim: int) -> PhaseFns:
     resume) reuses the first run's compiles instead of recompiling identical programs."""
     agent = make_agent(cfg, obs_dim, action_dim)
     return PhaseFns(
-        agent, jax.jit(jax.vmap(agent.init)),
+        jax.jit(jax.vmap(agent.init)),
         jax.jit(jax.vmap(agent.critic_scan, in_axes=(0, None, 0, None)), static_argnums=3),
         jax.jit(jax.vmap(agent.actor_scan, in_axes=(0, None, 0, 0, None)), static_argnums=4),
         jax.jit(jax.vmap(agent.label_counts, in_axes=(0, None))))
