@@ -190,6 +190,11 @@ def test_the_same_agent_and_env_reuse_one_compiled_rollout(fake_setup, backend_c
     evaluator back and compiles nothing; other settings or another env get their own."""
     env, agent, params, qs, lams, keys, _, evaluator = fake_setup
     assert make_agent(TINY, env.obs_dim, env.action_dim) is agent
+    # keyword dims (checkpoint metadata, scripts) and numpy ints (array shapes) hit the same entry
+    assert make_agent(TINY, obs_dim=np.int64(3), action_dim=2) is agent
+    assert make_agent(cfg=TINY, obs_dim=3, action_dim=np.int32(2)) is agent
+    with pytest.raises(TypeError):
+        make_agent(TINY, 3.0, 2)   # a float size is refused, not rounded
     evaluator.compile(evaluator.prepare(params, qs, lams, keys))
     with backend_compiles() as compiles:
         again = ev.make_grid_evaluator(make_agent(TINY, 3, 2), env, num_steps=12)

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import operator
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -115,13 +116,18 @@ class Agent(NamedTuple):
     sample: Callable
 
 
-@functools.lru_cache(maxsize=16)
 def make_agent(cfg: QGDPConfig, obs_dim: int, action_dim: int) -> Agent:
     """Build the agent's pure functions. Shapes: observations (B, obs_dim), actions (B, action_dim).
 
     Cached per (config, dims): the agent is immutable, and handing out the same function objects
     lets programs jitted around them (grid evaluators, training phases) be reused in a process.
+    Keyword or positional, Python or numpy integer dims: one cache entry.
     """
+    return _make_agent(cfg, operator.index(obs_dim), operator.index(action_dim))
+
+
+@functools.lru_cache(maxsize=16)
+def _make_agent(cfg: QGDPConfig, obs_dim: int, action_dim: int) -> Agent:
     if obs_dim < 1 or action_dim < 1:
         raise ValueError(f"obs_dim and action_dim must be >= 1, got {obs_dim}, {action_dim}")
     nets = make_networks(cfg, action_dim)
