@@ -190,7 +190,7 @@ def test_the_same_agent_and_env_reuse_one_compiled_rollout(fake_setup, backend_c
     evaluator back and compiles nothing; other settings or another env get their own."""
     env, agent, params, qs, lams, keys, _, evaluator = fake_setup
     assert make_agent(TINY, env.obs_dim, env.action_dim) is agent
-    # keyword dims (checkpoint metadata, scripts) and numpy ints (array shapes) hit the same entry
+    # keyword dims and numpy-int dims (from array shapes) hit the same cache entry
     assert make_agent(TINY, obs_dim=np.int64(3), action_dim=2) is agent
     assert make_agent(cfg=TINY, obs_dim=3, action_dim=np.int32(2)) is agent
     with pytest.raises(TypeError):
