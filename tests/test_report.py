@@ -10,14 +10,14 @@ RECIPE = {"task": "hopper-medium-replay", "seed": 0, "num_envs": 128, "artefact_
 
 
 def _summary(task, seed, seeds, oracles, held, *, profile="paper", sha="a" * 64, beh=8.2,
-             recipe=RECIPE):
+             recipe=RECIPE, variant="q"):
     sel = lambda m: {"q": 0.9, "guidance": 1.0, "mean": m, "std": 1.0, "episodes": 10}
     per = [{"seed_index": i,
             "full_grid": {"oracle": sel(o), "held_out": dict(sel(h), select_mean=o)},
             "small_grid_table3": {"oracle": sel(o - 1.0), "held_out": dict(sel(h - 1.0),
                                                                             select_mean=o)}}
            for i, (o, h) in enumerate(zip(oracles, held))]
-    s = {"task": task, "variant": "q", "profile": profile, "seeds": seeds, "seed": seed,
+    s = {"task": task, "variant": variant, "profile": profile, "seeds": seeds, "seed": seed,
          "behaviour_score": beh, "phase_seconds": {"critic": 200.0, "actor": 80.0},
          "config": {"critic_steps": 400_000, "actor_steps": 400_000}, "total_seconds": 300.0,
          "eval_seconds": 30.0, "device_kind": "1x NVIDIA H100 80GB HBM3",
@@ -56,7 +56,7 @@ def test_pooling_refuses_runs_on_different_data_or_profiles():
     row, = report.merge_runs([a, b])
     assert row["files"] == 2 and row["behaviour_score"] == pytest.approx(8.3)
     assert "| hopper-medium | 8.3 † | 28.0 ± 3.0 (2) |" in report.table1([a, b])
-    assert "† the seeds of this task" in report.table1([a, b])
+    assert "† the runs of this task" in report.table1([a, b])
     assert "†" not in report.table1([a])
     # another recipe (say the CPU's 100-stream layout of a 1M set): refused
     c = report.run_row(_summary("hopper-medium", 2, 1, [31.0], [20.0], sha="c" * 64,
@@ -71,6 +71,18 @@ def test_pooling_refuses_runs_on_different_data_or_profiles():
                                    beh=8.1))
     with pytest.raises(ValueError, match="different datasets"):
         report.merge_runs([a, old2])
+    # the GeQ row of a task on another file of the recipe: the behaviour column is the mean
+    # over both variants' files, marked; on the Q row's own file: unmarked
+    g = report.run_row(_summary("hopper-medium", 0, 1, [40.0], [39.0], sha="d" * 64, beh=8.6,
+                                variant="geq"))
+    line = next(l for l in report.table1([a, g]).splitlines() if l.startswith("| hopper-medium |"))
+    assert line.startswith("| hopper-medium | 8.4 † | 25.0 (1) |") and "| 40.0 (1) |" in line
+    g_same = report.run_row(_summary("hopper-medium", 0, 1, [40.0], [39.0], variant="geq"))
+    assert "| hopper-medium | 8.2 | 25.0 (1) |" in report.table1([a, g_same])
+    g_other = report.run_row(_summary("hopper-medium", 0, 1, [40.0], [39.0], sha="c" * 64,
+                                      recipe=dict(RECIPE, num_envs=100), variant="geq"))
+    with pytest.raises(ValueError, match="different recipes"):
+        report.table1([a, g_other])
     e = report.run_row(_summary("hopper-medium", 1, 1, [31.0], [20.0], profile="cpu"))
     with pytest.raises(ValueError, match="several profiles"):
         report.table1([a, e])

@@ -149,7 +149,8 @@ def merge_runs(rows: list[dict]) -> list[dict]:
         behs = [b for b in files.values() if b is not None]
         pooled = {k: [v for r in rs for v in r["seed_scores"][k]] for k in SCORES}
         out.append(dict(rs[0], seeds=sum(r["seeds"] for r in rs), runs=len(rs),
-                        files=len(files), run_dir=",".join(r["run_dir"] for r in rs),
+                        files=len(files), file_scores=files,
+                        run_dir=",".join(r["run_dir"] for r in rs),
                         behaviour_score=float(np.mean(behs)) if behs else None,
                         seed_scores=pooled,
                         oracle_pairs=[p for r in rs for p in r["oracle_pairs"]],
@@ -168,7 +169,9 @@ def table1(rows: list[dict], paper: dict | None = None,
            tasks: tuple = TABLE1_TASKS) -> str:
     """Markdown: per task, behaviour score, qGDP-Q / -GeQ oracle and held-out (mean ± std over
     seeds, seeds in brackets), the Table 3 small-grid oracle, and the paper's Table 1 numbers.
-    Runs of one (task, variant) are pooled first (``merge_runs``); one profile per table."""
+    Runs of one (task, variant) are pooled first (``merge_runs``); one profile per table. The
+    behaviour column is the mean over the distinct files a task's runs (both variants) trained
+    on, marked † when there are several; variants trained on different recipes are refused."""
     rows = merge_runs(rows)
     profiles = {r["profile"] for r in rows}
     if len(profiles) > 1:
@@ -182,14 +185,19 @@ def table1(rows: list[dict], paper: dict | None = None,
     totals = {v: [] for v in VARIANTS}
     dagger = False
     for t in tasks:
-        cells, beh = [], None
+        cells, files = [], {}
+        recipes = {json.dumps(by[(t, v)]["dataset_recipe"], sort_keys=True) for v in VARIANTS
+                   if by.get((t, v), {}).get("dataset_recipe") is not None}
+        if len(recipes) > 1:
+            raise ValueError(f"the qGDP-Q and qGDP-GeQ runs of {t} used datasets of different "
+                             "recipes; report them separately")
         for v in VARIANTS:
             r = by.get((t, v))
             if r is None:
                 cells += ["not run"] * 3
                 totals[v].append(None)
                 continue
-            beh = r["behaviour_score"] if beh is None else beh
+            files.update(r["file_scores"])
             n = f" ({r['seeds']})"
             cells += [_fmt(r["oracle"]) + n, _fmt(r["held_out"]), _fmt(r["small_oracle"])]
             totals[v].append(r["oracle"][0] if r["oracle"] else None)
@@ -197,8 +205,9 @@ def table1(rows: list[dict], paper: dict | None = None,
         if paper and f"{t}-v2" in paper:
             vals = paper[f"{t}-v2"]
             pq, pg = (f"{vals[cols.index(c)]:.1f}" for c in ("qGDP-Q", "qGDP-GeQ"))
-        b = "–" if beh is None else f"{beh:.1f}"
-        if any(by[(t, v)].get("files", 1) > 1 for v in VARIANTS if (t, v) in by):
+        behs = [x for x in files.values() if x is not None]
+        b = f"{np.mean(behs):.1f}" if behs else "–"
+        if len(files) > 1:
             b += " †"
             dagger = True
         out.append(f"| {t} | {b} | " + " | ".join(cells) + f" | {pq} | {pg} |")
@@ -213,9 +222,9 @@ def table1(rows: list[dict], paper: dict | None = None,
         ptq = ptg = "–"
     out.append(f"| total (oracle) | | {tot[0]} | | | {tot[1]} | | | {ptq} | {ptg} |")
     if dagger:
-        out += ["", "† the seeds of this task trained on different files of one recipe (built on "
-                    "different machines; GPU builds differ in float rounding); behaviour: the mean "
-                    "over the files."]
+        out += ["", "† the runs of this task (its seeds, or its qGDP-Q and qGDP-GeQ runs) "
+                    "trained on different files of one recipe (built on different machines; GPU "
+                    "builds differ in float rounding); behaviour: the mean over the files."]
     return "\n".join(out)
 
 
