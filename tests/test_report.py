@@ -83,6 +83,9 @@ def test_pooling_refuses_runs_on_different_data_or_profiles():
                                       recipe=dict(RECIPE, num_envs=100), variant="geq"))
     with pytest.raises(ValueError, match="different recipes"):
         report.table1([a, g_other])
+    # an older Q summary (no recipe, known by its score) beside a GeQ file of that score: one file
+    old_q = report.run_row(_summary("hopper-medium", 3, 1, [20.0], [20.0], sha=None, recipe=None))
+    assert "| hopper-medium | 8.2 | 20.0 (1) |" in report.table1([old_q, g_same])
     e = report.run_row(_summary("hopper-medium", 1, 1, [31.0], [20.0], profile="cpu"))
     with pytest.raises(ValueError, match="several profiles"):
         report.table1([a, e])

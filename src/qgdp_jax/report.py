@@ -205,6 +205,11 @@ def table1(rows: list[dict], paper: dict | None = None,
         if paper and f"{t}-v2" in paper:
             vals = paper[f"{t}-v2"]
             pq, pg = (f"{vals[cols.index(c)]:.1f}" for c in ("qGDP-Q", "qGDP-GeQ"))
+        # an older summary's file, known only by its score, is the other variant's recorded
+        # file of that score (as merge_runs matches it within a variant)
+        known = [x for k, x in files.items() if not str(k).startswith("score:")]
+        files = {k: x for k, x in files.items() if not (
+            str(k).startswith("score:") and any(_same_score(x, y) for y in known))}
         behs = [x for x in files.values() if x is not None]
         b = f"{np.mean(behs):.1f}" if behs else "–"
         if len(files) > 1:
