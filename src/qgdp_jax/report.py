@@ -110,6 +110,32 @@ def _same_score(a: float | None, b: float | None) -> bool:
     return (a is None and b is None) or (a is not None and b is not None and abs(a - b) < 1e-6)
 
 
+def dataset_files(rs: list[dict], where: str) -> dict:
+    """{file: behaviour score} over the distinct dataset files the runs ``rs`` trained on.
+
+    The runs must share one data recipe (the generated file's attributes: artefact, seed, stream
+    layout; ValueError otherwise); a file is named by its sha256. A summary that predates
+    recorded recipes is matched by its behaviour score to a file of the others (ValueError if
+    none matches) or, if no run records a file, counts as ``"score:<score>"``."""
+    recipes = {json.dumps(r["dataset_recipe"], sort_keys=True) for r in rs
+               if r.get("dataset_recipe") is not None}
+    if len(recipes) > 1:
+        raise ValueError(f"runs of {where} used datasets of different recipes (another "
+                         "stream layout, artefact or seed); report them separately")
+    files = {r.get("dataset_sha256"): r["behaviour_score"] for r in rs
+             if r.get("dataset_recipe") is not None}
+    for r in rs:
+        b = r["behaviour_score"]
+        if r.get("dataset_recipe") is not None or any(_same_score(b, x) for x in files.values()):
+            continue
+        if files:  # an older summary, known by its score, matching no file of the others
+            raise ValueError(f"runs of {where} used different datasets (behaviour "
+                             f"score {b} matches none of {sorted(files.values())}); "
+                             "report them separately")
+        files[f"score:{b}"] = b
+    return files
+
+
 def merge_runs(rows: list[dict]) -> list[dict]:
     """One row per (task, variant, profile): the seeds of every run of it pooled (e.g. one
     1-seed run per GPU call, ``experiments.suite run --seed-runs 0,1,2``), mean ± std over all.
@@ -125,32 +151,14 @@ def merge_runs(rows: list[dict]) -> list[dict]:
     out = []
     for (task, variant, profile), rs in groups.items():
         where = f"{task} {variant} ({profile}): {', '.join(r['run_dir'] for r in rs)}"
-        recipes = {json.dumps(r["dataset_recipe"], sort_keys=True) for r in rs
-                   if r.get("dataset_recipe") is not None}
-        if len(recipes) > 1:
-            raise ValueError(f"runs of {where} used datasets of different recipes (another "
-                             "stream layout, artefact or seed); report them separately")
-        # one behaviour score per distinct file
-        files = {r.get("dataset_sha256"): r["behaviour_score"] for r in rs
-                 if r.get("dataset_recipe") is not None}
-        for r in rs:
-            b = r["behaviour_score"]
-            if r.get("dataset_recipe") is not None or any(_same_score(b, x)
-                                                          for x in files.values()):
-                continue
-            if files:  # an older summary, known by its score, matching no file of the group
-                raise ValueError(f"runs of {where} used different datasets (behaviour "
-                                 f"score {b} matches none of {sorted(files.values())}); "
-                                 "report them separately")
-            files[f"score:{b}"] = b
+        files = dataset_files(rs, where)
         seed_ids = [(r.get("seed"), r["seeds"]) for r in rs]
         if len(set(seed_ids)) < len(seed_ids):
             raise ValueError(f"runs of {where} repeat a seed: {seed_ids}")
         behs = [b for b in files.values() if b is not None]
         pooled = {k: [v for r in rs for v in r["seed_scores"][k]] for k in SCORES}
         out.append(dict(rs[0], seeds=sum(r["seeds"] for r in rs), runs=len(rs),
-                        files=len(files), file_scores=files,
-                        run_dir=",".join(r["run_dir"] for r in rs),
+                        files=len(files), run_dir=",".join(r["run_dir"] for r in rs),
                         behaviour_score=float(np.mean(behs)) if behs else None,
                         seed_scores=pooled,
                         oracle_pairs=[p for r in rs for p in r["oracle_pairs"]],
@@ -171,12 +179,12 @@ def table1(rows: list[dict], paper: dict | None = None,
     seeds, seeds in brackets), the Table 3 small-grid oracle, and the paper's Table 1 numbers.
     Runs of one (task, variant) are pooled first (``merge_runs``); one profile per table. The
     behaviour column is the mean over the distinct files a task's runs (both variants) trained
-    on, marked † when there are several; variants trained on different recipes are refused."""
-    rows = merge_runs(rows)
-    profiles = {r["profile"] for r in rows}
+    on (``dataset_files``), marked † when there are several; other recipes are refused."""
+    merged = merge_runs(rows)
+    profiles = {r["profile"] for r in merged}
     if len(profiles) > 1:
         raise ValueError(f"runs of several profiles ({', '.join(sorted(profiles))}) in one table")
-    by = {(r["task"], r["variant"]): r for r in rows}
+    by = {(r["task"], r["variant"]): r for r in merged}
     cols = paper["columns"] if paper else []
     head = ("| task | behaviour | qGDP-Q oracle | qGDP-Q held-out | qGDP-Q small grid | "
             "qGDP-GeQ oracle | qGDP-GeQ held-out | qGDP-GeQ small grid | paper qGDP-Q | "
@@ -185,19 +193,15 @@ def table1(rows: list[dict], paper: dict | None = None,
     totals = {v: [] for v in VARIANTS}
     dagger = False
     for t in tasks:
-        cells, files = [], {}
-        recipes = {json.dumps(by[(t, v)]["dataset_recipe"], sort_keys=True) for v in VARIANTS
-                   if by.get((t, v), {}).get("dataset_recipe") is not None}
-        if len(recipes) > 1:
-            raise ValueError(f"the qGDP-Q and qGDP-GeQ runs of {t} used datasets of different "
-                             "recipes; report them separately")
+        cells = []
+        task_runs = [r for r in rows if r["task"] == t]
+        files = dataset_files(task_runs, f"{t}: {', '.join(r['run_dir'] for r in task_runs)}")
         for v in VARIANTS:
             r = by.get((t, v))
             if r is None:
                 cells += ["not run"] * 3
                 totals[v].append(None)
                 continue
-            files.update(r["file_scores"])
             n = f" ({r['seeds']})"
             cells += [_fmt(r["oracle"]) + n, _fmt(r["held_out"]), _fmt(r["small_oracle"])]
             totals[v].append(r["oracle"][0] if r["oracle"] else None)
@@ -205,11 +209,6 @@ def table1(rows: list[dict], paper: dict | None = None,
         if paper and f"{t}-v2" in paper:
             vals = paper[f"{t}-v2"]
             pq, pg = (f"{vals[cols.index(c)]:.1f}" for c in ("qGDP-Q", "qGDP-GeQ"))
-        # an older summary's file, known only by its score, is the other variant's recorded
-        # file of that score (as merge_runs matches it within a variant)
-        known = [x for k, x in files.items() if not str(k).startswith("score:")]
-        files = {k: x for k, x in files.items() if not (
-            str(k).startswith("score:") and any(_same_score(x, y) for y in known))}
         behs = [x for x in files.values() if x is not None]
         b = f"{np.mean(behs):.1f}" if behs else "–"
         if len(files) > 1:
