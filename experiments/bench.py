@@ -128,24 +128,25 @@ def _settings(cfg) -> dict:
 
 
 def _bench_seeds(args, ds, obs_dim, act_dim, cfg, n_seeds, record) -> None:
-    """The full critic-phase and actor steps vmapped over ``n_seeds`` seeds (in_axes as in
-    ``training.train_seeds``): ms per vmapped step and per seed-step, into ``record``."""
-    from qgdp_jax import make_agent
-    agent = make_agent(cfg, obs_dim, act_dim)
+    """The full critic-phase and actor steps vmapped over ``n_seeds`` seeds: the very phase
+    functions ``training.train_seeds`` runs (``training.phase_fns``), so the benchmark times what
+    a run does. ms per vmapped step and per seed-step, into ``record``."""
+    from qgdp_jax.training import phase_fns
+    fns = phase_fns(cfg, obs_dim, act_dim)
     seed_keys = jax.random.split(jax.random.key(0), n_seeds)
-    state = jax.jit(jax.vmap(agent.init))(seed_keys)
+    state = fns.init(seed_keys)
     keys = jax.random.split(jax.random.key(1), n_seeds)
     steps = args.steps
     res = dict(_settings(cfg), seeds=n_seeds)
-    critic = jax.jit(jax.vmap(agent.critic_scan, in_axes=(0, None, 0, None)), static_argnums=3)
+    critic = fns.critic
     c_s, best, _ = _timeit(critic, state, ds, keys, steps, repeats=args.repeats, static=(3,))
     res.update(critic_step_ms=1e3 * best / steps, critic_compile_s=c_s,
                critic_hlo=_kernel_counts(critic, state, ds, keys, steps))
     if args.trace:
         res["critic_kernels"] = _kernel_profile(
             lambda: jax.block_until_ready(critic(state, ds, keys, steps)), steps)
-    counts = jax.jit(jax.vmap(agent.label_counts, in_axes=(0, None)))(state, ds)
-    actor = jax.jit(jax.vmap(agent.actor_scan, in_axes=(0, None, 0, 0, None)), static_argnums=4)
+    counts = fns.labels(state, ds)
+    actor = fns.actor
     c_s, best, _ = _timeit(actor, state, ds, counts, keys, steps, repeats=args.repeats,
                            static=(4,))
     res.update(actor_step_ms=1e3 * best / steps, actor_compile_s=c_s,
