@@ -80,7 +80,10 @@ def test_dataset_is_a_bandit():
 def quick_run(tmp_path_factory):
     from experiments import toy as cli
     out = tmp_path_factory.mktemp("toy_quick")
-    cli.main(["--quick", "--out", str(out)])
+    # no persistent XLA cache: the CLI's default (~/.cache/qgdp_jax/xla) would write into the
+    # user's home and, set in this process, stay on for every later test of the session
+    cli.main(["--quick", "--cache-dir", "", "--out", str(out)])
+    assert not jax.config.jax_compilation_cache_dir
     return out
 
 
