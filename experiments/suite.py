@@ -17,7 +17,8 @@ finished runs are skipped. ``--export`` packs the light files of every finished 
 checkpoints) into one tar.gz after each run, so a GPU call that is cut still returns what
 finished.
 ``--wall-budget`` starts no new run after that many seconds. ``report`` writes the Table 1 and
-Table 4 analogs (``qgdp_jax.report``) with the paper's numbers beside them.
+Table 4 analogs (``qgdp_jax.report``) with the paper's numbers beside them, and the Table 1
+analog as a bar chart (OUT.png beside ``--out OUT.md``, else ROOT/table1.png).
 """
 
 from __future__ import annotations
@@ -117,16 +118,20 @@ def report(a) -> int:
     if os.path.exists(a.paper):
         with open(a.paper) as f:
             paper = json.load(f)
+    # the figure sits beside the tables (OUT.md -> OUT.png), or in ROOT without --out
+    png = os.path.splitext(a.out)[0] + ".png" if a.out else os.path.join(a.root, "table1.png")
     try:
         text = ("## Table 1 analog (normalized score, oracle / held-out pair per seed, mean ± std "
                 "over seeds; seeds in brackets)\n\n"
                 + rp.table1(rows, paper.get("table1_diffusion_methods"))
+                + f"\n\n![Table 1 analog]({os.path.basename(png)})"
                 + "\n\n## Table 4 analog (runtime)\n\n"
                 + rp.runtime(rows, paper.get("table4_runtime")) + "\n")
     except ValueError as e:  # mixed profiles or datasets in one table
         print(f"error: {e}", file=sys.stderr)
         return 2
     write_json(os.path.join(a.root, "rows.json"), rows, indent=1)
+    rp.plot_table1(rows, png, paper.get("table1_diffusion_methods"))
     if a.out:
         write_text(a.out, text)
     print(text)

@@ -149,3 +149,27 @@ def test_a_provenance_file_supplies_the_recipe_of_an_older_summary(tmp_path):
     assert row["oracle"] == pytest.approx((np.mean([25.0, 18.0, 30.0]),
                                            np.std([25.0, 18.0, 30.0]), 3))
     assert "8.2 †" in report.table1(rows)
+
+
+def test_table1_figure_draws_the_pooled_scores(tmp_path):
+    """plot_table1 draws per task the pooled mean ± std of each (variant, oracle / held-out),
+    the behaviour score and the paper's numbers; tasks or variants not run stay empty (NaN)."""
+    rows = [report.run_row(_summary("hopper-medium-replay", s, 1, [o], [h]), f"r{s}")
+            for s, o, h in ((0, 25.0, 23.0), (1, 31.0, 20.0))]
+    rows.append(report.run_row(_summary("hopper-medium-replay", 0, 1, [40.0], [35.0],
+                                        variant="geq")))
+    paper = {"columns": ["qGDP-Q", "qGDP-GeQ"], "hopper-medium-replay-v2": [97.8, 98.2]}
+    tasks = ("hopper-medium", "hopper-medium-replay")
+    out = tmp_path / "t1.png"
+    d = report.plot_table1(rows, str(out), paper, tasks=tasks)
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and not (tmp_path / "t1.png.tmp").exists()
+    assert d["bars"] == ["q_oracle", "q_held_out", "geq_oracle", "geq_held_out"]
+    assert np.isnan(d["mean"][0]).all() and np.isnan(d["behaviour"][0])  # not run
+    np.testing.assert_allclose(d["mean"][1], [28.0, 21.5, 40.0, 35.0])
+    np.testing.assert_allclose(d["std"][1], [3.0, 1.5, 0.0, 0.0])
+    assert d["behaviour"][1] == pytest.approx(8.2)
+    assert (d["paper_q"][1], d["paper_geq"][1]) == (97.8, 98.2) and np.isnan(d["paper_q"][0])
+    # the same numbers as the table's row
+    line = next(l for l in report.table1(rows, paper, tasks).splitlines()
+                if l.startswith("| hopper-medium-replay |"))
+    assert "| 28.0 ± 3.0 (2) | 21.5 ± 1.5 |" in line and "| 40.0 (1) | 35.0 |" in line

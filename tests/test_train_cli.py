@@ -235,6 +235,9 @@ def test_suite_end_to_end_with_grid_eval_on_real_data_format(hopper_fixture, tmp
     assert row["oracle"] == pytest.approx((np.mean(per), np.std(per), 2))
     text = open(tmp_path / "t.md").read()
     assert "| hopper-medium | " in text and "85.7" in text  # paper Table 1, qGDP-Q hopper-medium
+    # the Table 1 figure beside the tables, linked from them
+    assert "![Table 1 analog](t.png)" in text
+    assert (tmp_path / "t.png").read_bytes()[:4] == b"\x89PNG"
     assert suite.main(["run", "--tasks", "hopper-mediocre", "--root", root]) == 2
     # one more seed as its own 1-seed run (one GPU call each): the report pools it with the two
     run1 = argv[:5] + ["--seed-runs", "3"] + argv[7:]

@@ -269,3 +269,78 @@ def runtime(rows: list[dict], paper_rt: dict | None = None) -> str:
                     "Here the phase times include compilation, and all seeds of a run step "
                     "together (vmap)."]
     return "\n".join(out)
+
+
+BARS = (("q", "oracle"), ("q", "held_out"), ("geq", "oracle"), ("geq", "held_out"))
+
+
+def table1_bars(rows: list[dict], paper: dict | None = None,
+                tasks: tuple = TABLE1_TASKS) -> dict:
+    """What the Table 1 figure draws, as numbers: per task (in ``tasks`` order) the mean and
+    std over seeds of each (variant, oracle | held-out) in ``BARS`` (NaN where not run), the
+    behaviour score (mean over the task's files, as in ``table1``) and the paper's qGDP-Q /
+    -GeQ numbers (NaN without ``paper``). Arrays of shape (len(tasks), len(BARS)) for
+    ``mean`` / ``std``, (len(tasks),) for the rest."""
+    by = {(r["task"], r["variant"]): r for r in merge_runs(rows)}
+    nan = float("nan")
+    mean = np.full((len(tasks), len(BARS)), nan)
+    std = np.full_like(mean, nan)
+    behaviour = np.full(len(tasks), nan)
+    paper_q, paper_geq = np.full(len(tasks), nan), np.full(len(tasks), nan)
+    cols = paper["columns"] if paper else []
+    for i, t in enumerate(tasks):
+        for j, (v, which) in enumerate(BARS):
+            stat = by.get((t, v), {}).get(which)
+            if stat is not None:
+                mean[i, j], std[i, j] = stat[0], stat[1]
+        task_runs = [r for r in rows if r["task"] == t]
+        behs = [b for b in dataset_files(task_runs, t).values() if b is not None]
+        if behs:
+            behaviour[i] = np.mean(behs)
+        if paper and f"{t}-v2" in paper:
+            vals = paper[f"{t}-v2"]
+            paper_q[i], paper_geq[i] = vals[cols.index("qGDP-Q")], vals[cols.index("qGDP-GeQ")]
+    return {"tasks": list(tasks), "bars": [f"{v}_{w}" for v, w in BARS], "mean": mean,
+            "std": std, "behaviour": behaviour, "paper_q": paper_q, "paper_geq": paper_geq}
+
+
+def plot_table1(rows: list[dict], path: str, paper: dict | None = None,
+                tasks: tuple = TABLE1_TASKS) -> dict:
+    """The Table 1 analog as one PNG: per task, bars of qGDP-Q / -GeQ oracle and held-out
+    scores (mean over seeds, std as error bars), the behaviour data's score as a black tick and
+    the paper's D4RL numbers as hollow markers (another simulator and dataset: a reference, not
+    a comparison). Returns ``table1_bars``' numbers, which are what it drew."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    d = table1_bars(rows, paper, tasks)
+    x = np.arange(len(tasks))
+    width = 0.2
+    colors = ("tab:blue", "lightsteelblue", "tab:orange", "navajowhite")
+    fig, ax = plt.subplots(figsize=(12, 4.5))
+    for j, name in enumerate(d["bars"]):
+        ax.bar(x + (j - 1.5) * width, np.nan_to_num(d["mean"][:, j]), width,
+               yerr=np.nan_to_num(d["std"][:, j]), capsize=2, color=colors[j],
+               label=name.replace("geq", "qGDP-GeQ").replace("q_", "qGDP-Q ")
+               .replace("_", " ").replace("held out", "held-out"))
+    ax.hlines(d["behaviour"], x - 2 * width, x + 2 * width, colors="black", label="behaviour data")
+    if paper:
+        ax.plot(x - width, d["paper_q"], "o", mfc="none", mec="tab:blue",
+                label="paper qGDP-Q (D4RL)")
+        ax.plot(x + width, d["paper_geq"], "s", mfc="none", mec="tab:orange",
+                label="paper qGDP-GeQ (D4RL)")
+    ax.set_xticks(x, [t.replace("-", "\n", 1) for t in tasks], fontsize=8)
+    ax.set_ylabel("normalized score")
+    ax.axhline(0, color="grey", lw=0.5)
+    top = np.nanmax(np.concatenate([(d["mean"] + np.nan_to_num(d["std"])).ravel(),
+                                    d["behaviour"], d["paper_q"], d["paper_geq"], [1.0]]))
+    ax.set_ylim(top=1.3 * top)  # room for the legend above the bars
+    ax.set_title("Table 1 analog: mean ± std over seeds", fontsize=10)
+    ax.legend(fontsize=7, ncol=4, loc="upper left")
+    fig.tight_layout()
+    # written beside and renamed, so a failed write leaves an earlier figure as it was
+    fig.savefig(path + ".tmp", dpi=100, format="png")
+    plt.close(fig)
+    os.replace(path + ".tmp", path)
+    return d
