@@ -14,6 +14,8 @@ import os
 
 import numpy as np
 
+from qgdp_jax.files import atomic_path
+
 TABLE1_TASKS = tuple(f"{e}-{k}" for k in ("medium", "medium-replay", "medium-expert")
                      for e in ("halfcheetah", "hopper", "walker2d"))
 VARIANTS = ("q", "geq")
@@ -173,6 +175,21 @@ def _fmt(x: tuple | None) -> str:
     return f"{x[0]:.1f}" if x[2] == 1 else f"{x[0]:.1f} ± {x[1]:.1f}"
 
 
+def _task_files(rows: list[dict], task: str) -> dict:
+    """``dataset_files`` of every run of ``task`` (both variants): the behaviour column's files."""
+    task_runs = [r for r in rows if r["task"] == task]
+    return dataset_files(task_runs, f"{task}: {', '.join(r['run_dir'] for r in task_runs)}")
+
+
+def _paper_pair(paper: dict | None, key: str) -> tuple[float, float] | None:
+    """The paper's Table 1 (qGDP-Q, qGDP-GeQ) numbers of row ``key`` (``TASK-v2`` or
+    ``locomotion-v2 total``), None if it has none."""
+    if not paper or key not in paper:
+        return None
+    vals, cols = paper[key], paper["columns"]
+    return vals[cols.index("qGDP-Q")], vals[cols.index("qGDP-GeQ")]
+
+
 def table1(rows: list[dict], paper: dict | None = None,
            tasks: tuple = TABLE1_TASKS) -> str:
     """Markdown: per task, behaviour score, qGDP-Q / -GeQ oracle and held-out (mean ± std over
@@ -185,7 +202,6 @@ def table1(rows: list[dict], paper: dict | None = None,
     if len(profiles) > 1:
         raise ValueError(f"runs of several profiles ({', '.join(sorted(profiles))}) in one table")
     by = {(r["task"], r["variant"]): r for r in merged}
-    cols = paper["columns"] if paper else []
     head = ("| task | behaviour | qGDP-Q oracle | qGDP-Q held-out | qGDP-Q small grid | "
             "qGDP-GeQ oracle | qGDP-GeQ held-out | qGDP-GeQ small grid | paper qGDP-Q | "
             "paper qGDP-GeQ |")
@@ -194,8 +210,7 @@ def table1(rows: list[dict], paper: dict | None = None,
     dagger = False
     for t in tasks:
         cells = []
-        task_runs = [r for r in rows if r["task"] == t]
-        files = dataset_files(task_runs, f"{t}: {', '.join(r['run_dir'] for r in task_runs)}")
+        files = _task_files(rows, t)
         for v in VARIANTS:
             r = by.get((t, v))
             if r is None:
@@ -205,10 +220,8 @@ def table1(rows: list[dict], paper: dict | None = None,
             n = f" ({r['seeds']})"
             cells += [_fmt(r["oracle"]) + n, _fmt(r["held_out"]), _fmt(r["small_oracle"])]
             totals[v].append(r["oracle"][0] if r["oracle"] else None)
-        pq = pg = "–"
-        if paper and f"{t}-v2" in paper:
-            vals = paper[f"{t}-v2"]
-            pq, pg = (f"{vals[cols.index(c)]:.1f}" for c in ("qGDP-Q", "qGDP-GeQ"))
+        pair = _paper_pair(paper, f"{t}-v2")
+        pq, pg = (f"{x:.1f}" for x in pair) if pair else ("–", "–")
         behs = [x for x in files.values() if x is not None]
         b = f"{np.mean(behs):.1f}" if behs else "–"
         if len(files) > 1:
@@ -219,11 +232,8 @@ def table1(rows: list[dict], paper: dict | None = None,
     for v in VARIANTS:
         vals = totals[v]
         tot.append(f"{sum(vals):.1f}" if vals and all(x is not None for x in vals) else "–")
-    if paper and "locomotion-v2 total" in paper:
-        pt = paper["locomotion-v2 total"]
-        ptq, ptg = (f"{pt[cols.index(c)]:.1f}" for c in ("qGDP-Q", "qGDP-GeQ"))
-    else:
-        ptq = ptg = "–"
+    pair = _paper_pair(paper, "locomotion-v2 total")
+    ptq, ptg = (f"{x:.1f}" for x in pair) if pair else ("–", "–")
     out.append(f"| total (oracle) | | {tot[0]} | | | {tot[1]} | | | {ptq} | {ptg} |")
     if dagger:
         out += ["", "† the runs of this task (its seeds, or its qGDP-Q and qGDP-GeQ runs) "
@@ -287,19 +297,17 @@ def table1_bars(rows: list[dict], paper: dict | None = None,
     std = np.full_like(mean, nan)
     behaviour = np.full(len(tasks), nan)
     paper_q, paper_geq = np.full(len(tasks), nan), np.full(len(tasks), nan)
-    cols = paper["columns"] if paper else []
     for i, t in enumerate(tasks):
         for j, (v, which) in enumerate(BARS):
             stat = by.get((t, v), {}).get(which)
             if stat is not None:
                 mean[i, j], std[i, j] = stat[0], stat[1]
-        task_runs = [r for r in rows if r["task"] == t]
-        behs = [b for b in dataset_files(task_runs, t).values() if b is not None]
+        behs = [b for b in _task_files(rows, t).values() if b is not None]
         if behs:
             behaviour[i] = np.mean(behs)
-        if paper and f"{t}-v2" in paper:
-            vals = paper[f"{t}-v2"]
-            paper_q[i], paper_geq[i] = vals[cols.index("qGDP-Q")], vals[cols.index("qGDP-GeQ")]
+        pair = _paper_pair(paper, f"{t}-v2")
+        if pair:
+            paper_q[i], paper_geq[i] = pair
     return {"tasks": list(tasks), "bars": [f"{v}_{w}" for v, w in BARS], "mean": mean,
             "std": std, "behaviour": behaviour, "paper_q": paper_q, "paper_geq": paper_geq}
 
@@ -339,8 +347,9 @@ def plot_table1(rows: list[dict], path: str, paper: dict | None = None,
     ax.set_title("Table 1 analog: mean ± std over seeds", fontsize=10)
     ax.legend(fontsize=7, ncol=4, loc="upper left")
     fig.tight_layout()
-    # written beside and renamed, so a failed write leaves an earlier figure as it was
-    fig.savefig(path + ".tmp", dpi=100, format="png")
-    plt.close(fig)
-    os.replace(path + ".tmp", path)
+    try:
+        with atomic_path(path) as tmp:  # a failed write leaves an earlier figure as it was
+            fig.savefig(tmp, dpi=100, format="png")
+    finally:
+        plt.close(fig)
     return d
