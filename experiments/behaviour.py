@@ -11,7 +11,6 @@ settings it also runs on CPU (tests/smoke).
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
@@ -21,7 +20,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.common import atomic_open, write_json
+from experiments.common import (ArgumentParser, UserError, at_least, cli_main, exit_status,
+                                finite_positive, input_file, output_dir, read_json, write_json)
+from qgdp_jax.files import atomic_open
 from qgdp_jax import envs, sac
 
 
@@ -157,12 +158,15 @@ def finalize(env_name: str, out: str, eval_episodes: int, ref_episodes: int,
              episode_length: int, seed: int) -> dict:
     """Complete an artefact whose run was cut before scoring (a partial save): score every
     snapshot, measure random/expert returns, choose medium and prune, as a full run does."""
-    path = os.path.join(out, f"{env_name}_policies.npz")
-    z = dict(np.load(path))
-    with open(os.path.join(out, f"{env_name}_curve.json")) as f:
-        result = json.load(f)
-    if not result.get("partial"):
-        raise SystemExit(f"{path} is already complete (not a partial save)")
+    path = input_file(os.path.join(out, f"{env_name}_policies.npz"), "--finalize --out")
+    result = read_json(os.path.join(out, f"{env_name}_curve.json"), "--finalize --out")
+    if not (isinstance(result, dict) and result.get("partial")):
+        raise UserError(f"--finalize: {path} is already complete (not a partial save); "
+                        "--finalize completes a cut run's partial save")
+    try:
+        z = dict(np.load(path))
+    except (OSError, ValueError) as e:
+        raise UserError(f"--finalize: {path} is not a readable .npz ({e})") from None
     env = envs.make_env(env_name, episode_length)
     spec = envs.env_spec(env_name)
     cfg = sac.SACConfig(**{k: tuple(v) if isinstance(v, list) else v
@@ -256,15 +260,19 @@ def random_returns(env, action_dim, num_episodes, episode_length, key):
     return run(key)
 
 
+@cli_main
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["plot"]:  # python -m experiments.behaviour plot
         print(plot_curves())
-        return
-    if argv[:1] == ["references"]:  # python -m experiments.behaviour references
-        print(json.dumps(write_references(*argv[1:2])["mjx"], indent=1))
-        return
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+        return 0
+    if argv[:1] == ["references"]:  # python -m experiments.behaviour references [ASSETS]
+        assets = argv[1] if len(argv) > 1 else "src/qgdp_jax/assets"
+        input_file(os.path.join(assets, "reference_scores.json"), "references ASSETS")
+        output_dir(assets, "references ASSETS")
+        print(json.dumps(write_references(assets)["mjx"], indent=1))
+        return 0
+    p = ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("env", choices=envs.ENVS)
     p.add_argument("--out", required=True)
     p.add_argument("--wall-seconds", type=float, default=180)
@@ -286,16 +294,28 @@ def main(argv=None):
     p.add_argument("--finalize", action="store_true",
                    help="no training: add reference scores/medium choice to a cut run in --out")
     a = p.parse_args(argv)
+    for flag in ("max_steps", "snapshot_every", "num_envs", "updates_per_iter", "batch_size",
+                 "buffer_size", "chunk_iters", "eval_episodes", "ref_episodes", "episode_length"):
+        at_least(getattr(a, flag), 1, "--" + flag.replace("_", "-"))
+    at_least(a.warmup_steps, 0, "--warmup-steps")
+    at_least(a.seed, 0, "--seed")
+    at_least(min(a.hidden), 1, "--hidden")
+    for flag in ("wall_seconds", "lr"):
+        finite_positive(getattr(a, flag), "--" + flag.replace("_", "-"))
+    if not 0.0 <= a.discount <= 1.0:
+        raise UserError(f"--discount must lie in [0, 1], got {a.discount}")
+    output_dir(a.out, "--out")
     if a.finalize:
         finalize(a.env, a.out, a.eval_episodes, a.ref_episodes, a.episode_length, a.seed)
-        return
+        return 0
     cfg = sac.SACConfig(num_envs=a.num_envs, updates_per_iter=a.updates_per_iter,
                         batch_size=a.batch_size, buffer_size=a.buffer_size,
                         warmup_steps=a.warmup_steps, discount=a.discount, lr=a.lr,
                         hidden=tuple(a.hidden))
     train(a.env, a.out, a.wall_seconds, a.snapshot_every, a.max_steps, cfg, a.chunk_iters,
           a.eval_episodes, a.ref_episodes, a.episode_length, a.seed)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(exit_status(main()))

@@ -12,14 +12,15 @@ walker2d's dims (obs 17, action 6), 1M transitions, device-resident.
 
 from __future__ import annotations
 
-import argparse
 import datetime
 import json
 import os
 import platform
+import sys
 import time
 
-from experiments.common import write_json
+from experiments.common import (ArgumentParser, UserError, at_least, choice_list, cli_main,
+                                exit_status, int_list, output_file, write_json)
 
 import jax
 import numpy as np
@@ -159,8 +160,10 @@ def _bench_seeds(args, ds, obs_dim, act_dim, cfg, n_seeds, record) -> None:
     _finish(res, cfg, record, _name(cfg, n_seeds))
 
 
+@cli_main
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    """The benchmark's record (2 on bad input: one line on stderr, nothing run or written)."""
+    p = ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--steps", type=int, default=1000, help="steps per scan (>= 1000 for the record)")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--batch", type=int, default=2560)
@@ -187,15 +190,34 @@ def main(argv=None):
 
     from qgdp_jax import QGDPConfig, make_agent, make_dataset
     from qgdp_jax.agent import ActorBatch
+    from qgdp_jax.config import VARIANTS
     from qgdp_jax.data import sample_batch
+
+    # every flag and configuration to time checked first, so a bad value fails before anything
+    # is built or run
+    at_least(args.steps, 1, "--steps")
+    at_least(args.repeats, 1, "--repeats")
+    at_least(args.batch, 1, "--batch")
+    at_least(args.transitions, 1, "--transitions")
+    seed_counts = int_list(args.seeds, "--seeds", minimum=1)
+    if args.out:
+        output_file(args.out, "--out")
+    cfgs = [QGDPConfig(variant=v, batch_size=args.batch, scan_unroll=u, critic_pass=cp,
+                       mish_backward=mb)
+            for v in choice_list(args.variants, "--variants", VARIANTS)
+            for u in int_list(args.unroll, "--unroll", minimum=1)
+            for cp in args.critic_pass.split(",") for mb in args.mish_backward.split(",")]
+    if args.precision:
+        try:  # last, as it sets jax's state; jax names the values it accepts
+            jax.config.update("jax_default_matmul_precision", args.precision)
+        except ValueError as e:
+            raise UserError(f"--precision {args.precision!r}: {e}") from None
 
     obs_dim, act_dim, n = 17, 6, args.transitions
     rng = np.random.default_rng(0)
     ds = make_dataset(rng.normal(size=(n, obs_dim)), rng.uniform(-1, 1, (n, act_dim)),
                       rng.normal(size=n), rng.normal(size=(n, obs_dim)),
                       (rng.uniform(size=n) < 0.001).astype(np.float32))
-    if args.precision:
-        jax.config.update("jax_default_matmul_precision", args.precision)
     dev = jax.devices()[0]
     record = {
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
@@ -209,12 +231,7 @@ def main(argv=None):
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "command": "python -m experiments.bench " + " ".join(argv or os.sys.argv[1:]),
     }
-    # every configuration to time, built first, so that a bad value fails before anything runs
-    cfgs = [QGDPConfig(variant=v, batch_size=args.batch, scan_unroll=int(u), critic_pass=cp,
-                       mish_backward=mb)
-            for v in args.variants.split(",") for u in args.unroll.split(",")
-            for cp in args.critic_pass.split(",") for mb in args.mish_backward.split(",")]
-    one_seed = "1" in args.seeds.split(",")  # else only vmapped seed counts were asked for
+    one_seed = 1 in seed_counts  # else only vmapped seed counts were asked for
     for cfg in (cfgs if one_seed else []):
         agent = make_agent(cfg, obs_dim, act_dim)
         state = agent.init(jax.random.key(0))
@@ -275,7 +292,7 @@ def main(argv=None):
         res["actor_step_fixed_batch_ms"] = 1e3 * best / steps
         _finish(res, cfg, record, _name(cfg))
     for cfg in cfgs:
-        for n_seeds in [int(k) for k in args.seeds.split(",") if int(k) > 1]:
+        for n_seeds in [k for k in seed_counts if k > 1]:
             _bench_seeds(args, ds, obs_dim, act_dim, cfg, n_seeds, record)
     if args.out:
         write_json(args.out, record)
@@ -283,4 +300,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(exit_status(main()))

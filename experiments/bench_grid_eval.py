@@ -26,7 +26,8 @@ import os
 import platform
 import time
 
-from experiments.common import write_json
+from experiments.common import (ArgumentParser, at_least, cli_main, exit_status, int_list,
+                                output_dir, write_json)
 
 
 def _time(fn, args, repeats):
@@ -44,8 +45,9 @@ def _time(fn, args, repeats):
     return compile_s, runs, out
 
 
+@cli_main
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__,
+    p = ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", default="walker2d")
     p.add_argument("--pairs", type=int, default=70)
@@ -59,7 +61,10 @@ def main(argv=None) -> int:
                    help="comma-separated seed counts; S > 1 times S stacked seeds in one rollout")
     p.add_argument("--out", default=os.path.join("docs", "results"))
     a = p.parse_args(argv)
-    seed_counts = [int(x) for x in a.seeds.split(",")]
+    for flag in ("pairs", "episodes", "steps", "repeats", "hidden_dim"):
+        at_least(getattr(a, flag), 1, "--" + flag.replace("_", "-"))
+    seed_counts = int_list(a.seeds, "--seeds", minimum=1)
+    output_dir(a.out, "--out")
 
     t_start = time.perf_counter()
     import jax
@@ -166,4 +171,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(exit_status(main()))

@@ -12,14 +12,14 @@ medium-replay, medium-expert, expert}. Datasets are cached under $QGDP_DATA_DIR
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
 
-from experiments.common import write_json
+from experiments.common import (ArgumentParser, UserError, at_least, cli_main, exit_status,
+                                output_dir, output_file, read_json, write_json)
 from qgdp_jax import d4rl_io, datasets, envs
-from qgdp_jax.data import DataError, episode_returns
+from qgdp_jax.data import episode_returns
 
 
 def _real_info(args) -> dict:
@@ -52,8 +52,15 @@ D4RL_COUNTS = {
 
 def report(stats_json: str) -> str:
     """A markdown table of ``info`` results (a JSON list) beside D4RL's counts."""
-    with open(stats_json) as f:
-        rows = json.load(f)
+    rows = read_json(stats_json, "report")
+    try:
+        return _report_table(rows)
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
+        raise UserError(f"report {stats_json}: not a list of `info` results ({type(e).__name__}: "
+                        f"{e}); write one with `info TASK ... --json-out FILE`") from None
+
+
+def _report_table(rows) -> str:
     out = ["| task | transitions | episodes (complete) | terminals | return mean ± std "
            "(complete) | min | max | normalized | build s | D4RL transitions | D4RL episodes |",
            "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
@@ -72,8 +79,29 @@ def report(stats_json: str) -> str:
     return "\n".join(out)
 
 
+def _validate(a) -> None:
+    """Every flag, task name and output path checked before anything is built or written."""
+    at_least(a.seed, 0, "--seed")
+    at_least(a.num_envs, 1, "--num-envs")
+    at_least(a.transitions, 1, "--transitions")
+    tasks = [a.task] if a.cmd == "build" else a.task
+    for t in tasks:
+        envs.parse_task(t)
+    if a.cmd == "info":
+        sources = [x for x in (a.task, a.d4rl, a.minari) if x]
+        if not sources:
+            raise UserError("info needs TASK, --d4rl or --minari")
+        if len(sources) > 1:
+            raise UserError("info takes one of TASK..., --d4rl or --minari, not several")
+        if a.json_out:
+            output_file(a.json_out, "--json-out")
+    if a.cmd == "build" or (a.cmd == "info" and a.task and not a.no_build):
+        output_dir(datasets.data_dir(a.data_dir), "--data-dir" if a.data_dir else "QGDP_DATA_DIR")
+
+
+@cli_main
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = ArgumentParser(description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="cmd", required=True)
     b = sub.add_parser("build", help="generate TASK into the cache")
     i = sub.add_parser("info", help="print JSON statistics")
@@ -99,37 +127,32 @@ def main(argv=None) -> int:
     if a.cmd == "report":
         print(report(a.stats_json))
         return 0
-    try:
-        if a.cmd == "build":
+    _validate(a)
+    if a.cmd == "build":
+        t0 = time.time()
+        path = datasets.build(a.task, a.seed, a.data_dir, force=a.force,
+                              num_envs=a.num_envs, transitions=a.transitions, verbose=True)
+        datasets.verify(path)
+        print(f"built {path} in {time.time() - t0:.1f}s")
+        return 0
+    if a.d4rl or a.minari:
+        out = _real_info(a)
+    elif len(a.task) == 1:
+        out = datasets.info(a.task[0], a.seed, a.data_dir, build_missing=not a.no_build,
+                            transitions=a.transitions, num_envs=a.num_envs)
+    else:
+        out = []
+        for t in a.task:
             t0 = time.time()
-            path = datasets.build(a.task, a.seed, a.data_dir, force=a.force,
-                                  num_envs=a.num_envs, transitions=a.transitions, verbose=True)
-            datasets.verify(path)
-            print(f"built {path} in {time.time() - t0:.1f}s")
-        else:
-            if a.d4rl or a.minari:
-                out = _real_info(a)
-            elif len(a.task) == 1:
-                out = datasets.info(a.task[0], a.seed, a.data_dir, build_missing=not a.no_build,
-                                     transitions=a.transitions, num_envs=a.num_envs)
-            elif a.task:
-                out = []
-                for t in a.task:
-                    t0 = time.time()
-                    out.append(datasets.info(t, a.seed, a.data_dir, build_missing=not a.no_build,
+            out.append(datasets.info(t, a.seed, a.data_dir, build_missing=not a.no_build,
                                      transitions=a.transitions, num_envs=a.num_envs))
-                    out[-1]["info_seconds"] = round(time.time() - t0, 2)
-                    print(json.dumps(out[-1]), flush=True)
-                    if a.json_out:
-                        write_json(a.json_out, out, indent=1)
-            else:
-                p.error("info needs TASK, --d4rl or --minari")
-            print(json.dumps(out, indent=1))
-    except (d4rl_io.DatasetNotFoundError, DataError, envs.EnvError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+            out[-1]["info_seconds"] = round(time.time() - t0, 2)
+            print(json.dumps(out[-1]), flush=True)
+            if a.json_out:
+                write_json(a.json_out, out, indent=1)
+    print(json.dumps(out, indent=1))
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(exit_status(main()))

@@ -21,15 +21,11 @@ import shutil
 import sys
 import time
 
-from experiments.common import atomic_open, write_json
-
-
-class _UsageError(Exception):
-    pass
+from experiments.common import ArgumentParser, atomic_open, cli_main, output_dir, write_json
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m experiments.grid_eval", description=__doc__,
+    p = ArgumentParser(prog="python -m experiments.grid_eval", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", required=True, help="checkpoint directory (qgdp_jax.checkpoint)")
     p.add_argument("--step", type=int, default=None, help="checkpoint step (default: newest)")
@@ -54,11 +50,6 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds-per-rollout", type=int, default=None,
                    help="training seeds rolled out together (default: all in one batch)")
     return p
-
-
-class _ArgParser(argparse.ArgumentParser):
-    def error(self, message):  # one line, exit 2 (argparse's own behaviour, minus the usage)
-        raise _UsageError(message)
 
 
 def _scorer(env_name: str, reference: str):
@@ -142,6 +133,10 @@ def run(args) -> dict:
         raise ev.EvaluationError(f"--report-episodes must be >= 0, got {n_rep}")
     if args.steps < 1:
         raise ev.EvaluationError(f"--steps must be >= 1, got {args.steps}")
+    if args.seeds_per_rollout is not None and args.seeds_per_rollout < 1:
+        raise ev.EvaluationError(f"--seeds-per-rollout must be >= 1, got {args.seeds_per_rollout}")
+    if args.step is not None and args.step < 0:
+        raise ev.EvaluationError(f"--step must be >= 0, got {args.step}")
 
     from qgdp_jax import checkpoint as ckpt
     from qgdp_jax import envs
@@ -151,6 +146,7 @@ def run(args) -> dict:
     if not task:
         raise ev.EvaluationError("the checkpoint names no task (meta extra.task); pass --task")
     env_name, kind = envs.parse_task(task)
+    out_dir = output_dir(args.out or os.path.join("runs", "grid_eval", task), "--out")
     backend = args.backend
     if backend == "auto":
         backend = (meta.get("extra") or {}).get("backend", "brax")
@@ -168,7 +164,7 @@ def run(args) -> dict:
     return evaluate_grid(agent, seeds, task, q_axis, l_axis, episodes=n_sel,
                          report_episodes=n_rep, steps=args.steps, seed=args.seed,
                          seeds_per_rollout=args.seeds_per_rollout,
-                         reference=reference, out_dir=args.out, plots=not args.no_plots,
+                         reference=reference, out_dir=out_dir, plots=not args.no_plots,
                          backend=backend,
                          info={"checkpoint": os.path.abspath(args.checkpoint),
                                "checkpoint_step": meta.get("step"),
@@ -412,25 +408,9 @@ def evaluate_grid(agent, seed_params, task, q_axis=None, l_axis=None, *, episode
     return result
 
 
+@cli_main
 def main(argv=None) -> int:
-    parser = _parser()
-    parser.__class__ = _ArgParser
-    try:
-        args = parser.parse_args(argv)
-        run(args)
-    except _UsageError as e:
-        print(f"grid_eval: error: {e}", file=sys.stderr)
-        return 2
-    except Exception as e:  # one-line message for the known input errors, no traceback
-        from qgdp_jax.checkpoint import CheckpointError
-        from qgdp_jax.config import ConfigError
-        from qgdp_jax.evaluation import EvaluationError
-        from qgdp_jax.envs import EnvError
-        if isinstance(e, (EvaluationError, CheckpointError, ConfigError, EnvError)):
-            print(f"grid_eval: error: {str(e).splitlines()[0] if str(e) else type(e).__name__}",
-                  file=sys.stderr)
-            return 2
-        raise
+    run(_parser().parse_args(argv))
     return 0
 
 

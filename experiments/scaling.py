@@ -16,12 +16,13 @@ deviation of the results from the k = 1 run with the same keys. CPU smoke run:
 
 from __future__ import annotations
 
-import argparse
 import datetime
 import json
+import sys
 import time
 
-from experiments.common import write_json
+from experiments.common import (ArgumentParser, UserError, at_least, cli_main, exit_status,
+                                int_list, output_file, write_json)
 
 
 def _grid(args, k, agent, params):
@@ -78,8 +79,10 @@ def _train(args, k, agent, ds):
     return compile_s, run_s, np.asarray(m["diffusion_loss"])
 
 
+@cli_main
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    """The scaling record (2 on bad input: one line on stderr, nothing run or written)."""
+    p = ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--env", default="walker2d")
     p.add_argument("--pairs", type=int, default=70)
     p.add_argument("--episodes", type=int, default=100)
@@ -91,18 +94,23 @@ def main(argv=None):
     p.add_argument("--skip-train", action="store_true")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
+    for flag in ("pairs", "episodes", "steps", "seeds", "train_steps"):
+        at_least(getattr(args, flag), 1, "--" + flag.replace("_", "-"))
+    if args.out:
+        output_file(args.out, "--out")
 
     import jax
     import numpy as np
 
     from qgdp_jax import QGDPConfig, envs, make_agent, make_dataset
 
-    n_dev = len(jax.devices())
-    counts = ([int(x) for x in args.devices.split(",")] if args.devices
-              else [k for k in (1, 2, 4, 8, 16) if k <= n_dev])
-    if any(k < 1 or k > n_dev for k in counts):
-        raise SystemExit(f"error: device counts {counts} must lie in 1..{n_dev}")
     spec = envs.env_spec(args.env)
+    n_dev = len(jax.devices())
+    counts = (int_list(args.devices, "--devices", minimum=1) if args.devices
+              else [k for k in (1, 2, 4, 8, 16) if k <= n_dev])
+    if any(k > n_dev for k in counts):
+        raise UserError(f"--devices {args.devices}: counts must lie in 1..{n_dev} (the devices "
+                        "jax sees)")
     cfg = QGDPConfig()
     agent = make_agent(cfg, spec.obs_dim, spec.action_dim)
     params = agent.init(jax.random.key(0)).actor.params
@@ -132,4 +140,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(exit_status(main()))

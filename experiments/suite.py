@@ -23,14 +23,15 @@ analog as a bar chart (OUT.png beside ``--out OUT.md``, else ROOT/table1.png).
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
 import sys
 import tarfile
 import time
 
-from experiments.common import atomic_open, write_json, write_text
+from experiments.common import (ArgumentParser, UserError, at_least, choice_list, cli_main,
+                                exit_status, finite_positive, output_dir, output_file, read_json,
+                                write_json, write_text)
+from qgdp_jax.files import atomic_open
 
 LIGHT = ("summary.json", "config.json", "metrics.jsonl", "report.md", "losses.png",
          "grid/grid.json", "grid/heatmap.png", "grid/score_vs_q.png")
@@ -55,55 +56,84 @@ def _export(root: str, path: str) -> None:
                     tar.add(f, arcname=os.path.relpath(f, root))
 
 
-def run(a) -> int:
+# train's flags that the suite sets itself for every run
+SUITE_FLAGS = ("--task", "--variant", "--seeds", "--seed", "--profile", "--run-dir")
+
+
+def _plan(a) -> list[tuple[str, str, list[str]]]:
+    """Every run of the suite as (what, run folder, train's argv), after checking every flag,
+    every name and each pending run's train command line (``train.validate``: overrides,
+    dataset file, run folder), so that a bad value is refused before the first run starts."""
     from experiments import train
     from qgdp_jax import envs
+    from qgdp_jax.config import VARIANTS
     tasks = _tasks(a.tasks)
+    if not tasks:
+        raise UserError(f"--tasks wants 'table1' or a comma list of tasks, got {a.tasks!r}")
     for t in tasks:
         envs.parse_task(t)  # every name checked before anything runs
+    variants = choice_list(a.variants, "--variants", VARIANTS)
     if a.seed_runs is not None and (a.seeds is not None or a.seed is not None):
-        print("error: --seed-runs gives one 1-seed run per listed seed; it takes no --seeds "
-              "or --seed", file=sys.stderr)
-        return 2
+        raise UserError("--seed-runs gives one 1-seed run per listed seed; it takes no --seeds "
+                        "or --seed")
     if a.seed_runs is not None:
         try:
             seed_runs = [int(x) for x in a.seed_runs.split(",") if x != ""]
         except ValueError:
             seed_runs = []
         if not seed_runs or min(seed_runs) < 0 or len(set(seed_runs)) < len(seed_runs):
-            print(f"error: --seed-runs wants distinct seeds >= 0 like 0,1,2, got {a.seed_runs!r}",
-                  file=sys.stderr)
-            return 2
+            raise UserError(f"--seed-runs wants distinct seeds >= 0 like 0,1,2, got "
+                            f"{a.seed_runs!r}")
         # (folder, --seeds, --seed): one 1-seed run per listed seed
         layouts = [(f"{a.profile}-seed{s}", 1, s) for s in seed_runs]
     else:  # the base seed names the folder unless it is 0 (older folders keep their names)
-        a.seeds = 3 if a.seeds is None else a.seeds
-        a.seed = 0 if a.seed is None else a.seed
+        a.seeds = 3 if a.seeds is None else at_least(a.seeds, 1, "--seeds")
+        a.seed = 0 if a.seed is None else at_least(a.seed, 0, "--seed")
         layouts = [(f"{a.profile}-seeds{a.seeds}" + (f"-seed{a.seed}" if a.seed else ""),
                     a.seeds, a.seed)]
-    t0 = time.time()
+    finite_positive(a.wall_budget, "--wall-budget")
+    clash = [x for x in a.train_args if x.split("=", 1)[0] in SUITE_FLAGS]
+    if clash:
+        raise UserError(f"{', '.join(clash)} after --: the suite sets train's "
+                        f"{', '.join(SUITE_FLAGS)} for each run; use its own --tasks, "
+                        "--variants, --seeds, --seed, --profile, --root")
+    output_dir(a.root, "--root")
+    if a.export:
+        output_file(a.export, "--export")
+    runs = []
     for task in tasks:
-        for variant in a.variants.split(","):
+        for variant in variants:
             for folder, n_seeds, seed in layouts:
                 run_dir = os.path.join(a.root, task, variant, folder)
-                what = f"{task} {variant} {folder}"
-                if os.path.exists(os.path.join(run_dir, "summary.json")):
-                    print(f"[suite] {what}: done, skipped", flush=True)
-                    continue
-                if a.wall_budget and time.time() - t0 > a.wall_budget:
-                    print(f"[suite] wall budget {a.wall_budget:.0f} s spent; stopping before "
-                          f"{what}", flush=True)
-                    return 0
                 argv = ["--task", task, "--variant", variant, "--seeds", str(n_seeds),
                         "--seed", str(seed), "--profile", a.profile,
                         "--run-dir", run_dir] + a.train_args
-                print(f"[suite] {what}: python -m experiments.train {' '.join(argv)}", flush=True)
-                rc = train.main(argv)
-                if rc:
-                    print(f"[suite] {what} failed (exit {rc})", file=sys.stderr)
-                    return rc
-                if a.export:
-                    _export(a.root, a.export)
+                if not os.path.exists(os.path.join(run_dir, "summary.json")):
+                    train.validate(train._parser().parse_args(argv))
+                runs.append((f"{task} {variant} {folder}", run_dir, argv))
+    return runs
+
+
+def run(a) -> int:
+    from experiments import train
+    runs = _plan(a)
+    t0 = time.time()
+    for what, run_dir, argv in runs:
+        if os.path.exists(os.path.join(run_dir, "summary.json")):
+            print(f"[suite] {what}: done, skipped", flush=True)
+            continue
+        if a.wall_budget and time.time() - t0 > a.wall_budget:
+            print(f"[suite] wall budget {a.wall_budget:.0f} s spent; stopping before "
+                  f"{what}", flush=True)
+            return 0
+        print(f"[suite] {what}: python -m experiments.train {' '.join(argv)}", flush=True)
+        rc = train.main(argv)
+        if rc:
+            if rc != 2:  # exit 2: train's own line on stderr already says what was wrong
+                print(f"[suite] {what} failed (exit {rc})", file=sys.stderr)
+            return rc
+        if a.export:
+            _export(a.root, a.export)
     return 0
 
 
@@ -111,15 +141,18 @@ def report(a) -> int:
     from qgdp_jax import report as rp
     rows = [r for r in rp.collect(a.root) if a.profile in (None, r["profile"])]
     if not rows:
-        print(f"error: no finished runs under {a.root}"
-              + (f" with profile {a.profile}" if a.profile else ""), file=sys.stderr)
-        return 2
-    paper = {}
-    if os.path.exists(a.paper):
-        with open(a.paper) as f:
-            paper = json.load(f)
+        raise UserError(f"no finished runs under {a.root}"
+                        + (f" with profile {a.profile}" if a.profile else ""))
+    # the package's copy of the paper's tables may be left out of an install; a given file not
+    paper = read_json(a.paper, "--paper") if a.paper != PAPER or os.path.exists(PAPER) else {}
+    if not isinstance(paper, dict):
+        raise UserError(f"--paper {a.paper}: expected a JSON object of the paper's tables")
     # the figure sits beside the tables (OUT.md -> OUT.png), or in ROOT without --out
     png = os.path.splitext(a.out)[0] + ".png" if a.out else os.path.join(a.root, "table1.png")
+    output_dir(a.root, "--root")
+    if a.out:
+        output_file(a.out, "--out")
+        output_file(png, "--out")
     try:
         text = ("## Table 1 analog (normalized score, oracle / held-out pair per seed, mean ± std "
                 "over seeds; seeds in brackets)\n\n"
@@ -128,8 +161,7 @@ def report(a) -> int:
                 + "\n\n## Table 4 analog (runtime)\n\n"
                 + rp.runtime(rows, paper.get("table4_runtime")) + "\n")
     except ValueError as e:  # mixed profiles or datasets in one table
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        raise UserError(str(e)) from None
     write_json(os.path.join(a.root, "rows.json"), rows, indent=1)
     rp.plot_table1(rows, png, paper.get("table1_diffusion_methods"))
     if a.out:
@@ -138,8 +170,9 @@ def report(a) -> int:
     return 0
 
 
+@cli_main
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m experiments.suite", description=__doc__.split("\n")[0])
+    p = ArgumentParser(prog="python -m experiments.suite", description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("run")
     r.add_argument("--tasks", default="table1", help="'table1' (the 9 tasks) or a comma list")
@@ -160,12 +193,8 @@ def main(argv=None) -> int:
     q.add_argument("--profile", default=None, help="only runs of this profile")
     q.add_argument("--paper", default=PAPER)
     a = p.parse_args(argv)
-    try:
-        return run(a) if a.cmd == "run" else report(a)
-    except ValueError as e:  # EnvError (unknown task) is a ValueError
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    return run(a) if a.cmd == "run" else report(a)
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(exit_status(main()))

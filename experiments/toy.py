@@ -12,14 +12,15 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
+import sys
 import time
 from pathlib import Path
 
-from experiments.common import write_json
+from experiments.common import ArgumentParser, at_least, cli_main, exit_status, output_dir, write_json
 
 
 def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p = ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--quick", action="store_true", help="small smoke-test run (<= 3 min)")
     p.add_argument("--out", required=True, type=Path, help="output directory")
     p.add_argument("--seed", type=int, default=0)
@@ -27,10 +28,17 @@ def parse_args(argv=None):
     p.add_argument("--cache-dir", default=os.environ.get(
         "QGDP_JAX_CACHE", str(Path.home() / ".cache" / "qgdp_jax" / "xla")),
         help="persistent XLA compilation cache ('' disables)")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    at_least(args.seed, 0, "--seed")
+    output_dir(str(args.out), "--out")
+    if args.cache_dir:
+        output_dir(args.cache_dir, "--cache-dir")
+    return args
 
 
+@cli_main
 def main(argv=None) -> list[dict]:
+    """The study's records (2 on bad input: one line on stderr, nothing written)."""
     args = parse_args(argv)
     import jax
     if args.cache_dir:
@@ -65,4 +73,4 @@ def main(argv=None) -> list[dict]:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(exit_status(main()))

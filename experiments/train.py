@@ -20,11 +20,12 @@ import sys
 import time
 from typing import Any, NamedTuple
 
-from experiments.common import write_json, write_text
+from experiments.common import (ArgumentParser, UserError, at_least, cli_main, input_file,
+                                output_dir, write_json, write_text)
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m experiments.train", description=__doc__.split("\n")[0])
+    p = ArgumentParser(prog="python -m experiments.train", description=__doc__.split("\n")[0])
     p.add_argument("--task", default="hopper-medium-replay", help="D4RL-style task name")
     p.add_argument("--variant", default="q", help="q (qGDP-Q, eq. 12) or geq (qGDP-GeQ, eq. 13)")
     p.add_argument("--seeds", type=int, default=1, help="seeds trained together (vmap)")
@@ -46,15 +47,76 @@ def _parse_override(items, cfg_fields):
     out = {}
     for item in items:
         if "=" not in item:
-            raise ValueError(f"--override expects KEY=VALUE, got {item!r}")
+            raise UserError(f"--override expects KEY=VALUE (a QGDPConfig field), got {item!r}")
         k, v = item.split("=", 1)
+        if k == "variant":
+            raise UserError(f"--override {item}: set the variant with --variant q|geq (it also "
+                            "names the run folder)")
         if k not in cfg_fields:
-            raise ValueError(f"--override: unknown config field {k!r}")
-        try:  # numbers, booleans, null as JSON; anything else (variant, critic_pass, ...) as text
+            raise UserError(f"--override: unknown config field {k!r}; expected one of "
+                            f"{', '.join(sorted(cfg_fields - {'variant'}))}")
+        try:  # numbers, booleans, null as JSON; anything else (critic_pass, ...) as text
             out[k] = json.loads(v)
         except json.JSONDecodeError:
             out[k] = v  # QGDPConfig's validation names a bad value in one line
     return out
+
+
+class Plan(NamedTuple):
+    """What a validated command line will do: the env, profile, config and run folder."""
+
+    env_name: str
+    profile: Any
+    cfg: Any
+    run_dir: str
+    ckpt_dir: str
+
+
+def validate(args) -> Plan:
+    """Check every flag, the override values (QGDPConfig), the dataset's file and the run
+    folder (writable; a checkpoint there of the same config and seeds), writing nothing.
+    Raises a one-line user error (``experiments.common.user_errors``)."""
+    import dataclasses
+
+    from qgdp_jax import envs, training
+    from qgdp_jax.config import VARIANTS, QGDPConfig
+
+    env_name, _ = envs.parse_task(args.task)
+    if args.variant not in VARIANTS:
+        raise UserError(f"--variant must be one of {', '.join(VARIANTS)}, got {args.variant!r}")
+    if args.profile not in training.PROFILES:
+        raise UserError(f"--profile must be one of {', '.join(sorted(training.PROFILES))}, got "
+                        f"{args.profile!r}")
+    profile = training.get_profile(args.profile)
+    at_least(args.seeds, 1, "--seeds")
+    at_least(args.seed, 0, "--seed")
+    at_least(args.data_seed, 0, "--data-seed")
+    at_least(args.stop_after, 1, "--stop-after")
+    overrides = dict(profile.config)
+    overrides.update(_parse_override(args.override,
+                                     {f.name for f in dataclasses.fields(QGDPConfig)}))
+    cfg = QGDPConfig(variant=args.variant, **overrides)
+    if args.dataset.startswith("minari:"):
+        if not args.dataset[len("minari:"):]:
+            raise UserError("--dataset minari:ID needs a Minari dataset id after 'minari:'")
+    elif args.dataset != "generated":  # a D4RL file: a path, or a name under D4RL_DATASET_DIR
+        from qgdp_jax import d4rl_io
+        path = args.dataset
+        if not (os.path.sep in path or path.endswith(".hdf5")):
+            path = d4rl_io.d4rl_default_path(path)
+        if not os.path.exists(path):
+            raise d4rl_io._d4rl_missing(path)
+        input_file(path, "--dataset")
+
+    run_dir = args.run_dir or os.path.join(
+        "runs", args.task, args.variant, f"{profile.name}-seeds{args.seeds}-seed{args.seed}")
+    output_dir(run_dir, "--run-dir")
+    ckpt_dir = os.path.abspath(os.path.join(run_dir, "checkpoints"))
+    try:
+        training.check_resumable(ckpt_dir, cfg, args.seeds, args.seed)
+    except training.TrainingError as e:  # another run's checkpoint: a clashing --run-dir
+        raise UserError(str(e)) from None
+    return Plan(env_name, profile, cfg, run_dir, ckpt_dir)
 
 
 class LoadedData(NamedTuple):
@@ -79,7 +141,7 @@ def _load_data(args, env_name) -> LoadedData:
     import numpy as np
 
     from qgdp_jax import d4rl_io, datasets, envs
-    from qgdp_jax.data import episode_returns
+    from qgdp_jax.data import DataError, episode_returns
     from qgdp_jax.evaluation import eval_env_dims
 
     if args.dataset == "generated":
@@ -88,15 +150,18 @@ def _load_data(args, env_name) -> LoadedData:
         return LoadedData(ds, ends, f"generated MJX-D4RL dataset (seed {args.data_seed})", "brax",
                           datasets.stats(args.task, raw)["normalized_score"],
                           datasets.provenance(args.task, args.data_seed))
-    # Real (Gymnasium-MuJoCo) data: evaluated in the MJX port of Gymnasium v5, whose dims it must have.
-    obs_dim, action_dim = eval_env_dims(env_name, "gym")
+    # Real (Gymnasium-MuJoCo) data: evaluated in the MJX port of Gymnasium v5, whose dims it
+    # must have. The file is read and checked first: the env is built only for a sound file.
     if args.dataset.startswith("minari:"):
-        ds, ends = d4rl_io.load_minari(args.dataset[len("minari:"):], obs_dim=obs_dim,
-                                       action_dim=action_dim)
+        ds, ends = d4rl_io.load_minari(args.dataset[len("minari:"):])
         source = args.dataset
     else:
-        ds, ends = d4rl_io.load_d4rl(args.dataset, obs_dim=obs_dim, action_dim=action_dim)
+        ds, ends = d4rl_io.load_d4rl(args.dataset)
         source = f"D4RL hdf5 {args.dataset}"
+    obs_dim, action_dim = eval_env_dims(env_name, "gym")
+    if (ds.obs_dim, ds.action_dim) != (obs_dim, action_dim):
+        raise DataError(f"{args.dataset}: observation dim {ds.obs_dim}, action dim "
+                        f"{ds.action_dim}; {args.task} needs {obs_dim}, {action_dim}")
     try:
         ret = episode_returns(np.asarray(ds.rewards), ends)
         behaviour = float(envs.normalized_score(env_name, ret.mean(), "d4rl"))
@@ -112,34 +177,20 @@ def _device_kind() -> str:
 
 
 def run(args) -> dict:
-    import dataclasses
-
-    from qgdp_jax import envs, training
-    from qgdp_jax.config import QGDPConfig
+    from qgdp_jax import training
     from qgdp_jax.data import normalize_rewards
 
-    env_name, kind = envs.parse_task(args.task)
-    profile = training.get_profile(args.profile)
-    if args.seeds < 1:
-        raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
-    overrides = dict(profile.config)
-    overrides.update(_parse_override(args.override, {f.name for f in dataclasses.fields(QGDPConfig)}))
-    cfg = QGDPConfig(variant=args.variant, **overrides)
-
-    run_dir = args.run_dir or os.path.join(
-        "runs", args.task, args.variant, f"{profile.name}-seeds{args.seeds}-seed{args.seed}")
+    env_name, profile, cfg, run_dir, ckpt_dir = validate(args)
+    t0 = time.perf_counter()
+    # the data is read (and checked: shapes, NaN/inf) before anything is written to the run
+    # folder, so a bad file leaves an earlier run's config.json as it was
+    data = _load_data(args, env_name)
     os.makedirs(run_dir, exist_ok=True)
-    if not os.access(run_dir, os.W_OK):
-        raise PermissionError(f"output directory {run_dir} is not writable")
-    ckpt_dir = os.path.abspath(os.path.join(run_dir, "checkpoints"))
-    training.check_resumable(ckpt_dir, cfg, args.seeds, args.seed)  # before anything is written
     write_json(os.path.join(run_dir, "config.json"),
                {"task": args.task, "variant": args.variant, "seeds": args.seeds,
                 "seed": args.seed, "profile": profile.name, "dataset": args.dataset,
                 "config": cfg.to_dict()})
 
-    t0 = time.perf_counter()
-    data = _load_data(args, env_name)
     convention = "antmaze" if env_name.startswith("antmaze") else "locomotion"
     ds = normalize_rewards(data.dataset, convention, data.episode_ends)
     data_s = time.perf_counter() - t0
@@ -273,15 +324,11 @@ def _write_report(run_dir, s, cfg) -> None:
     write_text(os.path.join(run_dir, "report.md"), "\n".join(lines) + "\n")
 
 
+@cli_main
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
+    from qgdp_jax.training import TrainingError
     try:
-        from qgdp_jax.checkpoint import CheckpointError
-        from qgdp_jax.config import ConfigError
-        from qgdp_jax.d4rl_io import DatasetNotFoundError
-        from qgdp_jax.data import DataError
-        from qgdp_jax.envs import EnvError
-        from qgdp_jax.training import TrainingError
         run(args)
     except KeyboardInterrupt:
         print("interrupted: rerun the same command to resume from the newest checkpoint",
@@ -290,10 +337,6 @@ def main(argv=None) -> int:
     except TrainingError as e:
         print(f"error: {e}", file=sys.stderr)
         return 3
-    except (ConfigError, DataError, EnvError, DatasetNotFoundError, CheckpointError,
-            PermissionError, ValueError, OSError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
     return 0
 
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import numbers
+import typing
 from typing import Any, Literal
 
 VARIANTS = ("q", "geq")
@@ -72,8 +74,7 @@ class QGDPConfig:
 
     def __post_init__(self) -> None:
         if self.num_quantiles is None:
-            if self.variant not in VARIANTS:
-                raise ConfigError(f"unknown variant {self.variant!r}; expected one of {VARIANTS}")
+            _check_type("variant", self.variant)
             object.__setattr__(self, "num_quantiles", DEFAULT_NUM_QUANTILES[self.variant])
         validate_config(self)
 
@@ -86,64 +87,111 @@ class QGDPConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "QGDPConfig":
+        if not isinstance(d, dict):
+            raise ConfigError(f"a config must be a mapping of field names to values, got {d!r}")
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - known
         if unknown:
-            raise ConfigError(f"unknown config keys: {sorted(unknown)}")
+            raise ConfigError(f"unknown config keys: {sorted(map(str, unknown))}; expected "
+                              f"some of {sorted(known)}")
         return cls(**d)
 
     def replace(self, **changes: Any) -> "QGDPConfig":
         return dataclasses.replace(self, **changes)
 
 
-def _positive(name: str, value: float) -> None:
-    if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-        raise ConfigError(f"{name} must be a finite number > 0, got {value!r}")
+def _kind(name: str) -> str:
+    """A field's type as validated: "bool", "int", "int?" (int or None), "float" or "literal"."""
+    hint = _HINTS[name]
+    if typing.get_origin(hint) is Literal:
+        return "literal"
+    if hint is bool:
+        return "bool"
+    if hint is int:
+        return "int"
+    if hint is float:
+        return "float"
+    if set(typing.get_args(hint)) == {int, type(None)}:
+        return "int?"
+    raise TypeError(f"QGDPConfig.{name}: no validation for type {hint!r}")  # a new field's type
 
 
-def _positive_int(name: str, value: int) -> None:
-    if not (isinstance(value, int) and not isinstance(value, bool) and value > 0):
-        raise ConfigError(f"{name} must be an integer > 0, got {value!r}")
+def _is_int(v: Any) -> bool:
+    return isinstance(v, numbers.Integral) and not isinstance(v, bool)
 
 
-def _either(name: str, value: Any, first: str, second: str) -> None:
-    if value not in (first, second):
-        raise ConfigError(f"{name} must be {first!r} or {second!r}, got {value!r}")
+def _is_number(v: Any) -> bool:
+    return isinstance(v, numbers.Real) and not isinstance(v, bool)
+
+
+def _check_type(name: str, v: Any) -> None:
+    kind = _kind(name)
+    if kind == "literal":
+        allowed = typing.get_args(_HINTS[name])
+        if not (isinstance(v, str) and v in allowed):
+            raise ConfigError(f"{name} must be one of {', '.join(map(repr, allowed))}, got {v!r}")
+    elif kind == "bool" and not isinstance(v, bool):
+        raise ConfigError(f"{name} must be true or false, got {v!r}")
+    elif kind in ("int", "int?") and not _is_int(v) and not (kind == "int?" and v is None):
+        raise ConfigError(f"{name} must be an integer{_want(name)}, got {v!r}")
+    elif kind == "float" and not (_is_number(v) and math.isfinite(v)):
+        raise ConfigError(f"{name} must be a finite number{_want(name)}, got {v!r}")
+
+
+# Each numeric field's range: (low, low_included, high, high_included); None = unbounded.
+_RANGES: dict[str, tuple] = {
+    "num_quantiles": (2, True, None, False),
+    "expectile": (0.0, False, 1.0, False),
+    "discount": (0.0, True, 1.0, True),
+    "target_ema": (0.0, False, 1.0, True),
+    "learning_rate": (0.0, False, None, False),
+    "batch_size": (1, True, None, False),
+    "critic_steps": (0, True, None, False),
+    "actor_steps": (0, True, None, False),
+    "steps_per_dispatch": (1, True, None, False),
+    "scan_unroll": (1, True, None, False),
+    "hidden_dim": (1, True, None, False),
+    "num_layers": (1, True, None, False),
+    "embed_dim": (2, True, None, False),
+    "diffusion_steps": (1, True, None, False),
+    "beta_min": (0.0, False, None, False),
+    "beta_max": (0.0, False, None, False),
+    "label_dropout": (0.0, True, 1.0, False),
+    "label_scale": (0.0, False, None, False),
+    "max_action": (0.0, False, None, False),
+}
+
+
+def _want(name: str) -> str:
+    """" >= 1", " in (0.0, 1.0)", ...: the range ``name`` accepts ("" if any value)."""
+    if name not in _RANGES:
+        return ""
+    lo, lo_in, hi, hi_in = _RANGES[name]
+    if hi is None:
+        return f" {'>=' if lo_in else '>'} {lo}"
+    return f" in {'[' if lo_in else '('}{lo}, {hi}{']' if hi_in else ')'}"
+
+
+def _check_range(name: str, v: Any) -> None:
+    lo, lo_in, hi, hi_in = _RANGES[name]
+    if not ((lo is None or (v >= lo if lo_in else v > lo))
+            and (hi is None or (v <= hi if hi_in else v < hi))):
+        raise ConfigError(f"{name} must be{_want(name)}, got {v!r}")
 
 
 def validate_config(c: QGDPConfig) -> None:
-    """Raise ``ConfigError`` with a one-line message for any out-of-range value."""
-    if c.variant not in VARIANTS:
-        raise ConfigError(f"unknown variant {c.variant!r}; expected one of {VARIANTS}")
-    if not isinstance(c.num_quantiles, int) or c.num_quantiles < 2:
-        raise ConfigError(f"num_quantiles must be an integer >= 2, got {c.num_quantiles!r}")
-    if not isinstance(c.diffusion_steps, int) or c.diffusion_steps < 1:
-        raise ConfigError(f"diffusion_steps (T) must be an integer >= 1, got {c.diffusion_steps!r}")
-    _positive("learning_rate", c.learning_rate)
-    _positive_int("batch_size", c.batch_size)
-    _positive_int("steps_per_dispatch", c.steps_per_dispatch)
-    _positive_int("scan_unroll", c.scan_unroll)
-    _positive_int("hidden_dim", c.hidden_dim)
-    _positive_int("num_layers", c.num_layers)
-    _positive_int("embed_dim", c.embed_dim)
+    """Raise ``ConfigError`` with a one-line message naming the first field whose type (bools
+    are bools, counts are ints, literals one of their values, floats finite numbers) or range
+    is wrong, and what it accepts."""
+    for f in dataclasses.fields(c):
+        v = getattr(c, f.name)
+        _check_type(f.name, v)
+        if f.name in _RANGES and v is not None:
+            _check_range(f.name, v)
     if c.embed_dim % 2:
         raise ConfigError(f"embed_dim must be even (sin/cos halves), got {c.embed_dim}")
-    for name in ("critic_steps", "actor_steps"):
-        v = getattr(c, name)
-        if not (isinstance(v, int) and v >= 0):
-            raise ConfigError(f"{name} must be an integer >= 0, got {v!r}")
-    for name in ("expectile", "target_ema"):
-        v = getattr(c, name)
-        if not (0.0 < v < 1.0 or (name == "target_ema" and v == 1.0)):
-            raise ConfigError(f"{name} must lie in (0, 1), got {v!r}")
-    if not 0.0 <= c.discount <= 1.0:
-        raise ConfigError(f"discount must lie in [0, 1], got {c.discount!r}")
-    if not 0.0 <= c.label_dropout < 1.0:
-        raise ConfigError(f"label_dropout must lie in [0, 1), got {c.label_dropout!r}")
-    if not 0.0 < c.beta_min < c.beta_max:
+    if not c.beta_min < c.beta_max:
         raise ConfigError(f"need 0 < beta_min < beta_max, got {c.beta_min!r}, {c.beta_max!r}")
-    _positive("label_scale", c.label_scale)
-    _positive("max_action", c.max_action)
-    _either("critic_pass", c.critic_pass, "packed", "split")
-    _either("mish_backward", c.mish_backward, "autodiff", "recompute")
-    _either("sample_variance", c.sample_variance, "posterior", "beta")
+
+
+_HINTS = typing.get_type_hints(QGDPConfig)

@@ -55,11 +55,15 @@ def read_d4rl_hdf5(path: str) -> dict:
     if not os.path.exists(path):
         raise _d4rl_missing(path)
     out = {}
-    with h5py.File(path, "r") as f:
-        for k in ("observations", "actions", "rewards", "terminals", "timeouts",
-                  "next_observations"):
-            if k in f:
-                out[k] = np.asarray(f[k][()])
+    try:
+        with h5py.File(path, "r") as f:
+            for k in ("observations", "actions", "rewards", "terminals", "timeouts",
+                      "next_observations"):
+                if k in f:
+                    out[k] = np.asarray(f[k][()])
+    except (OSError, KeyError, TypeError) as e:  # h5py's messages do not name the file
+        raise DataError(f"{path}: cannot be read as an HDF5 file ({str(e).splitlines()[0]}); "
+                        "expected a D4RL .hdf5 dataset") from None
     missing = [k for k in ("observations", "actions", "rewards", "terminals") if k not in out]
     if missing:
         raise DataError(f"{path}: not a D4RL dataset (missing {missing})")
@@ -123,8 +127,12 @@ def load_d4rl(path_or_task: str, *, obs_dim: int | None = None,
         path = d4rl_default_path(path_or_task)
     if not os.path.exists(path):
         raise _d4rl_missing(path)
-    arrays, ends = d4rl_transitions(read_d4rl_hdf5(path))
-    return make_dataset(**arrays, obs_dim=obs_dim, action_dim=action_dim), ends
+    raw = read_d4rl_hdf5(path)
+    try:
+        arrays, ends = d4rl_transitions(raw)
+        return make_dataset(**arrays, obs_dim=obs_dim, action_dim=action_dim), ends
+    except (ValueError, TypeError) as e:  # shapes or dtypes off D4RL's schema; DataError too
+        raise DataError(f"{path}: {str(e).splitlines()[0]}") from None
 
 
 # ----------------------------------------------------------------------------- Minari

@@ -31,3 +31,17 @@ def atomic_open(path: str, mode: str = "w"):
     with atomic_path(path) as tmp:
         with open(tmp, mode) as f:
             yield f
+
+
+def writable_dir(path: str) -> bool:
+    """Whether a file can be created in the folder ``path``, found out by creating and removing
+    one: ``os.access(path, os.W_OK)`` answers yes to root for folders where creating a file
+    fails (/sys, read-only or squashed mounts)."""
+    import tempfile
+    try:
+        fd, tmp = tempfile.mkstemp(dir=path, prefix=".write-check-")
+    except OSError:
+        return False
+    os.close(fd)
+    os.remove(tmp)
+    return True

@@ -71,11 +71,34 @@ class MLP(nn.Module):
         return nn.Dense(self.out_dim)(x)
 
 
+@jax.custom_jvp
+def _running_max(v: jax.Array) -> jax.Array:
+    """max(v_1..v_k) along the last axis, with the identity as its derivative."""
+    return jax.lax.cummax(v, axis=v.ndim - 1)
+
+
+@_running_max.defjvp
+def _running_max_jvp(primals, tangents):
+    return _running_max(primals[0]), tangents[0]
+
+
 def monotone_quantiles(raw: jax.Array) -> jax.Array:
-    """Non-crossing quantiles from a raw head (..., N): base + cumsum(softplus(gaps)), so
-    v_1 < v_2 < ... < v_N for every input and every parameter value."""
+    """Non-crossing quantiles from a raw head (..., N): base + cumsum(softplus(gaps)).
+
+    What holds in float32, for every input and parameter value: v_1 <= v_2 <= ... <= v_N
+    (non-decreasing). Strict order holds only while each gap survives rounding: softplus
+    underflows to 0 for very negative raw gaps, and a gap below half an ulp of the running sum
+    vanishes (raw [5, -17] already gives v_1 == v_2). Ties are harmless to the labels, which
+    count the quantiles a Q value strictly exceeds (eq. 12): a Q above a tied value exceeds
+    every copy of it, so the exceeded set stays {0..k-1}, as eq. 13 needs.
+
+    A cumulative sum summed in another order than left to right (as XLA may do for long ones
+    on a GPU) can come out one ulp below its predecessor, so it passes through a running max.
+    That changes no value of a sum that is already non-decreasing, and its derivative is taken
+    as the identity, so values and gradients are those of base + cumsum(softplus(gaps)).
+    """
     base, gaps = raw[..., :1], jax.nn.softplus(raw[..., 1:])
-    return jnp.concatenate([base, base + jnp.cumsum(gaps, axis=-1)], axis=-1)
+    return _running_max(jnp.concatenate([base, base + jnp.cumsum(gaps, axis=-1)], axis=-1))
 
 
 class QuantileMLP(nn.Module):
