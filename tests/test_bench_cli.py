@@ -9,7 +9,7 @@ from experiments import bench
 
 
 @pytest.mark.slow
-def test_bench_times_vmapped_seeds(tmp_path, monkeypatch):
+def test_bench_times_vmapped_seeds(tmp_path, monkeypatch, capsys):
     import jax
 
     out = tmp_path / "b.json"
@@ -38,8 +38,8 @@ def test_bench_times_vmapped_seeds(tmp_path, monkeypatch):
         assert (packed["critic_pass"], split["critic_pass"]) == ("packed", "split")
         ratio = split["critic_hlo"]["step_gflop"] / packed["critic_hlo"]["step_gflop"]
         assert 0.6 < ratio < 0.8, ratio
-    with pytest.raises(Exception, match="critic_pass"):
-        bench.main(["--steps", "2", "--critic-pass", "fused", "--transitions", "64"])
+    assert bench.main(["--steps", "2", "--critic-pass", "fused", "--transitions", "64"]) == 2
+    assert "critic_pass" in capsys.readouterr().err
     # --mish-backward: a record key per setting, the setting inside it, a bad value refused first
     rec = bench.main(["--steps", "2", "--repeats", "1", "--batch", "8", "--transitions", "64",
                       "--variants", "q", "--no-parts", "--seeds", "3", "--critic-pass", "split",
@@ -57,8 +57,8 @@ def test_bench_times_vmapped_seeds(tmp_path, monkeypatch):
             times = [k["us_per_step"] for k in line["top"]]
             assert times == sorted(times, reverse=True) and times[0] > 0
             assert sum(times) <= line["us_per_step"] * (1 + 1e-9)
-    with pytest.raises(Exception, match="mish_backward"):
-        bench.main(["--steps", "2", "--mish-backward", "remat", "--transitions", "64"])
+    assert bench.main(["--steps", "2", "--mish-backward", "remat", "--transitions", "64"]) == 2
+    assert "mish_backward" in capsys.readouterr().err
 
 
 def test_write_json_keeps_the_earlier_file_when_a_write_fails(tmp_path):
