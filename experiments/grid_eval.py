@@ -26,7 +26,7 @@ from experiments.common import ArgumentParser, atomic_open, cli_main, output_dir
 
 def _parser() -> argparse.ArgumentParser:
     p = ArgumentParser(prog="python -m experiments.grid_eval", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", required=True, help="checkpoint directory (qgdp_jax.checkpoint)")
     p.add_argument("--step", type=int, default=None, help="checkpoint step (default: newest)")
     p.add_argument("--task", default=None,

@@ -48,6 +48,14 @@ def root(tmp_path_factory):
     write_d4rl_hdf5(str(r / "not_d4rl.hdf5"), {"obs": np.zeros((4, 2))})
     (r / "bad.json").write_text("{not json")
     (r / "notlist.json").write_text('{"a": 1}')
+    # a run folder whose checkpoint another config made (tiny networks, hopper's dims)
+    import jax
+
+    from qgdp_jax import QGDPConfig, checkpoint, make_agent
+    cfg = QGDPConfig(hidden_dim=8, num_layers=1, num_quantiles=3, diffusion_steps=2)
+    checkpoint.save(str(r / "ckrun" / "checkpoints"), 1,
+                    make_agent(cfg, 11, 3).init(jax.random.key(0)), cfg, obs_dim=11,
+                    action_dim=3, num_seeds=1, extra={"task": "hopper-medium", "seed": 0})
     return r
 
 
@@ -100,6 +108,7 @@ CASES = [
     ("train", TRAIN + ["--run-dir", "{root}/afile"], "existing file"),
     ("train", TRAIN + ["--run-dir", "{root}/afile/sub"], "is a file"),
     ("train", TRAIN + ["--bogus"], "unrecognized arguments"),
+    ("train", TRAIN + ["--run-dir", "{root}/ckrun"], "made with another config"),
     # grid_eval
     ("grid_eval", ["--checkpoint", "{root}/nowhere"], "no checkpoint"),
     ("grid_eval", ["--checkpoint", "{root}/run", "--episodes", "x"], "invalid int"),
@@ -108,6 +117,10 @@ CASES = [
     ("grid_eval", ["--checkpoint", "{root}/run", "--seeds-per-rollout", "0"],
      "--seeds-per-rollout"),
     ("grid_eval", [], "--checkpoint"),
+    ("grid_eval", ["--checkpoint", "{root}/ckrun/checkpoints", "--out", "{root}/afile"],
+     "existing file"),
+    ("grid_eval", ["--checkpoint", "{root}/ckrun/checkpoints", "--task", "walker2d-medium"],
+     "do not match"),
     # datasets
     ("datasets", ["info", "--d4rl", "{root}/nan.hdf5"], "nan.hdf5"),
     ("datasets", ["info"], "info needs"),
