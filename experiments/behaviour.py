@@ -20,9 +20,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.common import (ArgumentParser, UserError, at_least, cli_main, exit_status,
-                                finite_positive, input_file, output_dir, read_json, write_json)
-from qgdp_jax.files import atomic_open
+from experiments.common import (ArgumentParser, UserError, at_least, atomic_open, cli_main,
+                                exit_status, finite_positive, input_file, output_dir, read_json,
+                                write_json)
 from qgdp_jax import envs, sac
 
 

@@ -28,10 +28,9 @@ import sys
 import tarfile
 import time
 
-from experiments.common import (ArgumentParser, UserError, at_least, choice_list, cli_main,
-                                exit_status, finite_positive, output_dir, output_file, read_json,
-                                write_json, write_text)
-from qgdp_jax.files import atomic_open
+from experiments.common import (ArgumentParser, UserError, at_least, atomic_open, choice_list,
+                                cli_main, exit_status, finite_positive, output_dir, output_file,
+                                read_json, write_json, write_text)
 
 LIGHT = ("summary.json", "config.json", "metrics.jsonl", "report.md", "losses.png",
          "grid/grid.json", "grid/heatmap.png", "grid/score_vs_q.png")
