@@ -6,7 +6,8 @@
     python -m experiments.datasets info --minari mujoco/hopper/medium-v0
 
 TASK is ENV-KIND, ENV in {hopper, walker2d, halfcheetah}, KIND in {random, medium,
-medium-replay, medium-expert, expert}. Datasets are cached under $QGDP_DATA_DIR
+medium-replay, medium-expert, expert}, or an AntMaze task (antmaze-umaze, antmaze-umaze-diverse,
+antmaze-{medium,large}-{play,diverse}; see docs/antmaze.md). Datasets are cached under $QGDP_DATA_DIR
 (default ~/.cache/qgdp_jax). Errors print one line and exit with status 2.
 """
 
@@ -47,6 +48,7 @@ D4RL_COUNTS = {
     "medium-expert": ("2M", "-"),
     "medium-replay": {"halfcheetah": ("202k", "202"), "hopper": ("-", "2041"),
                       "walker2d": ("-", "1093")},
+    "antmaze": ("1M", "1000"),   # 999 episodes of 1001 steps and a 1-step one
 }
 
 
@@ -58,9 +60,12 @@ def report(stats_json: str) -> str:
            "(complete) | min | max | normalized | build s | D4RL transitions | D4RL episodes |",
            "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
-        env, kind = envs.parse_task(r["task"])
-        d = D4RL_COUNTS[kind]
-        d = d[env] if isinstance(d, dict) else d
+        if r["task"].startswith("antmaze-"):
+            env, kind, d = "antmaze", "antmaze", D4RL_COUNTS["antmaze"]
+        else:
+            env, kind = envs.parse_task(r["task"])
+            d = D4RL_COUNTS[kind]
+            d = d[env] if isinstance(d, dict) else d
         ns = "-" if r.get("normalized_score") is None else f"{r['normalized_score']:.1f}"
         bs = r.get("build_seconds")
         bs = "-" if bs is None else ("concat" if kind == "medium-expert" else f"{bs:.0f}")

@@ -41,7 +41,7 @@ from importlib import resources
 
 import numpy as np
 
-from qgdp_jax import envs
+from qgdp_jax import antmaze, antmaze_data, envs
 from qgdp_jax.data import DataError, Dataset, episode_returns, make_dataset
 from qgdp_jax.files import atomic_open, atomic_path
 
@@ -66,6 +66,8 @@ def default_num_envs() -> int:
 
 
 def dataset_path(task: str, seed: int = 0, root: str | None = None) -> str:
+    if antmaze.is_task(task):
+        return antmaze_data.dataset_path(task, seed, root)
     env, kind = envs.parse_task(task)
     return os.path.join(data_dir(root), f"{env}-{kind}-seed{seed}.hdf5")
 
@@ -215,6 +217,9 @@ def build(task: str, seed: int = 0, root: str | None = None, *, force: bool = Fa
     """Generate ``task`` into the cache (unless present) and return its path."""
     import jax
 
+    if antmaze.is_task(task):   # AntMaze: its own protocol (antmaze_data)
+        return antmaze_data.build(task, seed, root, force=force, transitions=transitions,
+                                  num_envs=num_envs, assets=assets, verbose=verbose)
     env_name, kind = envs.parse_task(task)
     path = dataset_path(task, seed, root)
     if os.path.exists(path) and os.path.exists(path + ".sha256") and not force:
@@ -288,6 +293,10 @@ def load_arrays(task: str, seed: int = 0, root: str | None = None, *, build_miss
                 verbose: bool = False, **build_kw) -> dict:
     """Raw D4RL-schema arrays of a generated task (built on first use), sha256-checked."""
     from qgdp_jax.d4rl_io import DatasetNotFoundError, read_d4rl_hdf5
+    if antmaze.is_task(task):
+        return antmaze_data.load_arrays(task, seed, root, build_missing=build_missing,
+                                        verbose=verbose, **{k: v for k, v in build_kw.items()
+                                                            if k != "episode_length"})
     path = dataset_path(task, seed, root)
     if not os.path.exists(path):
         if not build_missing:
@@ -324,6 +333,8 @@ def load(task: str, seed: int = 0, root: str | None = None, **kw) -> tuple[Datas
 def from_arrays(task: str, raw: dict) -> tuple[Dataset, np.ndarray]:
     """``(Dataset, episode_ends)`` of raw D4RL-schema arrays of ``task`` (``load_arrays``)."""
     from qgdp_jax.d4rl_io import d4rl_transitions
+    if antmaze.is_task(task):
+        return antmaze_data.from_arrays(task, raw)
     arrays, ends = d4rl_transitions(raw)
     env_name, _ = envs.parse_task(task)
     spec = envs.env_spec(env_name)
@@ -335,7 +346,10 @@ def stats(task: str, raw: dict, episode_length: int = envs.EPISODE_LENGTH) -> di
 
     ``episodes``/``*_return`` count every episode, including the unfinished one that ends each
     parallel stream; ``complete_*`` only episodes that terminated or ran the full
-    ``episode_length``; the normalized score uses the complete ones."""
+    ``episode_length``; the normalized score uses the complete ones. AntMaze tasks:
+    ``antmaze_data.stats``."""
+    if antmaze.is_task(task):
+        return antmaze_data.stats(task, raw)
     env_name, _ = envs.parse_task(task)
     term = np.asarray(raw["terminals"], bool)
     ends = term | np.asarray(raw["timeouts"], bool)
