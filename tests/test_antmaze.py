@@ -25,7 +25,9 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FAST_XLA = "--xla_backend_optimization_level=1 --xla_llvm_disable_expensive_passes=true"
 PHYS_STEPS = 6
 PHYS_EPISODE = 3
-QPOS_TOL = 1e-4       # |qpos_mjx - qpos_c| over PHYS_STEPS steps, float64, ant against a wall
+QPOS_TOL = 2e-3       # |qpos_mjx - qpos_c| over PHYS_STEPS steps, float64, ant against a wall
+# (measured: up to 1e-3 from the first step, where a foot hits the wall: MJX's capsule-box
+# collider is not C's; the same rollout without the walls moves the ant by > 0.1)
 
 
 # ------------------------------------------------------------------------------ geometry
@@ -202,24 +204,31 @@ def _physics(out):
     s = reset_to(jax.random.PRNGKey(1), jnp.array([0.0, -1.2]), jnp.array([0.0, 8.0]))
     m = antmaze.mj_model("umaze")
     d = mujoco.MjData(m)
-    d.qpos[:] = np.asarray(s.pipeline_state.qpos)
-    d.qvel[:] = np.asarray(s.pipeline_state.qvel)
-    mujoco.mj_forward(m, d)
+    bare = antmaze.mj_model(None)
+    d0 = mujoco.MjData(bare)     # C MuJoCo without the walls: what the walls change
+    for dd, mm in ((d, m), (d0, bare)):
+        dd.qpos[:] = np.asarray(s.pipeline_state.qpos)
+        dd.qvel[:] = np.asarray(s.pipeline_state.qvel)
+        mujoco.mj_forward(mm, dd)
     walls = {g for g in range(m.ngeom)
              if mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g).startswith("block_")}
     rng = np.random.default_rng(0)
-    errs, wall_contacts, obs_err, flags = [], 0, [], []
+    errs, wall_contacts, obs_err, flags, wall_effect = [], 0, [], [], []
     for _ in range(PHYS_STEPS):
         a = rng.uniform(-1, 1, 8)
         s = step(s, jnp.asarray(a))
         classic_rk4_step(m, d, a, antmaze.FRAME_SKIP)
+        classic_rk4_step(bare, d0, a, antmaze.FRAME_SKIP)
+        wall_effect.append(float(np.abs(d.qpos - d0.qpos).max()))
         errs.append(float(np.abs(np.asarray(s.pipeline_state.qpos) - d.qpos).max()))
         wall_contacts += sum(int(d.contact[i].geom1 in walls or d.contact[i].geom2 in walls)
                              for i in range(d.ncon))
-        obs_err.append(float(np.abs(np.asarray(s.obs) - np.r_[d.qpos[:15], d.qvel[:14]]).max()))
+        ps = s.pipeline_state
+        obs_err.append(float(np.abs(np.asarray(s.obs) - np.r_[np.asarray(ps.qpos)[:15],
+                                                               np.asarray(ps.qvel)[:14]]).max()))
         flags.append([float(s.reward), float(s.info["terminal"]), float(s.info["truncation"]),
                       float(s.done)])
-    res.update(qpos_err=errs, wall_contacts=wall_contacts, obs_err=obs_err, flags=flags,
+    res.update(qpos_err=errs, wall_contacts=wall_contacts, wall_effect=wall_effect, obs_err=obs_err, flags=flags,
                obs_shape=list(s.obs.shape))
     # goal reward and termination: a goal at the torso vs one 0.8 away
     s = reset_to(jax.random.PRNGKey(2), jnp.array([0.0, 8.0]), jnp.array([0.0, 8.0]))
@@ -258,10 +267,30 @@ def _dataset(out, tmp):
     ds, ends = datasets.from_arrays(task, raw)
     import h5py
     with h5py.File(path, "r") as f:
-        goal = np.asarray(f.attrs["eval_goal"]).tolist()
+        goal = [float(f.attrs["eval_goal_x"]), float(f.attrs["eval_goal_y"])]
     res = dict(sha_equal=sha1 == sha2, goal=goal, info=info, ds_size=int(ds.size),
                ends=np.asarray(ends).tolist(), relabel_goal=antmaze_data.relabel_goal(task, 0)
                .tolist(), **{k: np.asarray(v).tolist() for k, v in raw.items()})
+    # the directional task: 4 steps, a new direction every 2
+    denv = antmaze.make_direction_env(antmaze.DirectionConfig(resample_every=2,
+                                                              episode_length=3))
+    dstep = jax.jit(denv.step)
+    st = jax.jit(denv.reset)(jax.random.PRNGKey(5))
+    rows = []
+    rng = np.random.default_rng(1)
+    for _ in range(4):
+        a = rng.uniform(-1, 1, 8).astype(np.float32)
+        st2 = dstep(st, a)
+        q0, q1 = np.asarray(st.pipeline_state.qpos), np.asarray(st2.pipeline_state.qpos)
+        rows.append(dict(obs=np.asarray(st.obs).tolist(), qpos=q0.tolist(),
+                         qvel=np.asarray(st.pipeline_state.qvel).tolist(),
+                         direction=np.asarray(st.info["direction"]).tolist(),
+                         next_direction=np.asarray(st2.info["direction"]).tolist(),
+                         next_qpos=q1.tolist(), action=a.tolist(), reward=float(st2.reward),
+                         terminal=float(st2.info["terminal"]),
+                         truncation=float(st2.info["truncation"])))
+        st = st2
+    res["direction"] = rows
     with open(out, "w") as f:
         json.dump(res, f)
 
@@ -289,14 +318,15 @@ def workers(tmp_path_factory):
 
 def test_mjx_rollout_matches_c_mujoco_against_a_wall(workers):
     r = workers["physics"]
-    assert r["wall_contacts"] > 0          # the rollout does touch the wall
+    assert r["wall_contacts"] > 0          # the rollout does touch the wall ...
+    assert max(r["wall_effect"]) > 50 * QPOS_TOL   # ... and the wall changes its motion
     assert max(r["qpos_err"]) < QPOS_TOL, r["qpos_err"]
 
 
 def test_observation_layout_goal_reward_termination_and_time_limit(workers):
     r = workers["physics"]
     assert r["obs_shape"] == [29]
-    assert max(r["obs_err"]) < QPOS_TOL          # obs = qpos[:15] + qvel[:14]
+    assert max(r["obs_err"]) == 0                # obs = qpos[:15] + qvel[:14]
     # goal far away: no reward; time limit at 3 steps (truncation, not terminal)
     assert r["flags"] == [[0, 0, 0, 0], [0, 0, 0, 0], [0, 0, 1, 1], [0, 0, 1, 1],
                           [0, 0, 1, 1], [0, 0, 1, 1]]
@@ -335,6 +365,24 @@ def test_dataset_protocol_reduced(workers):
     assert r["sha_equal"]                       # same seed, same bytes
     assert r["info"]["transitions"] == 10 and r["info"]["episodes"] == 2
     assert r["ds_size"] == 10 and r["ends"][5] and r["ends"][9]
+
+
+def test_direction_task(workers):
+    rows = workers["dataset"]["direction"]
+    for k, r in enumerate(rows):
+        d = np.array(r["direction"])
+        assert abs(np.linalg.norm(d) - 1) < 1e-5
+        # obs = qpos[2:15] + qvel[:14] + 10 * direction
+        np.testing.assert_allclose(r["obs"], np.r_[r["qpos"][2:15], r["qvel"][:14], 10 * d],
+                                   atol=1e-5)
+        vel = (np.array(r["next_qpos"][:2]) - np.array(r["qpos"][:2])) / 0.1
+        healthy = 0.2 <= r["next_qpos"][2] <= 1.0
+        want = vel @ d + 1.0 * healthy - 0.1 * np.sum(np.square(r["action"]))
+        assert abs(r["reward"] - want) < 1e-4
+        assert r["terminal"] == float(not healthy)
+        same = np.allclose(r["next_direction"], d)
+        assert same == (k % 2 == 0)     # redrawn after steps 2 and 4
+    assert [r["truncation"] for r in rows] == [0, 0, 1, 1]
 
 
 if __name__ == "__main__":   # worker processes of the ``workers`` fixture

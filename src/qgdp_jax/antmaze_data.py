@@ -11,7 +11,8 @@ D4RL's ``scripts/generation/generate_ant_maze_datasets.py`` and ``relabel_antmaz
 * action: the BFS waypoint controller (``antmaze.make_controller``, a tanh-Gaussian sample of
   the expert as D4RL's exploration policy) plus N(0, 0.2^2), clipped to [-1, 1];
 * relabelling: reward = terminal = 1 where the next observation's (x, y) is within 0.5 of the
-  task's evaluation goal, one noisy draw of it per dataset (``eval_goal`` attribute), as D4RL
+  task's evaluation goal, one noisy draw of it per dataset (attributes ``eval_goal_x``,
+  ``eval_goal_y``), as D4RL
   relabelled against its v0 env's goal.
 
 ``transitions`` (1M) rows: ``ceil(transitions / 1001)`` episodes, the last one cut short (D4RL:
@@ -185,7 +186,7 @@ def build(task: str, seed: int = 0, root: str | None = None, *, force: bool = Fa
     arrays["infos/goal"] = arrays.pop("goals")
     _write(path, arrays, dict(task=t.name, seed=seed, artefact_sha256=expert["sha256"],
                               episode_steps=episode_steps, transitions=transitions,
-                              eval_goal=goal, action_noise=ACTION_NOISE,
+                              eval_goal_x=float(goal[0]), eval_goal_y=float(goal[1]), action_noise=ACTION_NOISE,
                               max_geom_pairs=-1 if max_geom_pairs is None else max_geom_pairs,
                               generator_version=GENERATOR_VERSION,
                               seconds=round(time.time() - t0, 2),
