@@ -26,8 +26,8 @@ FAST_XLA = "--xla_backend_optimization_level=1 --xla_llvm_disable_expensive_pass
 PHYS_STEPS = 6
 PHYS_EPISODE = 3
 QPOS_TOL = 2e-3       # |qpos_mjx - qpos_c| over PHYS_STEPS steps, float64, ant against a wall
-# (measured: up to 1e-3 from the first step, where a foot hits the wall: MJX's capsule-box
-# collider is not C's; the same rollout without the walls moves the ant by > 0.1)
+# (MJX's capsule-box collider is not C's: the rollout differs from the first step, where a
+# foot hits the wall, by far less than the wall changes it)
 
 
 # ------------------------------------------------------------------------------ geometry

@@ -148,13 +148,18 @@ def relabel(raw: dict, goal, episode_steps: int = EPISODE_STEPS) -> dict:
     return out
 
 
-def relabel_goal(task: str, seed: int):
-    """The dataset's evaluation goal: one draw of D4RL's noisy goal from the seed."""
+def _task_key(task: str, seed: int):
     import jax
-    key = jax.random.fold_in(jax.random.PRNGKey(seed), 1 + antmaze.TASK_NAMES.index(
-        antmaze.get_task(task).name))
-    return np.asarray(jax.device_get(antmaze.eval_goal(task, jax.random.fold_in(key, 7))),
-                      np.float64)
+    return jax.random.fold_in(jax.random.PRNGKey(seed),
+                              1 + antmaze.TASK_NAMES.index(antmaze.get_task(task).name))
+
+
+def relabel_goal(task: str, seed: int):
+    """The dataset's evaluation goal: one draw of D4RL's noisy goal from the seed (a key apart
+    from the episodes' ones)."""
+    import jax
+    key = jax.random.fold_in(_task_key(task, seed), 1)
+    return np.asarray(jax.device_get(antmaze.eval_goal(task, key)), np.float64)
 
 
 def build(task: str, seed: int = 0, root: str | None = None, *, force: bool = False,
@@ -171,7 +176,7 @@ def build(task: str, seed: int = 0, root: str | None = None, *, force: bool = Fa
         return path
     num_envs = default_num_envs() if num_envs is None else int(num_envs)
     expert = antmaze.load_expert(assets)
-    key = jax.random.fold_in(jax.random.PRNGKey(seed), 1 + antmaze.TASK_NAMES.index(t.name))
+    key = jax.random.fold_in(_task_key(t.name, seed), 0)   # episode e: fold_in(key, e)
     t0 = time.time()
 
     def progress(done):
