@@ -4,7 +4,9 @@
     python -m experiments.antmaze_expert evaluate --out DIR [--mazes umaze medium large]
         [--episodes 100] [--noise 0.0] [--assets DIR]
 
-``train`` runs ``sac.make_sac`` on ``antmaze.AntDirectionEnv`` for ``--wall-seconds`` and
+``train`` runs ``sac.make_sac`` on ``antmaze.AntDirectionEnv`` for ``--wall-seconds`` (the
+first chunk's compilation included; a final 1000-step evaluation of the deterministic policy
+follows) and
 writes DIR/ant_expert.npz (float16 actor, the artefact ``antmaze.load_expert`` reads),
 DIR/ant_expert.json (curve, settings, device, timings) and DIR/ant_expert_state.npz (networks,
 optimizers, temperature, env-step count: ``--resume`` continues from it; the replay buffer is
@@ -59,8 +61,9 @@ def _load_state(path: str, ts):
     n = treedef.num_leaves
     names = sorted(k for k in z.files if k.startswith("leaf_"))
     if len(names) != n:
-        raise SystemExit(f"error: {path} holds {len(names)} arrays, this run needs {n} "
-                         f"(other --hidden?)")
+        from qgdp_jax.data import DataError
+        raise DataError(f"{path} holds {len(names)} arrays, this run needs {n} "
+                        f"(other --hidden?)")
     p = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(z[k]) for k in names])
     ts = ts._replace(actor=p[0], critic=p[1], target=p[2], log_alpha=p[3], actor_opt=p[4],
                      critic_opt=p[5], alpha_opt=p[6], env_steps=p[7])
@@ -80,6 +83,10 @@ def _save_artefact(out: str, ts, hidden, result: dict) -> None:
 def train(a) -> dict:
     import jax
     from qgdp_jax import antmaze, sac
+    from qgdp_jax.data import DataError
+    state_path = os.path.join(a.out, "ant_expert_state.npz")
+    if a.resume and not os.path.exists(state_path):
+        raise DataError(f"--resume but no {state_path}")
     os.makedirs(a.out, exist_ok=True)
     dcfg = antmaze.DirectionConfig(resample_every=a.resample_every,
                                    ctrl_cost_weight=a.ctrl_cost, healthy_reward=a.healthy_reward)
@@ -89,12 +96,9 @@ def train(a) -> dict:
                         warmup_steps=a.warmup_steps, lr=a.lr, hidden=tuple(a.hidden))
     init, train_chunk, actor = sac.make_sac(env, antmaze.OBS_DIM, antmaze.ACTION_DIM, cfg)
     key = jax.random.PRNGKey(a.seed)
-    state_path = os.path.join(a.out, "ant_expert_state.npz")
     curve, wall_before = [], 0.0
     ts = init(jax.random.fold_in(key, 0))
     if a.resume:
-        if not os.path.exists(state_path):
-            raise SystemExit(f"error: --resume but no {state_path}")
         ts, meta = _load_state(state_path, ts)
         curve, wall_before = meta["curve"], meta["train_wall_s"]
         # a fresh key stream per resume (the buffer restarts empty anyway)
@@ -146,8 +150,8 @@ def controller_success(maze: str, episodes: int, noise: float, seed: int,
     import jax.numpy as jnp
     from qgdp_jax import antmaze
     task = MAZE_TASK[maze]
-    env = antmaze.make_antmaze_env(task)
     expert = antmaze.load_expert(assets)
+    env = antmaze.make_antmaze_env(task)
     act = antmaze.make_controller(maze, expert["hidden"], deterministic=True)
     n_steps = env.episode_length
 

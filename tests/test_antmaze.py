@@ -190,6 +190,18 @@ def test_relabel_and_stats_constructed():
     assert antmaze_data._chunk_len(1001) == 91
 
 
+def test_expert_cli_bad_input_exits_2(tmp_path, capsys):
+    from experiments import antmaze_expert
+    out = str(tmp_path)
+    assert antmaze_expert.main(["evaluate", "--out", out, "--episodes", "0"]) == 2
+    assert antmaze_expert.main(["evaluate", "--out", out, "--assets", out]) == 2
+    assert antmaze_expert.main(["train", "--out", out, "--resume"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 3 and all(e.startswith("error: ") for e in err)
+    assert "no AntMaze expert" in err[1] and "--resume but no" in err[2]
+    assert os.listdir(out) == []
+
+
 # ------------------------------------------------------------------------------ MJX workers
 
 def _physics(out):
