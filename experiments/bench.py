@@ -1,13 +1,15 @@
 """Benchmark: ms per critic-phase step and per actor step at batch 2560, inside a lax.scan of
 >= 1000 steps, compile excluded (the first call compiles; the timed calls reuse it).
 
-    python -m experiments.bench [--steps 1000] [--repeats 3] [--seeds 1,3]
-        [--critic-pass packed,split] [--mish-backward autodiff,recompute] [--trace]
-        [--out docs/results/bench.json]
+    python -m experiments.bench [--steps 1000] [--repeats 3] [--seeds 1,3,5,8]
+        [--critic-pass packed,split] [--mish-backward autodiff,recompute]
+        [--seed-batching vmap,fold] [--trace] [--out docs/results/bench.json]
 
 Besides the full steps it times parts (batch sampling alone, a step on a fixed batch, the
 label pass over the dataset) so that it is visible where the time goes. Synthetic data with
-walker2d's dims (obs 17, action 6), 1M transitions, device-resident.
+walker2d's dims (obs 17, action 6), 1M transitions, device-resident. Beside each time: the
+step's kernels and dots in the compiled HLO, its FLOPs and bytes by XLA's cost analysis, and
+the achieved TFLOP/s with its share of the card's peak (``PEAKS``; H100 SXM and H200).
 """
 
 from __future__ import annotations
@@ -87,26 +89,83 @@ def _kernel_profile(run, steps: int, top: int = 12) -> dict | None:
     return out
 
 
+# Peak rates of the cards the benchmark runs on, TFLOP/s dense (no structured sparsity) and
+# TB/s. Source: NVIDIA's H100 Tensor Core GPU datasheet, H100 SXM column (FP32 67, TF32 Tensor
+# Core 989, BF16 Tensor Core 1,979 TFLOP/s, the tensor-core figures "with sparsity", i.e. twice
+# the dense rate; HBM3 3.35 TB/s), and NVIDIA's H200 datasheet (the same FP32 / TF32 / BF16
+# figures, HBM3e 4.8 TB/s). jax's default matmul precision runs float32 dots as TF32 on these
+# cards, so "tf32" is the peak that applies to the steps as they are.
+PEAKS = {
+    "H100": {"fp32_tflops": 67.0, "tf32_tflops": 494.5, "bf16_tflops": 989.5, "hbm_tbps": 3.35},
+    "H200": {"fp32_tflops": 67.0, "tf32_tflops": 494.5, "bf16_tflops": 989.5, "hbm_tbps": 4.8},
+}
+
+
+def card_peaks(device_kind: str) -> dict | None:
+    """The PEAKS entry of a device kind (e.g. "NVIDIA H100 80GB HBM3"), None for other devices.
+    (An H100 PCIe or NVL card has lower peaks; kinds naming them get none.)"""
+    if "PCIe" in device_kind or "NVL" in device_kind:
+        return None
+    for name, peaks in PEAKS.items():
+        if name in device_kind:
+            return dict(peaks, card=name)
+    return None
+
+
 def _kernel_counts(jitted, *args) -> dict:
     """Rough launch count of one compiled program: fusions and library calls (gemms) in its
-    optimized HLO. A step that is launch-bound costs about (count x launch overhead). Also
-    XLA's cost analysis of it, which counts a while loop's body once, so for a scan of steps it
-    estimates one step: GFLOP and GB read + written (a bandwidth-bound step costs about
-    GB / the card's bandwidth)."""
-    compiled = jitted.lower(*args).compile()
+    optimized HLO, and its dot ops (``dots``; ``dot_batch_axes``: how many of them have 0, 1, 2
+    batch axes). A step that is launch-bound costs about (count x launch overhead). Also XLA's
+    cost analysis, which counts a while loop's body once, so for a scan of steps it estimates
+    one step: GFLOP and GB read + written of the compiled program (``step_gflop``,
+    ``step_gbytes``; a GPU's count leaves out its library gemm calls) and of the program as
+    lowered, before any backend pass (``step_gflop_hlo``, ``step_gbytes_hlo``: every dot
+    counted on every backend, bytes as if nothing were fused, so an upper bound)."""
+    import re
+    lowered = jitted.lower(*args)
+    compiled = lowered.compile()
     text = compiled.as_text() or ""
+    dots = [line for line in text.splitlines() if re.search(r"\bdot\(", line)]
+    axes = {}
+    for line in dots:
+        m = re.search(r"lhs_batch_dims=\{([\d,]*)\}", line)
+        n = len(m.group(1).split(",")) if m and m.group(1) else 0
+        axes[str(n)] = axes.get(str(n), 0) + 1
     out = {"fusions": text.count(" fusion("), "gemm_calls": text.count("custom_call_target=\"__cublas"),
-           "while_loops": text.count(" while(")}
-    try:
-        ca = compiled.cost_analysis()
-        ca = ca[0] if isinstance(ca, (list, tuple)) else ca
-        out.update(step_gflop=ca["flops"] / 1e9, step_gbytes=ca["bytes accessed"] / 1e9)
-    except Exception:  # not every backend reports a cost analysis
-        pass
+           "while_loops": text.count(" while("), "dots": len(dots),
+           "dot_batch_axes": dict(sorted(axes.items()))}
+    for tag, stage in (("", compiled), ("_hlo", lowered)):
+        try:
+            ca = stage.cost_analysis()
+            ca = ca[0] if isinstance(ca, (list, tuple)) else ca
+            out[f"step_gflop{tag}"] = ca["flops"] / 1e9
+            out[f"step_gbytes{tag}"] = ca["bytes accessed"] / 1e9
+        except Exception:  # not every backend reports a cost analysis
+            pass
     return out
 
 
+def _floor(res: dict, peaks: dict | None) -> None:
+    """Achieved rates beside the step times: TFLOP/s from the lowered program's FLOPs per step
+    (``step_gflop_hlo`` / ms), and with known ``peaks`` their share of the card's TF32, BF16 and
+    FP32 peaks and the compiled program's GB per step against its memory bandwidth (the share
+    the step would need if it moved those bytes at the peak rate)."""
+    for phase in ("critic", "actor"):
+        hlo, ms = res.get(f"{phase}_hlo", {}), res.get(f"{phase}_step_ms")
+        if not ms or "step_gflop_hlo" not in hlo:
+            continue
+        tflops = hlo["step_gflop_hlo"] / ms  # GFLOP / ms = TFLOP/s
+        f = {"tflops": tflops}
+        if peaks:
+            f.update({f"share_of_{k.replace('_tflops', '')}_peak": tflops / v
+                      for k, v in peaks.items() if k.endswith("_tflops")})
+            if "step_gbytes" in hlo:  # GB / (TB/s) = ms at peak bandwidth
+                f["ms_at_peak_bandwidth"] = hlo["step_gbytes"] / peaks["hbm_tbps"]
+        res[f"{phase}_floor"] = f
+
+
 def _finish(res, cfg, record, name):
+    _floor(res, record.get("peaks"))
     res["projected_paper_profile_s"] = (res["critic_step_ms"] * cfg.critic_steps
                                         + res["actor_step_ms"] * cfg.actor_steps) / 1e3
     record["results"][name] = res
@@ -118,19 +177,22 @@ def _name(cfg, n_seeds=1) -> str:
     return (f"{cfg.variant}_unroll{cfg.scan_unroll}"
             + ("" if cfg.critic_pass == "packed" else f"_{cfg.critic_pass}")
             + ("" if cfg.mish_backward == "autodiff" else f"_{cfg.mish_backward}")
-            + (f"_seeds{n_seeds}" if n_seeds > 1 else ""))
+            + (f"_seeds{n_seeds}" if n_seeds > 1 else "")
+            + ("_fold" if n_seeds > 1 and cfg.seed_batching == "fold" else ""))
 
 
 def _settings(cfg) -> dict:
     """The timed configuration's settings, at the head of its record."""
     return {"num_quantiles": cfg.num_quantiles, "scan_unroll": cfg.scan_unroll,
-            "critic_pass": cfg.critic_pass, "mish_backward": cfg.mish_backward}
+            "critic_pass": cfg.critic_pass, "mish_backward": cfg.mish_backward,
+            "seed_batching": cfg.seed_batching}
 
 
 def _bench_seeds(args, ds, obs_dim, act_dim, cfg, n_seeds, record) -> None:
-    """The full critic-phase and actor steps vmapped over ``n_seeds`` seeds: the very phase
-    functions ``training.train_seeds`` runs (``training.phase_fns``), so the benchmark times what
-    a run does. ms per vmapped step and per seed-step, into ``record``."""
+    """The full critic-phase and actor steps of ``n_seeds`` seeds in one program (vmapped or
+    folded, ``cfg.seed_batching``): the very phase functions ``training.train_seeds`` runs
+    (``training.phase_fns``), so the benchmark times what a run does. ms per step and per
+    seed-step, into ``record``."""
     from qgdp_jax.training import phase_fns
     fns = phase_fns(cfg, obs_dim, act_dim)
     seed_keys = jax.random.split(jax.random.key(0), n_seeds)
@@ -179,6 +241,9 @@ def main(argv=None):
     p.add_argument("--mish-backward", default="autodiff",
                    help="comma-separated QGDPConfig.mish_backward values to time "
                         "(autodiff, recompute)")
+    p.add_argument("--seed-batching", default="vmap",
+                   help="comma-separated QGDPConfig.seed_batching values to time for seed "
+                        "counts > 1 (vmap, fold)")
     p.add_argument("--trace", action="store_true",
                    help="also profile one run of each vmapped-seeds scan (jax.profiler) and "
                         "record its kernels' time per step (critic_kernels, actor_kernels)")
@@ -208,13 +273,19 @@ def main(argv=None):
         # names them, as grid.json does
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "command": "python -m experiments.bench " + " ".join(argv or os.sys.argv[1:]),
+        "peaks": card_peaks(getattr(dev, "device_kind", "")),
     }
     # every configuration to time, built first, so that a bad value fails before anything runs
     cfgs = [QGDPConfig(variant=v, batch_size=args.batch, scan_unroll=int(u), critic_pass=cp,
                        mish_backward=mb)
             for v in args.variants.split(",") for u in args.unroll.split(",")
             for cp in args.critic_pass.split(",") for mb in args.mish_backward.split(",")]
-    one_seed = "1" in args.seeds.split(",")  # else only vmapped seed counts were asked for
+    seed_counts = [int(k) for k in args.seeds.split(",")]
+    if min(seed_counts) < 1:
+        raise ValueError(f"--seeds wants seed counts >= 1, got {args.seeds!r}")
+    batchings = [cfg.replace(seed_batching=sb) for sb in args.seed_batching.split(",")
+                 for cfg in cfgs]  # (validated here too, before anything runs)
+    one_seed = 1 in seed_counts  # else only several-seed counts were asked for
     for cfg in (cfgs if one_seed else []):
         agent = make_agent(cfg, obs_dim, act_dim)
         state = agent.init(jax.random.key(0))
@@ -274,8 +345,8 @@ def main(argv=None):
         _, best, _ = _timeit(jax.jit(fixed_actor), state, key, repeats=args.repeats)
         res["actor_step_fixed_batch_ms"] = 1e3 * best / steps
         _finish(res, cfg, record, _name(cfg))
-    for cfg in cfgs:
-        for n_seeds in [int(k) for k in args.seeds.split(",") if int(k) > 1]:
+    for cfg in batchings:
+        for n_seeds in [k for k in seed_counts if k > 1]:
             _bench_seeds(args, ds, obs_dim, act_dim, cfg, n_seeds, record)
     if args.out:
         write_json(args.out, record)

@@ -32,7 +32,8 @@ from qgdp_jax import diffusion, labels, quantile, sampler
 from qgdp_jax.config import QGDPConfig
 from qgdp_jax.data import Dataset, sample_indices, take
 from qgdp_jax.networks import (MLP, EpsNet, apply_ensemble, apply_members, critic_input,
-                               init_ensemble, monotone_quantiles, stack_trees)
+                               eps_members, fold_members, init_ensemble, mlp_members,
+                               monotone_quantiles, stack_trees, unfold_members)
 
 NUM_Q = 2  # two Q networks, min over their targets (IQL)
 # Member indices of the packed critic stack.
@@ -94,6 +95,18 @@ def make_networks(cfg: QGDPConfig, action_dim: int) -> Networks:
                     eps=EpsNet(action_dim, h, l, cfg.embed_dim, cfg.label_scale, rm))
 
 
+class SeedSteps(NamedTuple):
+    """The agent's steps and scans for S seeds at once, the seed axis folded into the networks'
+    member axis (``QGDPConfig.seed_batching="fold"``): the same signatures as the one-seed
+    functions, with a leading seed axis on the state, the keys and the counts (the dataset is
+    shared). Equal to ``jax.vmap`` of the one-seed functions up to float rounding."""
+
+    critic_step: Callable
+    actor_step: Callable
+    critic_scan: Callable
+    actor_scan: Callable
+
+
 class Agent(NamedTuple):
     """Pure functions bound to one config and one (obs_dim, action_dim)."""
 
@@ -114,6 +127,7 @@ class Agent(NamedTuple):
     quantiles: Callable
     eps: Callable
     sample: Callable
+    seeds: SeedSteps
 
 
 def make_agent(cfg: QGDPConfig, obs_dim: int, action_dim: int) -> Agent:
@@ -177,24 +191,36 @@ def _make_agent(cfg: QGDPConfig, obs_dim: int, action_dim: int) -> Agent:
         return nets.eps.apply({"params": eps_params}, a_t, t, label, is_null, s)
 
     # ---- critic phase -----------------------------------------------------------------
-    def critic_loss(params, target_q, batch: Dataset):
+    # A critic step is: member groups (stacked params and inputs) -> their forward passes ->
+    # losses. The three parts are separate so that several seeds' steps (make_seed_steps) can
+    # run the middle one with the seed axis folded into the member axis; one seed composes them
+    # in ``critic_loss``, exactly as before.
+    frozen = jax.lax.stop_gradient
+
+    def critic_groups(params, target_q, batch: Dataset):
+        """[(stacked params (E, ...), inputs (E, B, obs+act))]: one group of 7 members
+        ("packed"), or the 4 trainable ones and the 3 frozen ones ("split")."""
         sa = critic_input(batch.observations, batch.actions)
         s0 = zeros_a(batch.observations)
         s0_next = zeros_a(batch.next_observations)
-        frozen = jax.lax.stop_gradient
         # members: Q_1, Q_2, V, Z (trainable) | target Q_1, Q_2, V on s' (frozen)
         v_copy = frozen(members(params, slice(V_MEMBER, V_MEMBER + 1)))
         if cfg.critic_pass == "packed":  # (7, B, N) in one pass
             # kept exactly as the recorded runs compiled it: building the same stack another way
             # (e.g. concatenating the two groups) changed float rounding under the seeds' vmap
-            stack = stack_trees([params, frozen(target_q), v_copy])
-            inputs = jnp.stack([sa, sa, s0, s0, sa, sa, s0_next])
-            out = apply_members(nets.critic, stack, inputs)
+            return [(stack_trees([params, frozen(target_q), v_copy]),
+                     jnp.stack([sa, sa, s0, s0, sa, sa, s0_next]))]
+        # (4, B, N) with gradients, (3, B, N) forward only: no backward of frozen members
+        return [(params, jnp.stack([sa, sa, s0, s0])),
+                (stack_trees([frozen(target_q), v_copy]), jnp.stack([sa, sa, s0_next]))]
+
+    def critic_losses(outs, batch: Dataset):
+        """Eqs. 7, 9, 10 from the groups' outputs [(E, B, N)]: (total loss, metrics)."""
+        if cfg.critic_pass == "packed":
+            out = outs[0]
             out_frozen = frozen(out[NUM_CRITIC_MEMBERS:])
-        else:  # (4, B, N) with gradients, (3, B, N) forward only: no backward of frozen members
-            out = apply_members(nets.critic, params, jnp.stack([sa, sa, s0, s0]))
-            out_frozen = frozen(apply_members(nets.critic, stack_trees([frozen(target_q), v_copy]),
-                                              jnp.stack([sa, sa, s0_next])))
+        else:
+            out, out_frozen = outs[0], frozen(outs[1])
         q = out[Q_MEMBERS, :, 0]
         v = out[V_MEMBER, :, 0]
         z = monotone_quantiles(out[Z_MEMBER])
@@ -208,16 +234,24 @@ def _make_agent(cfg: QGDPConfig, obs_dim: int, action_dim: int) -> Agent:
                    "q_mean": q.mean(), "v_mean": v.mean()}
         return loss_q + loss_v + loss_z, metrics
 
+    def critic_loss(params, target_q, batch: Dataset):
+        outs = [apply_members(nets.critic, p, x) for p, x in critic_groups(params, target_q, batch)]
+        return critic_losses(outs, batch)
+
+    def critic_update(c: CriticState, grads) -> CriticState:
+        """Adam on the packed params, then the EMA of the target Q nets."""
+        updates, opt_state = critic_tx.update(grads, c.opt_state, c.params)
+        params = optax.apply_updates(c.params, updates)
+        target_q = iql.ema(c.target_q, members(params, Q_MEMBERS), cfg.target_ema)
+        return CriticState(params, target_q, opt_state, c.step + 1)
+
     def critic_step(state: AgentState, batch: Dataset, key: jax.Array | None = None):
         """One IQL + quantile update. (key is unused: the critic phase is deterministic given
         the batch; it is kept for the uniform step signature.)"""
         del key
         c = state.critic
         grads, metrics = jax.grad(critic_loss, has_aux=True)(c.params, c.target_q, batch)
-        updates, opt_state = critic_tx.update(grads, c.opt_state, c.params)
-        params = optax.apply_updates(c.params, updates)
-        target_q = iql.ema(c.target_q, members(params, Q_MEMBERS), cfg.target_ema)
-        return state.replace(critic=CriticState(params, target_q, opt_state, c.step + 1)), metrics
+        return state.replace(critic=critic_update(c, grads)), metrics
 
     def critic_scan(state: AgentState, dataset: Dataset, key: jax.Array, num_steps: int):
         """``num_steps`` critic steps in one lax.scan, batches drawn inside. Metrics: chunk means."""
@@ -255,19 +289,24 @@ def _make_agent(cfg: QGDPConfig, obs_dim: int, action_dim: int) -> Agent:
         return labels.labels_for_batch(cfg.variant, key, counts, cfg.num_quantiles)
 
     # ---- actor phase ------------------------------------------------------------------
-    def actor_loss(eps_params, batch: ActorBatch, key):
+    def actor_inputs(batch: ActorBatch, key):
+        """Labels (eq. 12/13) and eq. 14's noised inputs for one batch."""
         k_label, k_loss = jax.random.split(key)
         y = labels_for(k_label, batch.counts)
-        eps_fn = lambda *args: eps(eps_params, *args)
-        return diffusion.cfg_loss(eps_fn, sched, k_loss, batch.actions, batch.observations, y,
-                                  cfg.label_dropout)
+        return diffusion.cfg_inputs(sched, k_loss, batch.actions, y, cfg.label_dropout)
+
+    def actor_loss(eps_params, batch: ActorBatch, key):
+        x = actor_inputs(batch, key)
+        pred = eps(eps_params, x.a_t, x.t, x.labels, x.is_null, batch.observations)
+        return diffusion.cfg_loss_from(pred, x)
+
+    def actor_update(a: ActorState, grads) -> ActorState:
+        updates, opt_state = actor_tx.update(grads, a.opt_state, a.params)
+        return ActorState(optax.apply_updates(a.params, updates), opt_state, a.step + 1)
 
     def actor_step(state: AgentState, batch: ActorBatch, key: jax.Array):
-        a = state.actor
-        grads, metrics = jax.grad(actor_loss, has_aux=True)(a.params, batch, key)
-        updates, opt_state = actor_tx.update(grads, a.opt_state, a.params)
-        params = optax.apply_updates(a.params, updates)
-        return state.replace(actor=ActorState(params, opt_state, a.step + 1)), metrics
+        grads, metrics = jax.grad(actor_loss, has_aux=True)(state.actor.params, batch, key)
+        return state.replace(actor=actor_update(state.actor, grads)), metrics
 
     def actor_scan(state: AgentState, dataset: Dataset, counts: jax.Array, key: jax.Array,
                    num_steps: int):
@@ -284,6 +323,80 @@ def _make_agent(cfg: QGDPConfig, obs_dim: int, action_dim: int) -> Agent:
                                       unroll=min(cfg.scan_unroll, num_steps))
         return state, jax.tree.map(jnp.mean, metrics)
 
+    # ---- several seeds in one program ------------------------------------------------
+    # The same updates as jax.vmap(critic_step) / jax.vmap(actor_step) over a leading seed axis
+    # of the state, batch and keys, but the networks' forward and backward passes run with the
+    # seed axis folded into the member axis: each layer of S seeds' packed critic is one batched
+    # matmul over S x 7 (or S x 4 and S x 3) members, and the actor's over S members (its
+    # embedding blocks over S x 2), instead of dots with a seed and a member batch axis. Seeds
+    # stay independent: the loss is the sum of the seeds' losses, so each seed's parameters get
+    # exactly their own seed's gradient; Adam and the EMA are vmapped (elementwise) per seed.
+    rm = cfg.mish_backward == "recompute"
+
+    def seeds_critic_loss(params, target_q, batch: Dataset):
+        groups = jax.vmap(critic_groups)(params, target_q, batch)
+        n_seeds = batch.observations.shape[0]
+        outs = [unfold_members(mlp_members(fold_members(p), fold_members(x), rm), n_seeds)
+                for p, x in groups]
+        total, metrics = jax.vmap(critic_losses)(outs, batch)
+        return total.sum(), metrics
+
+    def seeds_critic_step(state: AgentState, batch: Dataset):
+        """``critic_step`` of S seeds: state and batch with a leading seed axis S."""
+        c = state.critic
+        grads, metrics = jax.grad(seeds_critic_loss, has_aux=True)(c.params, c.target_q, batch)
+        return state.replace(critic=jax.vmap(critic_update)(c, grads)), metrics
+
+    def seeds_actor_loss(eps_params, batch: ActorBatch, keys):
+        x = jax.vmap(actor_inputs)(batch, keys)
+        pred = eps_members(eps_params, x.a_t, x.t, x.labels, x.is_null, batch.observations,
+                           embed_dim=cfg.embed_dim, label_scale=cfg.label_scale,
+                           recompute_mish=rm)
+        total, metrics = jax.vmap(diffusion.cfg_loss_from)(pred, x)
+        return total.sum(), metrics
+
+    def seeds_actor_step(state: AgentState, batch: ActorBatch, keys: jax.Array):
+        """``actor_step`` of S seeds: state, batch and keys (S,) with a leading seed axis."""
+        grads, metrics = jax.grad(seeds_actor_loss, has_aux=True)(state.actor.params, batch, keys)
+        return state.replace(actor=jax.vmap(actor_update)(state.actor, grads)), metrics
+
+    def step_keys(keys, num_steps):
+        """(S,) keys -> (num_steps, S): seed i's keys are those ``*_scan`` draws from keys[i]."""
+        return jnp.swapaxes(jax.vmap(lambda k: jax.random.split(k, num_steps))(keys), 0, 1)
+
+    def seeds_critic_scan(state: AgentState, dataset: Dataset, keys: jax.Array, num_steps: int):
+        """``critic_scan`` of S seeds (state, keys with a leading seed axis; one dataset)."""
+        n = dataset.observations.shape[0]
+
+        def body(st, k):
+            batch = jax.vmap(lambda kk: take(dataset, sample_indices(kk, n, cfg.batch_size)))(k)
+            return seeds_critic_step(st, batch)
+
+        state, metrics = jax.lax.scan(body, state, step_keys(keys, num_steps),
+                                      unroll=min(cfg.scan_unroll, num_steps))
+        return state, jax.tree.map(lambda x: jnp.mean(x, axis=0), metrics)
+
+    def seeds_actor_scan(state: AgentState, dataset: Dataset, counts: jax.Array, keys: jax.Array,
+                         num_steps: int):
+        """``actor_scan`` of S seeds; counts (S, n): each seed's own labels."""
+        n = dataset.observations.shape[0]
+
+        def one_batch(k, cnt):
+            k_idx, k_step = jax.random.split(k)
+            idx = sample_indices(k_idx, n, cfg.batch_size)
+            return ActorBatch(jnp.take(dataset.observations, idx, axis=0),
+                              jnp.take(dataset.actions, idx, axis=0), jnp.take(cnt, idx)), k_step
+
+        def body(st, k):
+            batch, k_step = jax.vmap(one_batch)(k, counts)
+            return seeds_actor_step(st, batch, k_step)
+
+        state, metrics = jax.lax.scan(body, state, step_keys(keys, num_steps),
+                                      unroll=min(cfg.scan_unroll, num_steps))
+        return state, jax.tree.map(lambda x: jnp.mean(x, axis=0), metrics)
+
+    seeds = SeedSteps(seeds_critic_step, seeds_actor_step, seeds_critic_scan, seeds_actor_scan)
+
     # ---- sampling ---------------------------------------------------------------------
     def sample(eps_params, states, quantile_label, guidance, key):
         """Actions (B, A) for states (B, S) at quantile q and guidance lambda (eq. 15-16)."""
@@ -295,7 +408,7 @@ def _make_agent(cfg: QGDPConfig, obs_dim: int, action_dim: int) -> Agent:
 
     return Agent(cfg, obs_dim, action_dim, nets, sched, init, critic_step, actor_step,
                  critic_scan, actor_scan, label_counts, labels_for, q_value, value, quantiles, eps,
-                 sample)
+                 sample, seeds)
 
 
 def members(stacked, index):
@@ -313,11 +426,52 @@ def dispatch_key(key: jax.Array, phase: int, chunk) -> jax.Array:
     return jax.random.fold_in(jax.random.fold_in(key, phase), chunk)
 
 
+def seed_scans(agent: Agent) -> tuple[Callable, Callable]:
+    """(critic_scan, actor_scan) over a leading seed axis of the state and keys (and counts),
+    the dataset shared: ``agent.seeds``' folded scans when ``seed_batching="fold"`` and more
+    than one seed, else ``jax.vmap`` of the one-seed scans (so one seed runs as it always did)."""
+    vmapped = (jax.vmap(agent.critic_scan, in_axes=(0, None, 0, None)),
+               jax.vmap(agent.actor_scan, in_axes=(0, None, 0, 0, None)))
+    if agent.config.seed_batching == "vmap":
+        return vmapped
+
+    def by_seeds(i):
+        def scan(state, *args):
+            fold = state.critic.step.shape[0] > 1
+            return ((agent.seeds.critic_scan, agent.seeds.actor_scan)[i] if fold
+                    else vmapped[i])(state, *args)
+        return scan
+
+    return by_seeds(0), by_seeds(1)
+
+
+def _run_phase(scan_fn, state, key, phase, total, spd, seed_axis=False):
+    """``total`` steps of one phase as chunks of ``spd`` (nested scans); metrics (chunks, ...),
+    or (seeds, chunks, ...) with ``seed_axis`` (key then holds one key per seed)."""
+    chunk_key = ((lambda c: jax.vmap(lambda k: dispatch_key(k, phase, c))(key)) if seed_axis
+                 else (lambda c: dispatch_key(key, phase, c)))
+    full, rest = divmod(total, spd)
+    metrics = []
+    if full:
+        state, m = jax.lax.scan(lambda st, c: scan_fn(st, chunk_key(c), spd), state,
+                                jnp.arange(full))
+        metrics.append(m)
+    if rest:
+        state, m = scan_fn(state, chunk_key(full), rest)
+        metrics.append(jax.tree.map(lambda x: x[None], m))
+    if not metrics:
+        return state, {}
+    m = jax.tree.map(lambda *xs: jnp.concatenate(xs), *metrics)
+    return state, (jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), m) if seed_axis else m)
+
+
 def make_train(cfg: QGDPConfig, obs_dim: int, action_dim: int):
     """purejaxrl-style: returns ``train(key, dataset) -> (AgentState, metrics)``, the whole of
     Algorithm 1 as one jittable function (critic phase, labels, actor phase as nested scans).
 
-    Seeds train together with ``jax.jit(jax.vmap(train, in_axes=(0, None)))(keys, dataset)``.
+    Seeds train together with ``jax.jit(jax.vmap(train, in_axes=(0, None)))(keys, dataset)``,
+    or with ``make_seeds_train`` (the seed axis folded into the networks' member axis when
+    ``cfg.seed_batching="fold"``).
     The key initialises the agent and, through ``dispatch_key``, draws every dispatch's batches.
     Metrics: {"critic": per-dispatch means (C, ...), "actor": (A, ...)}, where C and A are the
     number of ``steps_per_dispatch`` chunks (the last chunk may be shorter).
@@ -325,27 +479,37 @@ def make_train(cfg: QGDPConfig, obs_dim: int, action_dim: int):
     agent = make_agent(cfg, obs_dim, action_dim)
     spd = cfg.steps_per_dispatch
 
-    def run_phase(scan_fn, state, key, phase, total):
-        full, rest = divmod(total, spd)
-        metrics = []
-        if full:
-            state, m = jax.lax.scan(lambda st, c: scan_fn(st, dispatch_key(key, phase, c), spd),
-                                    state, jnp.arange(full))
-            metrics.append(m)
-        if rest:
-            state, m = scan_fn(state, dispatch_key(key, phase, full), rest)
-            metrics.append(jax.tree.map(lambda x: x[None], m))
-        if not metrics:
-            return state, {}
-        return state, jax.tree.map(lambda *xs: jnp.concatenate(xs), *metrics)
-
     def train(key: jax.Array, dataset: Dataset):
         state = agent.init(key)
-        state, m_critic = run_phase(lambda st, k, n: agent.critic_scan(st, dataset, k, n), state,
-                                    key, CRITIC_PHASE, cfg.critic_steps)
+        state, m_critic = _run_phase(lambda st, k, n: agent.critic_scan(st, dataset, k, n), state,
+                                     key, CRITIC_PHASE, cfg.critic_steps, spd)
         counts = agent.label_counts(state, dataset)
-        state, m_actor = run_phase(lambda st, k, n: agent.actor_scan(st, dataset, counts, k, n),
-                                   state, key, ACTOR_PHASE, cfg.actor_steps)
+        state, m_actor = _run_phase(lambda st, k, n: agent.actor_scan(st, dataset, counts, k, n),
+                                    state, key, ACTOR_PHASE, cfg.actor_steps, spd)
+        return state, {"critic": m_critic, "actor": m_actor}
+
+    return agent, train
+
+
+def make_seeds_train(cfg: QGDPConfig, obs_dim: int, action_dim: int):
+    """``make_train`` for S seeds in one program: ``train(keys (S,), dataset) -> (AgentState,
+    metrics)`` with a leading seed axis on every leaf, the result of
+    ``jax.vmap(make_train(...)[1], in_axes=(0, None))`` (bit for bit with
+    ``seed_batching="vmap"``, to float rounding with ``"fold"``)."""
+    agent, one = make_train(cfg, obs_dim, action_dim)
+    if cfg.seed_batching == "vmap":
+        return agent, jax.vmap(one, in_axes=(0, None))
+    critic_scan, actor_scan = seed_scans(agent)
+    spd = cfg.steps_per_dispatch
+
+    def train(keys: jax.Array, dataset: Dataset):
+        state = jax.vmap(agent.init)(keys)
+        state, m_critic = _run_phase(lambda st, k, n: critic_scan(st, dataset, k, n), state,
+                                     keys, CRITIC_PHASE, cfg.critic_steps, spd, seed_axis=True)
+        counts = jax.vmap(agent.label_counts, in_axes=(0, None))(state, dataset)
+        state, m_actor = _run_phase(lambda st, k, n: actor_scan(st, dataset, counts, k, n),
+                                    state, keys, ACTOR_PHASE, cfg.actor_steps, spd,
+                                    seed_axis=True)
         return state, {"critic": m_critic, "actor": m_actor}
 
     return agent, train

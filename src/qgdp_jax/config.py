@@ -49,6 +49,12 @@ class QGDPConfig:
     # only the layer's input and recomputes the rest (the same gradient up to float rounding;
     # fewer activation bytes per step, which is what bounds the multi-seed steps).
     mish_backward: Literal["autodiff", "recompute"] = "autodiff"
+    # How several seeds trained together share one program (one seed is unaffected). "vmap":
+    # jax.vmap of the one-seed step (the setting every recorded run used); the packed critic's
+    # matmuls then carry a seed and a member batch axis. "fold": the seed axis folded into the
+    # member axis (agent.SeedSteps), one batched matmul over seeds x members per layer. The
+    # same updates up to float rounding.
+    seed_batching: Literal["vmap", "fold"] = "vmap"
     # Networks: 3 hidden layers x 256, Mish (C.1).
     hidden_dim: int = 256
     num_layers: int = 3
@@ -146,4 +152,5 @@ def validate_config(c: QGDPConfig) -> None:
     _positive("max_action", c.max_action)
     _either("critic_pass", c.critic_pass, "packed", "split")
     _either("mish_backward", c.mish_backward, "autodiff", "recompute")
+    _either("seed_batching", c.seed_batching, "vmap", "fold")
     _either("sample_variance", c.sample_variance, "posterior", "beta")

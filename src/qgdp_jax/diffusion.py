@@ -48,6 +48,35 @@ def q_sample(sched: Schedule, x0: jax.Array, t: jax.Array, noise: jax.Array) -> 
     return jnp.sqrt(abar) * x0 + jnp.sqrt(1.0 - abar) * noise
 
 
+@struct.dataclass
+class NoisedBatch:
+    """Eq. 14's inputs for one batch: noised actions a_t (B, A), steps t (B,) in [0, T), labels
+    (B,), the null-label mask is_null (B,) and the noise eps the network must predict (B, A)."""
+
+    a_t: jax.Array
+    t: jax.Array
+    labels: jax.Array
+    is_null: jax.Array
+    noise: jax.Array
+
+
+def cfg_inputs(sched: Schedule, key: jax.Array, actions: jax.Array, labels: jax.Array,
+               label_dropout: float) -> NoisedBatch:
+    """Draw eq. 14's step, noise and null mask for a batch and noise the actions."""
+    k_t, k_eps, k_drop = jax.random.split(key, 3)
+    b = actions.shape[0]
+    t = jax.random.randint(k_t, (b,), 0, sched.num_steps)
+    noise = jax.random.normal(k_eps, actions.shape)
+    is_null = jax.random.bernoulli(k_drop, label_dropout, (b,))
+    return NoisedBatch(q_sample(sched, actions, t, noise), t, labels, is_null, noise)
+
+
+def cfg_loss_from(pred: jax.Array, x: NoisedBatch):
+    """Eq. 14's loss mean_B ||eps - eps_theta||^2 / A from the prediction (B, A): (loss, metrics)."""
+    loss = jnp.mean(jnp.square(pred - x.noise))
+    return loss, {"diffusion_loss": loss, "null_fraction": x.is_null.mean()}
+
+
 def cfg_loss(eps_fn, sched: Schedule, key: jax.Array, actions: jax.Array, states: jax.Array,
              labels: jax.Array, label_dropout: float):
     """Eq. 14 with classifier-free label dropout.
@@ -56,12 +85,5 @@ def cfg_loss(eps_fn, sched: Schedule, key: jax.Array, actions: jax.Array, states
     label with probability ``label_dropout``, so one network learns both eps(.|s, y) and
     eps(.|s, null). Returns (loss, metrics) with loss = mean_B ||eps - eps_theta||^2 / A.
     """
-    k_t, k_eps, k_drop = jax.random.split(key, 3)
-    b = actions.shape[0]
-    t = jax.random.randint(k_t, (b,), 0, sched.num_steps)
-    noise = jax.random.normal(k_eps, actions.shape)
-    is_null = jax.random.bernoulli(k_drop, label_dropout, (b,))
-    a_t = q_sample(sched, actions, t, noise)
-    pred = eps_fn(a_t, t, labels, is_null, states)
-    loss = jnp.mean(jnp.square(pred - noise))
-    return loss, {"diffusion_loss": loss, "null_fraction": is_null.mean()}
+    x = cfg_inputs(sched, key, actions, labels, label_dropout)
+    return cfg_loss_from(eps_fn(x.a_t, x.t, x.labels, x.is_null, states), x)

@@ -149,6 +149,61 @@ def apply_members(module: nn.Module, params, inputs: jax.Array) -> jax.Array:
     return jax.vmap(lambda p, x: module.apply({"params": p}, x))(params, inputs)
 
 
+# ---- member-batched forward passes, written out --------------------------------------------
+# The same maths as ``MLP`` / ``EpsNet`` applied under ``jax.vmap`` over a leading member axis,
+# written with one explicit batch axis per matmul. Several seeds' packed members are folded into
+# that one axis (seed-major: seeds x members), so S seeds' critic step runs every layer as ONE
+# batched matmul over S * members, not a dot with two batch axes (a seed vmap around a member
+# vmap), which is what ``agent.make_seed_steps`` needs.
+
+def dense_members(p, x: jax.Array) -> jax.Array:
+    """flax ``Dense`` per member: x (E, B, in), p["kernel"] (E, in, out), p["bias"] (E, out)
+    -> (E, B, out), as one dot_general batched over E."""
+    y = jax.lax.dot_general(x, p["kernel"], (((x.ndim - 1,), (1,)), ((0,), (0,))))
+    return y + p["bias"][:, None, :]
+
+
+def mlp_members(params, x: jax.Array, recompute_mish: bool = False) -> jax.Array:
+    """``MLP`` per member: params of ``MLP`` stacked on a leading axis E (Dense_0 .. Dense_L),
+    x (E, B, in) -> (E, B, out)."""
+    act = _activation(recompute_mish)
+    names = sorted(params, key=lambda k: int(k.split("_")[-1]))
+    for name in names[:-1]:
+        x = act(dense_members(params[name], x))
+    return dense_members(params[names[-1]], x)
+
+
+def fold_members(tree):
+    """(S, E, ...) leaves -> (S * E, ...): seeds' members side by side on one axis (a bitcast)."""
+    return jax.tree.map(lambda x: x.reshape((x.shape[0] * x.shape[1],) + x.shape[2:]), tree)
+
+
+def unfold_members(x: jax.Array, num_seeds: int) -> jax.Array:
+    """(S * E, ...) -> (S, E, ...), the inverse of ``fold_members``."""
+    return x.reshape((num_seeds, x.shape[0] // num_seeds) + x.shape[1:])
+
+
+def eps_members(params, a_t, t, label, is_null, s, *, embed_dim: int, label_scale: float,
+                recompute_mish: bool = False) -> jax.Array:
+    """``EpsNet`` per member: params of ``EpsNet`` stacked on a leading axis E, inputs with a
+    leading axis E ((E, B, A), (E, B), (E, B), (E, B), (E, B, S)) -> (E, B, A). The 2-member
+    step/label embedding block of each member is folded into one batched matmul over E * 2."""
+    act = _activation(recompute_mish)
+    e = a_t.shape[0]
+    sin = jnp.stack([sinusoidal_embedding(t, embed_dim),
+                     sinusoidal_embedding(label * label_scale, embed_dim)], axis=1)  # (E, 2, B, e)
+    emb = fold_members(params["embed"])
+    # _EmbedMLP builds its output Dense first (Dense_0 = out, Dense_1 = in): flax numbers
+    # submodules in the order they are constructed
+    h = dense_members(emb["Dense_0"], act(dense_members(emb["Dense_1"], fold_members(sin))))
+    h = unfold_members(h, e)
+    t_emb, y_emb = h[:, 0], h[:, 1]
+    null = params["null_embedding"][:, None, :]
+    y_emb = jnp.where(is_null[..., None], null, y_emb)
+    x = jnp.concatenate([a_t, t_emb, y_emb, s], axis=-1)
+    return mlp_members(params["MLP_0"], x, recompute_mish)
+
+
 def critic_input(s: jax.Array, a: jax.Array) -> jax.Array:
     return jnp.concatenate([s, a], axis=-1)
 

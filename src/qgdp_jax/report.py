@@ -103,7 +103,8 @@ def run_row(summary: dict, run_dir: str = "") -> dict:
                    else None),
         critic_steps=cfg.get("critic_steps"), actor_steps=cfg.get("actor_steps"),
         # how the steps were computed (the same updates either way; older configs lack the keys)
-        step_impl=(cfg.get("critic_pass", "packed"), cfg.get("mish_backward", "autodiff")),
+        step_impl=(cfg.get("critic_pass", "packed"), cfg.get("mish_backward", "autodiff"))
+        + (("seeds folded",) if cfg.get("seed_batching") == "fold" else ()),
         grid_pairs=len(g["pairs"]), episodes=g["episodes"],
         resumed=resumed)
 

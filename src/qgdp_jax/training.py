@@ -22,7 +22,7 @@ import jax
 import numpy as np
 
 from qgdp_jax import checkpoint as ckpt
-from qgdp_jax.agent import AgentState, dispatch_key, make_agent
+from qgdp_jax.agent import AgentState, dispatch_key, make_agent, seed_scans
 from qgdp_jax.config import QGDPConfig
 from qgdp_jax.data import Dataset
 from qgdp_jax.devices import batch_mesh, replicate, shard_leading
@@ -56,7 +56,11 @@ PROFILES = {
     # split + recompute ran the 3-seed critic step in 0.694 ms against packed + autodiff's
     # 0.982 ms on an H200 (docs/results/bench.md). The runs before the sixth session used the
     # library defaults (packed, autodiff); each run's config.json says which it used.
-    "paper": Profile("paper", dict(critic_pass="split", mish_backward="recompute"), 50,
+    # seed_batching="fold" (several seeds' networks as one member axis) trains the same seeds as
+    # "vmap": bit for bit on the CPU for the packed critic, to float rounding (~1e-7 relative)
+    # for the split critic and the actor (tests/test_seed_fold.py); one seed is unaffected.
+    "paper": Profile("paper", dict(critic_pass="split", mish_backward="recompute",
+                                   seed_batching="fold"), 50,
                      PAPER_Q, PAPER_GUIDANCE, 10, 1000,
                      "Table 5: batch 2560, 4e5 critic + 4e5 actor steps; 10 q x 7 lambda grid, "
                      "10 episodes of 1000 steps"),
@@ -150,10 +154,11 @@ def phase_fns(cfg: QGDPConfig, obs_dim: int, action_dim: int) -> PhaseFns:
     second run of the same config in one process (another seed run of a suite, a rerun, a
     resume) reuses the first run's compiles instead of recompiling identical programs."""
     agent = make_agent(cfg, obs_dim, action_dim)
+    critic_scan, actor_scan = seed_scans(agent)  # cfg.seed_batching: vmapped or folded seeds
     return PhaseFns(
         jax.jit(jax.vmap(agent.init)),
-        jax.jit(jax.vmap(agent.critic_scan, in_axes=(0, None, 0, None)), static_argnums=3),
-        jax.jit(jax.vmap(agent.actor_scan, in_axes=(0, None, 0, 0, None)), static_argnums=4),
+        jax.jit(critic_scan, static_argnums=3),
+        jax.jit(actor_scan, static_argnums=4),
         jax.jit(jax.vmap(agent.label_counts, in_axes=(0, None))))
 
 
