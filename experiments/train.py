@@ -27,7 +27,9 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m experiments.train", description=__doc__.split("\n")[0])
     p.add_argument("--task", default="hopper-medium-replay", help="D4RL-style task name")
     p.add_argument("--variant", default="q", help="q (qGDP-Q, eq. 12) or geq (qGDP-GeQ, eq. 13)")
-    p.add_argument("--seeds", type=int, default=1, help="seeds trained together (vmap)")
+    p.add_argument("--seeds", type=int, default=1,
+                   help="seeds trained together in one program (vmapped, or folded with "
+                        "--override seed_batching=fold, the paper profile's default)")
     p.add_argument("--seed", type=int, default=0, help="base random seed")
     p.add_argument("--profile", default="cpu", help="paper | cpu | tiny")
     p.add_argument("--dataset", default="generated",
@@ -231,7 +233,9 @@ def _write_report(run_dir, s, cfg) -> None:
              f"- dataset: {s['dataset']}, {s['transitions']} transitions",
              f"- behaviour (the dataset's own normalized score): "
              f"{'n/a' if s.get('behaviour_score') is None else format(s['behaviour_score'], '.1f')}",
-             f"- seeds: {s['seeds']} (base seed {s['seed']}), trained together with vmap",
+             f"- seeds: {s['seeds']} (base seed {s['seed']}), trained together "
+             + ("in one program, folded into the networks' member axis"
+                if cfg.seed_batching == "fold" and s["seeds"] > 1 else "with vmap"),
              f"- critic phase: {cfg.critic_steps} steps, actor phase: {cfg.actor_steps} steps, "
              f"batch {cfg.batch_size}, N = {cfg.num_quantiles} quantiles",
              _wall_time_line(s), "", "![losses](losses.png)", ""]

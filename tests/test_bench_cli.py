@@ -61,6 +61,31 @@ def test_bench_times_vmapped_seeds(tmp_path, monkeypatch):
         bench.main(["--steps", "2", "--mish-backward", "remat", "--transitions", "64"])
 
 
+def test_bench_times_folded_seeds_with_their_floor(tmp_path):
+    """--seed-batching fold: a record per seed count, the dots of one seed's step at 3 seeds
+    (each batched over one axis), 3 seeds' FLOPs by the lowered program's count, and the
+    achieved TFLOP/s; the share of peak only on a card with known peaks (none on the CPU)."""
+    rec = bench.main(["--steps", "2", "--repeats", "1", "--batch", "8", "--transitions", "64",
+                      "--variants", "q", "--no-parts", "--seeds", "1,3",
+                      "--seed-batching", "fold", "--out", str(tmp_path / "b.json")])
+    one, three = rec["results"]["q_unroll1"], rec["results"]["q_unroll1_seeds3_fold"]
+    assert three["seed_batching"] == "fold" and three["seeds"] == 3
+    for phase in ("critic", "actor"):
+        h1, h3 = one[f"{phase}_hlo"], three[f"{phase}_hlo"]
+        assert h3["dots"] == h1["dots"] > 0
+        assert set(h3["dot_batch_axes"]) <= {"0", "1"}
+        assert h3["step_gflop_hlo"] == pytest.approx(3 * h1["step_gflop_hlo"], rel=0.05)
+        floor = three[f"{phase}_floor"]
+        assert floor["tflops"] == pytest.approx(h3["step_gflop_hlo"] / three[f"{phase}_step_ms"])
+        assert not any(k.startswith("share") for k in floor)  # CPU: no peaks
+    assert rec["peaks"] is None
+    assert bench.card_peaks("NVIDIA H100 80GB HBM3")["tf32_tflops"] == 494.5
+    assert bench.card_peaks("NVIDIA H200")["hbm_tbps"] == 4.8
+    assert bench.card_peaks("NVIDIA H100 PCIe") is None
+    with pytest.raises(Exception, match="seed_batching"):
+        bench.main(["--steps", "2", "--seed-batching", "loop", "--transitions", "64"])
+
+
 def test_write_json_keeps_the_earlier_file_when_a_write_fails(tmp_path):
     """experiments.common.write_json (bench, scaling, grid_eval, train's summary) writes to a
     temporary file and renames it: an object that cannot be serialized leaves the old file."""

@@ -1,4 +1,5 @@
-"""The training driver behind ``make train``: seeds vmapped in one compiled program, phases run
+"""The training driver behind ``make train``: seeds in one compiled program (vmapped, or folded
+into the networks' member axis with ``QGDPConfig.seed_batching="fold"``), phases run
 in jitted dispatches of ``steps_per_dispatch`` steps, orbax checkpoints at a fixed interval,
 exact resume, NaN detection, metrics as JSONL.
 
@@ -57,8 +58,7 @@ PROFILES = {
     # 0.982 ms on an H200 (docs/results/bench.md). The runs before the sixth session used the
     # library defaults (packed, autodiff); each run's config.json says which it used.
     # seed_batching="fold" (several seeds' networks as one member axis) trains the same seeds as
-    # "vmap": bit for bit on the CPU for the packed critic, to float rounding (~1e-7 relative)
-    # for the split critic and the actor (tests/test_seed_fold.py); one seed is unaffected.
+    # "vmap" to float rounding (tests/test_seed_fold.py); one seed is unaffected.
     "paper": Profile("paper", dict(critic_pass="split", mish_backward="recompute",
                                    seed_batching="fold"), 50,
                      PAPER_Q, PAPER_GUIDANCE, 10, 1000,
@@ -141,7 +141,7 @@ class RunResult:
 
 
 class PhaseFns(NamedTuple):
-    """The jitted, seed-vmapped phase functions of one (config, dims)."""
+    """The jitted phase functions of one (config, dims), over a leading seed axis."""
     init: Callable      # (S,) keys -> AgentState with a leading seed axis
     critic: Callable    # (state, dataset, (S,) keys, num_steps) -> (state, metrics)
     actor: Callable     # (state, dataset, counts, (S,) keys, num_steps) -> (state, metrics)
@@ -166,7 +166,7 @@ def train_seeds(cfg: QGDPConfig, dataset: Dataset, *, num_seeds: int, seed: int,
                 checkpoint_dir: str, checkpoint_every: int, metrics_path: str,
                 extra_meta: dict | None = None, progress: bool = True,
                 stop_after: int | None = None) -> RunResult:
-    """Train ``num_seeds`` agents together (vmap), resuming from ``checkpoint_dir`` if it holds a
+    """Train ``num_seeds`` agents together (one program, ``cfg.seed_batching``), resuming from ``checkpoint_dir`` if it holds a
     checkpoint. ``stop_after`` ends after that many dispatches in total (for tests of resume).
 
     The seed axis is sharded over ``jax.devices()`` when it divides evenly; the dataset is
