@@ -11,6 +11,8 @@ the conditional diffusion policy, trained classifier-free on (s, a, y).
     counts = agent.label_counts(state, dataset)                 # eq. 12 counts, once
     state, metrics = agent.actor_scan(state, dataset, counts, key, 1000)
     actions = agent.sample(state.actor.params, states, q, lam, key)
+    seed_state = jax.vmap(agent.init)(seed_keys)                # S seeds: leading seed axis
+    seed_state, metrics = agent.seeds.critic_scan(seed_state, dataset, seed_keys, 1000)
 
 All functions are pure (inputs are never modified) and compose under jit and vmap.
 """
@@ -192,7 +194,7 @@ def _make_agent(cfg: QGDPConfig, obs_dim: int, action_dim: int) -> Agent:
 
     # ---- critic phase -----------------------------------------------------------------
     # A critic step is: member groups (stacked params and inputs) -> their forward passes ->
-    # losses. The three parts are separate so that several seeds' steps (make_seed_steps) can
+    # losses. The three parts are separate so that several seeds' steps (``agent.seeds``) can
     # run the middle one with the seed axis folded into the member axis; one seed composes them
     # in ``critic_loss``, exactly as before.
     frozen = jax.lax.stop_gradient
