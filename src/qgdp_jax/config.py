@@ -51,6 +51,12 @@ class QGDPConfig:
     # only the layer's input and recomputes the rest (the same gradient up to float rounding;
     # fewer activation bytes per step, which is what bounds the multi-seed steps).
     mish_backward: Literal["autodiff", "recompute"] = "autodiff"
+    # How several seeds trained together share one program (one seed is unaffected). "vmap":
+    # jax.vmap of the one-seed step (the setting every recorded run used); the packed critic's
+    # matmuls then carry a seed and a member batch axis. "fold": the seed axis folded into the
+    # member axis (agent.SeedSteps), one batched matmul over seeds x members per layer. The
+    # same updates up to float rounding.
+    seed_batching: Literal["vmap", "fold"] = "vmap"
     # Networks: 3 hidden layers x 256, Mish (C.1).
     hidden_dim: int = 256
     num_layers: int = 3

@@ -1,4 +1,5 @@
-"""The training driver behind ``make train``: seeds vmapped in one compiled program, phases run
+"""The training driver behind ``make train``: seeds in one compiled program (vmapped, or folded
+into the networks' member axis with ``QGDPConfig.seed_batching="fold"``), phases run
 in jitted dispatches of ``steps_per_dispatch`` steps, orbax checkpoints at a fixed interval,
 exact resume, NaN detection, metrics as JSONL.
 
@@ -22,7 +23,7 @@ import jax
 import numpy as np
 
 from qgdp_jax import checkpoint as ckpt
-from qgdp_jax.agent import AgentState, dispatch_key, make_agent
+from qgdp_jax.agent import AgentState, dispatch_key, make_agent, seed_scans
 from qgdp_jax.config import QGDPConfig
 from qgdp_jax.data import Dataset
 from qgdp_jax.devices import batch_mesh, replicate, shard_leading
@@ -56,7 +57,10 @@ PROFILES = {
     # split + recompute ran the 3-seed critic step in 0.694 ms against packed + autodiff's
     # 0.982 ms on an H200 (docs/results/bench.md). The runs before the sixth session used the
     # library defaults (packed, autodiff); each run's config.json says which it used.
-    "paper": Profile("paper", dict(critic_pass="split", mish_backward="recompute"), 50,
+    # seed_batching="fold" (several seeds' networks as one member axis) trains the same seeds as
+    # "vmap" to float rounding (tests/test_seed_fold.py); one seed is unaffected.
+    "paper": Profile("paper", dict(critic_pass="split", mish_backward="recompute",
+                                   seed_batching="fold"), 50,
                      PAPER_Q, PAPER_GUIDANCE, 10, 1000,
                      "Table 5: batch 2560, 4e5 critic + 4e5 actor steps; 10 q x 7 lambda grid, "
                      "10 episodes of 1000 steps"),
@@ -137,7 +141,7 @@ class RunResult:
 
 
 class PhaseFns(NamedTuple):
-    """The jitted, seed-vmapped phase functions of one (config, dims)."""
+    """The jitted phase functions of one (config, dims), over a leading seed axis."""
     init: Callable      # (S,) keys -> AgentState with a leading seed axis
     critic: Callable    # (state, dataset, (S,) keys, num_steps) -> (state, metrics)
     actor: Callable     # (state, dataset, counts, (S,) keys, num_steps) -> (state, metrics)
@@ -150,10 +154,11 @@ def phase_fns(cfg: QGDPConfig, obs_dim: int, action_dim: int) -> PhaseFns:
     second run of the same config in one process (another seed run of a suite, a rerun, a
     resume) reuses the first run's compiles instead of recompiling identical programs."""
     agent = make_agent(cfg, obs_dim, action_dim)
+    critic_scan, actor_scan = seed_scans(agent)  # cfg.seed_batching: vmapped or folded seeds
     return PhaseFns(
         jax.jit(jax.vmap(agent.init)),
-        jax.jit(jax.vmap(agent.critic_scan, in_axes=(0, None, 0, None)), static_argnums=3),
-        jax.jit(jax.vmap(agent.actor_scan, in_axes=(0, None, 0, 0, None)), static_argnums=4),
+        jax.jit(critic_scan, static_argnums=3),
+        jax.jit(actor_scan, static_argnums=4),
         jax.jit(jax.vmap(agent.label_counts, in_axes=(0, None))))
 
 
@@ -161,7 +166,7 @@ def train_seeds(cfg: QGDPConfig, dataset: Dataset, *, num_seeds: int, seed: int,
                 checkpoint_dir: str, checkpoint_every: int, metrics_path: str,
                 extra_meta: dict | None = None, progress: bool = True,
                 stop_after: int | None = None) -> RunResult:
-    """Train ``num_seeds`` agents together (vmap), resuming from ``checkpoint_dir`` if it holds a
+    """Train ``num_seeds`` agents together (one program, ``cfg.seed_batching``), resuming from ``checkpoint_dir`` if it holds a
     checkpoint. ``stop_after`` ends after that many dispatches in total (for tests of resume).
 
     The seed axis is sharded over ``jax.devices()`` when it divides evenly; the dataset is
