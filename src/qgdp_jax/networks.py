@@ -56,16 +56,18 @@ def sinusoidal_embedding(x: jax.Array, dim: int, max_period: float = 10_000.0) -
 
 
 class MLP(nn.Module):
-    """``num_layers`` hidden Dense layers of width ``hidden_dim`` with Mish, then a linear output."""
+    """``num_layers`` hidden Dense layers of width ``hidden_dim`` with Mish (or ReLU, as the
+    IQL / TD3+BC / BC baselines use), then a linear output."""
 
     hidden_dim: int = 256
     num_layers: int = 3
     out_dim: int = 1
     recompute_mish: bool = False  # QGDPConfig.mish_backward == "recompute"
+    activation: str = "mish"  # "mish" | "relu"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        act = _activation(self.recompute_mish)
+        act = jax.nn.relu if self.activation == "relu" else _activation(self.recompute_mish)
         for _ in range(self.num_layers):
             x = act(nn.Dense(self.hidden_dim)(x))
         return nn.Dense(self.out_dim)(x)

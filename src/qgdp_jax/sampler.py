@@ -63,15 +63,33 @@ def sample_actions(eps_fn, sched: Schedule, key: jax.Array, states: jax.Array, q
     """Draw one action per state from the guided reverse chain. states (B, S) -> (B, A),
     clipped to [-max_action, max_action]. Same key -> same actions. The defaults are
     QGDPConfig's (eq. 15's variance beta_i, x0 clipped)."""
+    guided = lambda a, t: guided_eps(eps_fn, a, t, states, quantile, guidance)
+    return reverse_chain(guided, sched, key, states.shape[0], action_dim,
+                         clip_denoised=clip_denoised, sample_variance=sample_variance,
+                         max_action=max_action)
+
+
+def null_eps(eps_fn, states):
+    """eps(. | s, null) as ``eps_at(a_t, t)``: the unconditional network alone, one call per
+    step (what eq. 16 gives at lambda = 0, at half the cost)."""
     b = states.shape[0]
+    return lambda a, t: eps_fn(a, t, jnp.zeros((b,), jnp.float32), jnp.ones((b,), bool), states)
+
+
+def reverse_chain(eps_at, sched: Schedule, key: jax.Array, batch: int, action_dim: int, *,
+                  clip_denoised: bool = True, sample_variance: str = "beta",
+                  max_action: float = 1.0) -> jax.Array:
+    """The reverse chain of eq. 15 for any noise predictor ``eps_at(a_t (B, A), t (B,)) ->
+    (B, A)``: a^T ~ N(0, I), T reverse steps, clipped to the action bounds. (B, A).
+    Differentiable in eps_at's parameters (DQL's actor loss backpropagates through it)."""
     k_init, k_steps = jax.random.split(key)
-    a = jax.random.normal(k_init, (b, action_dim))
+    a = jax.random.normal(k_init, (batch, action_dim))
     step_keys = jax.random.split(k_steps, sched.num_steps)
 
     def body(a, i):
         t_index = sched.num_steps - 1 - i
-        t = jnp.full((b,), t_index, jnp.int32)
-        eps = guided_eps(eps_fn, a, t, states, quantile, guidance)
+        t = jnp.full((batch,), t_index, jnp.int32)
+        eps = eps_at(a, t)
         noise = jax.random.normal(step_keys[i], a.shape)
         a = reverse_step(sched, a, t_index, eps, noise, clip_denoised=clip_denoised,
                          sample_variance=sample_variance, max_action=max_action)
