@@ -3,7 +3,11 @@ checkpoints -> grid evaluation -> a run folder with config, metrics, plots and r
 
     python -m experiments.train --task walker2d-medium-replay [--variant q|geq] [--seeds N]
         [--profile paper|cpu|tiny] [--seed S] [--dataset generated|PATH.hdf5|minari:ID]
-        [--run-dir DIR]
+        [--run-dir DIR] [--algo qgdp|bc|iql|td3bc|dql|idql]
+        [--shared diffusion_bc,idql_qgdp,iql_awr]
+
+``--algo`` trains a baseline instead (docs/baselines.md; folder runs/TASK/ALGO/...);
+``--shared`` adds the baselines built from the qGDP run's own parts, scored with its seeds.
 
 The run folder is runs/TASK/VARIANT/PROFILE-seedsN-seedS unless --run-dir is given, so rerunning
 the same command after an interrupt (Ctrl-C, kill -9) resumes from the newest checkpoint there and
@@ -27,6 +31,11 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m experiments.train", description=__doc__.split("\n")[0])
     p.add_argument("--task", default="hopper-medium-replay", help="D4RL-style task name")
     p.add_argument("--variant", default="q", help="q (qGDP-Q, eq. 12) or geq (qGDP-GeQ, eq. 13)")
+    p.add_argument("--algo", default="qgdp",
+                   help="qgdp, or a baseline: bc, iql, td3bc, dql, idql (docs/baselines.md)")
+    p.add_argument("--shared", default=None, metavar="NAMES",
+                   help="qGDP only: also score diffusion_bc, idql_qgdp, iql_awr (comma list) "
+                        "from this run's parts")
     p.add_argument("--seeds", type=int, default=1, help="seeds trained together (vmap)")
     p.add_argument("--seed", type=int, default=0, help="base random seed")
     p.add_argument("--profile", default="cpu", help="paper | cpu | tiny")
@@ -118,10 +127,21 @@ def run(args) -> dict:
     from qgdp_jax.config import QGDPConfig
     from qgdp_jax.data import normalize_rewards
 
+    from experiments import baselines
+    from qgdp_jax import agents
+
     env_name, kind = envs.parse_task(args.task)
     profile = training.get_profile(args.profile)
     if args.seeds < 1:
         raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
+    if args.algo not in agents.ALGOS:
+        raise ValueError(f"--algo: unknown algorithm {args.algo!r}; expected one of "
+                         f"{', '.join(agents.ALGOS)}")
+    shared = baselines.parse_shared(args.shared)
+    if shared and args.algo != "qgdp":
+        raise ValueError("--shared reads a qGDP run's parts; it needs --algo qgdp")
+    if args.algo != "qgdp":
+        return _run_baseline(args, env_name, profile)
     overrides = dict(profile.config)
     overrides.update(_parse_override(args.override, {f.name for f in dataclasses.fields(QGDPConfig)}))
     cfg = QGDPConfig(variant=args.variant, **overrides)
@@ -189,12 +209,35 @@ def run(args) -> dict:
         summary["eval_seconds"] = time.perf_counter() - t_eval
         with open(os.path.join(grid_dir, "grid.json")) as f:
             summary["grid"] = grid_without_episodes(json.load(f))
+        if shared:
+            summary["shared"] = baselines.run_shared(shared, args, run_dir, result.state, cfg,
+                                                     ds, data, profile)
     summary["total_seconds"] = time.perf_counter() - t0
     # atomic: the suite takes a run with a summary.json as finished
     write_json(os.path.join(run_dir, "summary.json"), summary, default=float)
     _write_report(run_dir, summary, cfg)
     print(f"run folder: {run_dir}", flush=True)
     return summary
+
+
+def _load_task_data(args, env_name):
+    """(LoadedData, dataset in the task's reward convention, seconds)."""
+    from qgdp_jax.data import normalize_rewards
+    t0 = time.perf_counter()
+    data = _load_data(args, env_name)
+    convention = "antmaze" if env_name.startswith("antmaze") else "locomotion"
+    ds = normalize_rewards(data.dataset, convention, data.episode_ends)
+    return data, ds, time.perf_counter() - t0
+
+
+def _run_baseline(args, env_name, profile) -> dict:
+    from experiments import baselines
+    cfg, run_dir = baselines.make_run_config(args, profile)  # before anything is read or written
+    t0 = time.perf_counter()
+    data, ds, data_s = _load_task_data(args, env_name)
+    print(f"data: {data.source}: {ds.size} transitions, obs {ds.obs_dim}, action {ds.action_dim} "
+          f"({data_s:.1f} s)", flush=True)
+    return baselines.run(args, cfg, run_dir, profile, data, ds, data_s, t0)
 
 
 PER_EPISODE = ("scores", "returns", "lengths")
@@ -270,6 +313,8 @@ def _write_report(run_dir, s, cfg) -> None:
                              f"episodes) | {name} | ({h['q']:g}, {h['guidance']:g}) | "
                              f"{h['mean']:.1f} ± {h['std']:.1f} |")
         lines += ["", "![heatmap](grid/heatmap.png)", "", "![score vs q](grid/score_vs_q.png)"]
+    from experiments.baselines import shared_report_lines
+    lines += shared_report_lines(s.get("shared"))
     write_text(os.path.join(run_dir, "report.md"), "\n".join(lines) + "\n")
 
 

@@ -3,7 +3,8 @@
 Layout: ``DIR/<step>/state`` (orbax StandardSave of the AgentState pytree, optionally with a
 leading seed axis) and ``DIR/<step>/meta`` (JSON: config, obs_dim, action_dim, num_seeds and any
 caller fields such as the task or the phase). ``restore`` rebuilds the abstract state from the
-JSON, so a checkpoint directory is self-describing.
+JSON, so a checkpoint directory is self-describing. A baseline's (``qgdp_jax.agents``) meta has
+one more key, ``algo``; a qGDP meta has none (its layout predates the baselines).
 """
 
 from __future__ import annotations
@@ -37,6 +38,8 @@ def save(directory: str, step: int, state: AgentState, config: QGDPConfig, *, ob
     """
     meta = {"config": config.to_dict(), "obs_dim": int(obs_dim), "action_dim": int(action_dim),
             "num_seeds": num_seeds, "step": int(step), "extra": extra or {}}
+    if not isinstance(config, QGDPConfig):
+        meta["algo"] = config.algo
     with _manager(directory, max_to_keep) as mngr:
         mngr.save(int(step), args=ocp.args.Composite(state=ocp.args.StandardSave(state),
                                                      meta=ocp.args.JsonSave(meta)))
@@ -74,9 +77,17 @@ def restore(directory: str, step: int | None = None):
     """Restore (state, config, meta) from ``directory`` (newest step unless ``step`` is given)."""
     step = _resolve_step(directory, step)
     meta = read_meta(directory, step)
-    config = QGDPConfig.from_dict(meta["config"])
-    agent = make_agent(config, meta["obs_dim"], meta["action_dim"])
-    init = agent.init
+    algo = meta.get("algo", "qgdp")
+    if algo == "qgdp":
+        config = QGDPConfig.from_dict(meta["config"])
+        init = make_agent(config, meta["obs_dim"], meta["action_dim"]).init
+    else:
+        from qgdp_jax import agents
+        from qgdp_jax.agents.common import abstract_dataset
+        config = agents.config_from_dict(algo, meta["config"])
+        base = agents.make_baseline(config, meta["obs_dim"], meta["action_dim"])
+        data = abstract_dataset(meta["obs_dim"], meta["action_dim"])
+        init = lambda key: base.init(key, data)  # noqa: E731
     if meta.get("num_seeds"):
         init = jax.vmap(init)
         key = jax.random.split(jax.random.key(0), meta["num_seeds"])

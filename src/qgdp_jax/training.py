@@ -77,14 +77,19 @@ def get_profile(name: str) -> Profile:
     return PROFILES[name]
 
 
-def check_resumable(checkpoint_dir: str, cfg: QGDPConfig, num_seeds: int, seed: int) -> int | None:
+def check_resumable(checkpoint_dir: str, cfg, num_seeds: int, seed: int) -> int | None:
     """The newest checkpoint step in ``checkpoint_dir`` (None if none), after checking that it was
-    made by the same config, number of seeds and seed; else TrainingError (nothing is touched)."""
+    made by the same algorithm, config, number of seeds and seed; else TrainingError (nothing is
+    touched). ``cfg``: a QGDPConfig or a baseline's config (``qgdp_jax.agents``)."""
     done = ckpt.latest_step(checkpoint_dir) if os.path.isdir(checkpoint_dir) else None
     if done is None:
         return None
     meta = ckpt.read_meta(checkpoint_dir, done)
-    saved = QGDPConfig.from_dict(meta["config"]).to_dict()
+    algo = getattr(cfg, "algo", "qgdp")
+    if meta.get("algo", "qgdp") != algo:
+        raise TrainingError(f"checkpoint in {checkpoint_dir} was made by {meta.get('algo', 'qgdp')}, "
+                            f"not {algo}; use another --run-dir")
+    saved = type(cfg).from_dict(meta["config"]).to_dict()
     differ = [f"{k} {saved[k]!r} there, {v!r} now" for k, v in cfg.to_dict().items()
               if saved[k] != v]
     if meta.get("num_seeds") != num_seeds:
@@ -280,6 +285,124 @@ def train_seeds(cfg: QGDPConfig, dataset: Dataset, *, num_seeds: int, seed: int,
         b.close()
     sps = {p: (steps_done[p] / seconds[p] if seconds[p] > 0 else None) for p in PHASES}
     return RunResult(state, rows, seconds, sps, done)
+
+
+# ----------------------------------------------------------------------------- baselines
+
+BASELINE_PHASE = "train"
+
+
+@functools.lru_cache(maxsize=8)
+def baseline_fns(cfg, obs_dim: int, action_dim: int):
+    """(init (S,) keys, dataset -> state; scan (state, dataset, (S,) keys, n) -> (state, metrics))
+    of a baseline, jitted and seed-vmapped; cached per (config, dims) as ``phase_fns``."""
+    from qgdp_jax import agents
+    agent = agents.make_baseline(cfg, obs_dim, action_dim)
+    return (jax.jit(jax.vmap(agent.init, in_axes=(0, None))),
+            jax.jit(jax.vmap(agent.train_scan, in_axes=(0, None, 0, None)), static_argnums=3))
+
+
+def baseline_chunks(cfg) -> list[tuple[str, int, int]]:
+    """[("train", chunk, num_steps)] of a baseline's one phase."""
+    n = math.ceil(cfg.num_steps / cfg.steps_per_dispatch)
+    return [(BASELINE_PHASE, c, min(cfg.steps_per_dispatch, cfg.num_steps - c * cfg.steps_per_dispatch))
+            for c in range(n)]
+
+
+def train_baseline_seeds(cfg, dataset: Dataset, *, num_seeds: int, seed: int, checkpoint_dir: str,
+                         checkpoint_every: int, metrics_path: str, extra_meta: dict | None = None,
+                         progress: bool = True, stop_after: int | None = None,
+                         prepare: Callable | None = None) -> RunResult:
+    """``train_seeds`` for a baseline (``qgdp_jax.agents``): one phase of ``cfg.num_steps``
+    steps in dispatches of ``cfg.steps_per_dispatch``, the seeds vmapped, the same checkpoint
+    layout (meta gains ``algo``), exact resume, NaN stop and metrics.jsonl rows (phase
+    "train"). Dispatch c of seed i is keyed by ``dispatch_key(key_i, 0, c)``, as
+    ``agents.make_train``. ``prepare(state) -> state`` runs on a fresh (not a restored) state:
+    IQL-AWR puts qGDP's trained critic in there."""
+    from tqdm.auto import tqdm
+
+    from qgdp_jax.agents.common import TRAIN_PHASE
+
+    init_fn, scan_fn = baseline_fns(cfg, dataset.obs_dim, dataset.action_dim)
+    n_dev = len(jax.devices())
+    mesh = batch_mesh() if n_dev > 1 and num_seeds % n_dev == 0 else None
+    seed_keys = jax.random.split(jax.random.key(seed), num_seeds)
+    if mesh is not None:
+        dataset = replicate(dataset, mesh)
+    chunks = baseline_chunks(cfg)
+    done = check_resumable(checkpoint_dir, cfg, num_seeds, seed)
+    if done is not None:
+        state, _, _ = ckpt.restore(checkpoint_dir, done)
+    else:
+        state = init_fn(seed_keys, dataset)
+        if prepare is not None:
+            state = prepare(state)
+    if mesh is not None:
+        state = shard_leading(state, mesh)
+    start = done or 0
+    rows = _read_rows(metrics_path, start)
+    _write_rows(metrics_path, rows)
+    meta_extra = dict(extra_meta or {}, seed=seed)
+    seconds, steps_done = 0.0, 0
+    bar = tqdm(total=cfg.num_steps, initial=sum(n for _, _, n in chunks[:start]),
+               desc=f"{cfg.algo} training", unit="step", unit_scale=True, disable=not progress,
+               dynamic_ncols=True)
+
+    def save(n_done: int, st) -> None:
+        ckpt.save(checkpoint_dir, n_done, st, cfg, obs_dim=dataset.obs_dim,
+                  action_dim=dataset.action_dim, num_seeds=num_seeds,
+                  extra=dict(meta_extra, phase=BASELINE_PHASE, chunk=n_done))
+
+    recorded, recorded_g = state, start
+    t_mark = time.perf_counter()
+
+    def finish(g: int, st, m) -> None:
+        nonlocal recorded, recorded_g, t_mark, seconds, steps_done
+        _, c, n = chunks[g]
+        m = jax.device_get(m)
+        now = time.perf_counter()
+        dt, t_mark = now - t_mark, now
+        seconds += dt
+        steps_done += n
+        bad = [k for k, v in m.items() if not np.all(np.isfinite(v))]
+        if bad:
+            last = ckpt.latest_step(checkpoint_dir)
+            raise TrainingError(
+                f"non-finite {', '.join(bad)} in {cfg.algo} training at dispatch {c} (step "
+                f"{c * cfg.steps_per_dispatch + n}); last good checkpoint: "
+                f"{'none' if last is None else os.path.join(checkpoint_dir, str(last))}")
+        row = {"phase": BASELINE_PHASE, "chunk": g, "phase_step": c * cfg.steps_per_dispatch + n,
+               "seconds": dt, **{k: short_floats(np.mean(v)) for k, v in m.items()},
+               "per_seed": {k: short_floats(v) for k, v in m.items()}}
+        rows.append(row)
+        _append_row(metrics_path, row)
+        bar.update(n)
+        bar.set_postfix({k: f"{row[k]:.3g}" for k in m if k.endswith("loss")})
+        recorded, recorded_g = st, g + 1
+        if (g + 1) % checkpoint_every == 0 or g + 1 == len(chunks):
+            save(g + 1, st)
+
+    pending = None  # one dispatch queued ahead of the host's recording, as in train_seeds
+    try:
+        for g in range(start, len(chunks)):
+            if stop_after is not None and g >= stop_after:
+                break
+            _, c, n = chunks[g]
+            keys = jax.vmap(lambda k: dispatch_key(k, TRAIN_PHASE, c))(seed_keys)
+            state, m = scan_fn(state, dataset, keys, n)
+            if pending is not None:
+                finish(*pending)
+            pending = (g, state, m)
+        if pending is not None:
+            finish(*pending)
+    except KeyboardInterrupt:
+        if recorded_g > start and ckpt.latest_step(checkpoint_dir) != recorded_g:
+            save(recorded_g, recorded)
+        raise
+    finally:
+        bar.close()
+    sps = {BASELINE_PHASE: steps_done / seconds if seconds > 0 else None}
+    return RunResult(state, rows, {BASELINE_PHASE: seconds}, sps, done)
 
 
 def dispatch_seconds(rows: list) -> dict | None:
