@@ -83,10 +83,10 @@ def restore(directory: str, step: int | None = None):
         init = make_agent(config, meta["obs_dim"], meta["action_dim"]).init
     else:
         from qgdp_jax import agents
-        from qgdp_jax.agents.common import abstract_dataset
+        from qgdp_jax.agents.common import placeholder_dataset
         config = agents.config_from_dict(algo, meta["config"])
         base = agents.make_baseline(config, meta["obs_dim"], meta["action_dim"])
-        data = abstract_dataset(meta["obs_dim"], meta["action_dim"])
+        data = placeholder_dataset(meta["obs_dim"], meta["action_dim"])
         init = lambda key: base.init(key, data)  # noqa: E731
     if meta.get("num_seeds"):
         init = jax.vmap(init)

@@ -144,10 +144,10 @@ def obs_stats(dataset: Dataset) -> ObsStats:
     return ObsStats(dataset.observations.mean(0), dataset.observations.std(0))
 
 
-def abstract_dataset(obs_dim: int, action_dim: int) -> Dataset:
-    """A one-row ShapeDtypeStruct dataset: what ``init`` needs under ``jax.eval_shape``."""
-    f = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.float32)
-    return Dataset(f(1, obs_dim), f(1, action_dim), f(1), f(1, obs_dim), f(1))
+def placeholder_dataset(obs_dim: int, action_dim: int) -> Dataset:
+    """A one-row zero dataset: what ``init`` reads under ``jax.eval_shape`` (shapes only)."""
+    z = lambda *shape: jnp.zeros(shape, jnp.float32)
+    return Dataset(z(1, obs_dim), z(1, action_dim), z(1), z(1, obs_dim), z(1))
 
 
 # ----------------------------------------------------------------------------- networks
