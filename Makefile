@@ -7,6 +7,7 @@ PY     := $(BIN)/python
 # make train defaults: a reduced CPU profile on a dataset the project generates itself.
 TASK    ?= hopper-medium-replay
 VARIANT ?= q
+ALGO    ?= qgdp
 SEEDS   ?= 1
 PROFILE ?= cpu
 ARGS    ?=
@@ -25,7 +26,7 @@ test: install
 	$(PY) -m pytest -q
 
 train: install
-	$(PY) -m experiments.train --task $(TASK) --variant $(VARIANT) --seeds $(SEEDS) --profile $(PROFILE) $(ARGS)
+	$(PY) -m experiments.train --task $(TASK) --algo $(ALGO) --variant $(VARIANT) --seeds $(SEEDS) --profile $(PROFILE) $(ARGS)
 
 bench: install
 	$(PY) -m experiments.bench $(ARGS)

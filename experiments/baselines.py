@@ -205,9 +205,3 @@ def parse_shared(text: str | None) -> list[str]:
     if bad or len(set(names)) < len(names):
         raise ValueError(f"--shared wants distinct names of {', '.join(SHARED)}, got {text!r}")
     return names
-
-
-def light_files() -> tuple:
-    """Run-folder files the suite exports for a shared-parts baseline (beside qGDP's)."""
-    return tuple(f"shared/{n}/{f}" for n in ("diffusion_bc", "idql_qgdp", "iql_awr")
-                 for f in ("summary.json", "grid/grid.json", "metrics.jsonl"))

@@ -163,8 +163,19 @@ def run(args) -> dict:
     from qgdp_jax.agent import make_agent
 
     state, config, meta = ckpt.restore(args.checkpoint, args.step)
-    agent = make_agent(config, meta["obs_dim"], meta["action_dim"])
-    seeds = ev.seed_params(state.actor.params, meta.get("num_seeds"))
+    info = {}
+    if meta.get("algo"):  # a baseline (qgdp_jax.agents): its knob grid in the q slot, lambda 0
+        from qgdp_jax import agents
+        agent = agents.make_baseline(config, meta["obs_dim"], meta["action_dim"])
+        seeds = ev.seed_params(agent.policy_params(state), meta.get("num_seeds"))
+        if args.q is None:
+            q_axis = ev.validate_grid(config.knob_grid, (0.0,))[0]
+        if args.guidance is None:
+            l_axis = ev.validate_grid((0.0,), (0.0,))[1]
+        info = {"algo": meta["algo"], "knob": config.knob, "num_settings": len(q_axis) * len(l_axis)}
+    else:
+        agent = make_agent(config, meta["obs_dim"], meta["action_dim"])
+        seeds = ev.seed_params(state.actor.params, meta.get("num_seeds"))
     return evaluate_grid(agent, seeds, task, q_axis, l_axis, episodes=n_sel,
                          report_episodes=n_rep, steps=args.steps, seed=args.seed,
                          seeds_per_rollout=args.seeds_per_rollout,
@@ -172,7 +183,7 @@ def run(args) -> dict:
                          backend=backend,
                          info={"checkpoint": os.path.abspath(args.checkpoint),
                                "checkpoint_step": meta.get("step"),
-                               "num_seeds": meta.get("num_seeds")})
+                               "num_seeds": meta.get("num_seeds"), **info})
 
 
 def rollout_fingerprint(setup: dict, params) -> str:

@@ -2,7 +2,7 @@
 
     python -m experiments.suite run [--tasks table1|T1,T2] [--variants q,geq] [--seeds 3] [--seed 0]
         [--seed-runs 0,1,2] [--profile paper] [--root runs/suite] [--export OUT.tar.gz]
-        [--wall-budget SECONDS]
+        [--wall-budget SECONDS] [--algos qgdp,iql,dql,idql,td3bc,bc]
     python -m experiments.suite report [--root runs/suite] [--profile paper]
         [--out docs/results/locomotion_table.md]
 
@@ -19,6 +19,9 @@ finished.
 ``--wall-budget`` starts no new run after that many seconds. ``report`` writes the Table 1 and
 Table 4 analogs (``qgdp_jax.report``) with the paper's numbers beside them, and the Table 1
 analog as a bar chart (OUT.png beside ``--out OUT.md``, else ROOT/table1.png).
+``--algos`` adds baselines (docs/baselines.md), one run per (task, baseline) in
+ROOT/TASK/ALGO/... (``qgdp``, the default, stands for the ``--variants``); ``--shared`` is
+handed to the qGDP runs only.
 """
 
 from __future__ import annotations
@@ -33,7 +36,9 @@ import time
 from experiments.common import atomic_open, write_json, write_text
 
 LIGHT = ("summary.json", "config.json", "metrics.jsonl", "report.md", "losses.png",
-         "grid/grid.json", "grid/heatmap.png", "grid/score_vs_q.png")
+         "grid/grid.json", "grid/heatmap.png", "grid/score_vs_q.png",
+         *(f"shared/{n}/{f}" for n in ("diffusion_bc", "idql_qgdp", "iql_awr")
+           for f in ("summary.json", "grid/grid.json", "metrics.jsonl")))
 # the paper's tables (copied from the project's reference folder into the package)
 PAPER = os.path.join(os.path.dirname(__import__("qgdp_jax").__file__), "assets",
                      "paper_results.json")
@@ -81,9 +86,21 @@ def run(a) -> int:
         a.seed = 0 if a.seed is None else a.seed
         layouts = [(f"{a.profile}-seeds{a.seeds}" + (f"-seed{a.seed}" if a.seed else ""),
                     a.seeds, a.seed)]
+    from qgdp_jax import agents
+    algos = [x for x in a.algos.split(",") if x]
+    bad = [x for x in algos if x not in agents.ALGOS]
+    if bad or not algos:
+        print(f"error: --algos wants names of {', '.join(agents.ALGOS)}, got {a.algos!r}",
+              file=sys.stderr)
+        return 2
+    # (folder name, train arguments): qGDP's variants, then each baseline
+    shared = ["--shared", a.shared] if a.shared else []
+    methods = [(v, ["--variant", v, *shared])
+               for v in (a.variants.split(",") if "qgdp" in algos else [])]
+    methods += [(x, ["--algo", x]) for x in algos if x != "qgdp"]
     t0 = time.time()
     for task in tasks:
-        for variant in a.variants.split(","):
+        for variant, method_args in methods:
             for folder, n_seeds, seed in layouts:
                 run_dir = os.path.join(a.root, task, variant, folder)
                 what = f"{task} {variant} {folder}"
@@ -94,7 +111,7 @@ def run(a) -> int:
                     print(f"[suite] wall budget {a.wall_budget:.0f} s spent; stopping before "
                           f"{what}", flush=True)
                     return 0
-                argv = ["--task", task, "--variant", variant, "--seeds", str(n_seeds),
+                argv = ["--task", task, *method_args, "--seeds", str(n_seeds),
                         "--seed", str(seed), "--profile", a.profile,
                         "--run-dir", run_dir] + a.train_args
                 print(f"[suite] {what}: python -m experiments.train {' '.join(argv)}", flush=True)
@@ -144,6 +161,10 @@ def main(argv=None) -> int:
     r = sub.add_parser("run")
     r.add_argument("--tasks", default="table1", help="'table1' (the 9 tasks) or a comma list")
     r.add_argument("--variants", default="q,geq")
+    r.add_argument("--algos", default="qgdp",
+                   help="qgdp (its --variants) and/or baselines: bc, iql, td3bc, dql, idql")
+    r.add_argument("--shared", default=None, metavar="NAMES",
+                   help="qGDP runs also score diffusion_bc,idql_qgdp,iql_awr from their parts")
     r.add_argument("--seeds", type=int, default=None, help="seeds vmapped in one run (3)")
     r.add_argument("--seed", type=int, default=None,
                    help="base seed of the vmapped run, 0 (its seeds are split from this key)")

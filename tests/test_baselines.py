@@ -297,3 +297,9 @@ def test_train_cli_rejects_bad_algo_input(argv, needle, capsys, tmp_path):
     err = capsys.readouterr().err.strip()
     assert rc == 2 and needle in err and len(err.splitlines()) == 1
     assert not os.path.exists(tmp_path / "r" / "config.json")
+
+
+def test_suite_rejects_an_unknown_algo(capsys):
+    from experiments import suite
+    assert suite.main(["run", "--tasks", "hopper-medium", "--algos", "qgdp,sac"]) == 2
+    assert "--algos" in capsys.readouterr().err
