@@ -17,7 +17,9 @@
 # last checkpoint. What comes back in $OUT: suite.tar.gz (light files of every finished run),
 # suite_log.txt, card.txt.
 # VARIANTS (default q) and PROFILE (default paper) choose the runs; TRAIN_ARGS (word-split) is
-# passed on to experiments.train, e.g. TRAIN_ARGS="--override critic_pass=split".
+# passed on to experiments.train, e.g. TRAIN_ARGS="--override critic_pass=split". ALGOS (default
+# qgdp) adds baselines (suite --algos), SHARED the shared-parts ones of the qGDP runs
+# (suite --shared), e.g. ALGOS=qgdp,iql,dql SHARED=diffusion_bc,idql_qgdp,iql_awr.
 set -u
 budget=$1; shift
 cache=$PWD/.device_cache
@@ -44,7 +46,8 @@ for spec in "$@"; do
   esac
   echo "[device_suite] $(date -u +%FT%TZ) ${spec%%:*} ${seed_args[*]} (${left} s left)" >> "$out/suite_log.txt"
   timeout -k 15 -s INT "$left" python -m experiments.suite run --tasks "${spec%%:*}" \
-    --variants "${VARIANTS:-q}" "${seed_args[@]}" --profile "${PROFILE:-paper}" \
+    --variants "${VARIANTS:-q}" --algos "${ALGOS:-qgdp}" ${SHARED:+--shared "$SHARED"} \
+    "${seed_args[@]}" --profile "${PROFILE:-paper}" \
     --root "$cache/suite" --export "$out/suite.tar.gz" ${TRAIN_ARGS:+-- $TRAIN_ARGS} \
     >> "$out/suite_log.txt" 2>&1
   echo "[device_suite] exit $? at $(date -u +%FT%TZ)" >> "$out/suite_log.txt"
