@@ -144,6 +144,11 @@ def report(a) -> int:
                 + f"\n\n![Table 1 analog]({os.path.basename(png)})"
                 + "\n\n## Table 4 analog (runtime)\n\n"
                 + rp.runtime(rows, paper.get("table4_runtime")) + "\n")
+        methods = [m for m in rp.method_rows(a.root) if a.profile in (None, m["profile"])]
+        if any(not m["method"].startswith("qgdp-") for m in methods):
+            text += ("\n## Baselines beside qGDP (same data, evaluation seeds and episodes; "
+                     "oracle / held-out per seed, mean ± std over seeds; docs/baselines.md)\n\n"
+                     + rp.methods_table(methods) + "\n")
     except ValueError as e:  # mixed profiles or datasets in one table
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -303,3 +303,26 @@ def test_suite_rejects_an_unknown_algo(capsys):
     from experiments import suite
     assert suite.main(["run", "--tasks", "hopper-medium", "--algos", "qgdp,sac"]) == 2
     assert "--algos" in capsys.readouterr().err
+
+
+def test_methods_table_pools_seeds_and_names_the_settings(tmp_path):
+    import json
+
+    from qgdp_jax import report
+
+    def grid(oracles, helds, pairs):
+        return {"selection": {"full_grid": {"num_pairs": pairs}},
+                "per_seed": [{"full_grid": {"oracle": {"mean": o}, "held_out": {"mean": h}}}
+                             for o, h in zip(oracles, helds)]}
+    qgdp = {"task": "hopper-medium", "variant": "q", "profile": "paper",
+            "grid": grid([50.0, 60.0], [40.0, 50.0], 70),
+            "shared": {"idql_qgdp": {"grid": grid([30.0, 34.0], [28.0, 30.0], 3)}}}
+    iql = {"task": "hopper-medium", "algo": "iql", "variant": "iql", "profile": "paper",
+           "grid": grid([45.0], [44.0], 1)}
+    for name, s in (("a", qgdp), ("b", iql)):
+        os.makedirs(tmp_path / name)
+        json.dump(s, open(tmp_path / name / "summary.json", "w"))
+    table = report.methods_table(report.method_rows(str(tmp_path))).splitlines()
+    assert "| hopper-medium | qgdp-q | 70 | 2 | 55.0 ± 5.0 | 45.0 ± 5.0 |" in table
+    assert "| hopper-medium | idql_qgdp | 3 | 2 | 32.0 ± 2.0 | 29.0 ± 1.0 |" in table
+    assert "| hopper-medium | iql | 1 | 1 | 45.0 | 44.0 |" in table

@@ -353,3 +353,43 @@ def plot_table1(rows: list[dict], path: str, paper: dict | None = None,
     finally:
         plt.close(fig)
     return d
+
+
+# ----------------------------------------------------------------------------- baselines
+
+def method_rows(root: str) -> list[dict]:
+    """One row per method of every finished run under ``root``: qGDP's variant, a baseline
+    (``summary["algo"]``) and each shared-parts baseline of a qGDP run (``summary["shared"]``).
+    Row: task, method, profile, seeds' oracle / held-out means, settings picked from."""
+    out = []
+    for path in sorted(glob.glob(os.path.join(root, "**", "summary.json"), recursive=True)):
+        with open(path) as f:
+            s = json.load(f)
+        if "grid" not in s or "task" not in s:
+            continue  # a shared-parts summary (read through its qGDP run) or an unscored run
+        entries = [(s.get("algo") or f"qgdp-{s['variant']}", s["grid"])]
+        entries += [(name, e["grid"]) for name, e in (s.get("shared") or {}).items()]
+        for method, g in entries:
+            out.append({"task": s["task"], "method": method, "profile": s["profile"],
+                        "settings": g["selection"]["full_grid"]["num_pairs"],
+                        "oracle": _seed_values(g["per_seed"], "full_grid", "oracle"),
+                        "held_out": _seed_values(g["per_seed"], "full_grid", "held_out"),
+                        "run_dir": os.path.dirname(path)})
+    return out
+
+
+def methods_table(rows: list[dict]) -> str:
+    """Markdown: per (task, method) the oracle and held-out score, mean ± std over the seeds of
+    every run of it, the seeds, and the number of settings each score was picked from."""
+    groups: dict = {}
+    for r in rows:
+        groups.setdefault((r["task"], r["method"], r["profile"]), []).append(r)
+    out = ["| task | method | settings picked from | seeds | oracle | held-out |",
+           "|---|---|---:|---:|---|---|"]
+    for (task, method, profile), rs in sorted(groups.items()):
+        settings = sorted({r["settings"] for r in rs})
+        o = [v for r in rs for v in r["oracle"]]
+        h = [v for r in rs for v in r["held_out"]]
+        out.append(f"| {task} | {method} | {','.join(map(str, settings))} | {len(o)} | "
+                   f"{_fmt(_stats(o))} | {_fmt(_stats(h))} |")
+    return "\n".join(out)
