@@ -10,6 +10,7 @@ picked from is written beside the score (``num_settings``). A knob-less method h
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 
@@ -61,7 +62,7 @@ def make_run_config(args, profile):
     from experiments import train as train_cli
     from qgdp_jax import agents, training
 
-    fields = set(agents.CONFIGS[args.algo].__dataclass_fields__)
+    fields = {f.name for f in dataclasses.fields(agents.CONFIGS[args.algo])}
     overrides = train_cli._parse_override(args.override, fields)
     cfg = agents.make_config(args.algo, task=args.task, profile=profile.name, **overrides)
     run_dir = args.run_dir or os.path.join(

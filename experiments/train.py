@@ -140,6 +140,8 @@ def run(args) -> dict:
     shared = baselines.parse_shared(args.shared)
     if shared and args.algo != "qgdp":
         raise ValueError("--shared reads a qGDP run's parts; it needs --algo qgdp")
+    if shared and args.no_eval:
+        raise ValueError("--shared scores baselines beside qGDP's grid; it cannot run with --no-eval")
     if args.algo != "qgdp":
         return _run_baseline(args, env_name, profile)
     overrides = dict(profile.config)

@@ -289,6 +289,8 @@ def test_qgdp_checkpoint_meta_has_no_algo_key(tmp_path):
     (["--algo", "iql", "--shared", "diffusion_bc"], "--shared"),
     (["--shared", "diffusion_bc,bogus"], "--shared"),
     (["--algo", "iql", "--override", "beta=-1"], "beta"),
+    (["--algo", "iql", "--override", "algo=bc"], "algo"),
+    (["--shared", "iql_awr", "--no-eval"], "--no-eval"),
 ])
 def test_train_cli_rejects_bad_algo_input(argv, needle, capsys, tmp_path):
     from experiments import train as train_cli
@@ -318,11 +320,12 @@ def test_methods_table_pools_seeds_and_names_the_settings(tmp_path):
             "grid": grid([50.0, 60.0], [40.0, 50.0], 70),
             "shared": {"idql_qgdp": {"grid": grid([30.0, 34.0], [28.0, 30.0], 3)}}}
     iql = {"task": "hopper-medium", "algo": "iql", "variant": "iql", "profile": "paper",
-           "grid": grid([45.0], [44.0], 1)}
+           "grid": grid([45.0], [44.0], 1), "dispatch_seconds": {"train": 300.4},
+           "device_kind": "1x H100"}
     for name, s in (("a", qgdp), ("b", iql)):
         os.makedirs(tmp_path / name)
         json.dump(s, open(tmp_path / name / "summary.json", "w"))
     table = report.methods_table(report.method_rows(str(tmp_path))).splitlines()
-    assert "| hopper-medium | qgdp-q | 70 | 2 | 55.0 ± 5.0 | 45.0 ± 5.0 |" in table
-    assert "| hopper-medium | idql_qgdp | 3 | 2 | 32.0 ± 2.0 | 29.0 ± 1.0 |" in table
-    assert "| hopper-medium | iql | 1 | 1 | 45.0 | 44.0 |" in table
+    assert "| hopper-medium | qgdp-q | 70 | 2 | 55.0 ± 5.0 | 45.0 ± 5.0 | – | – |" in table
+    assert "| hopper-medium | idql_qgdp | 3 | 2 | 32.0 ± 2.0 | 29.0 ± 1.0 | – | – |" in table
+    assert "| hopper-medium | iql | 1 | 1 | 45.0 | 44.0 | 300 | 1x H100 |" in table

@@ -367,11 +367,13 @@ def method_rows(root: str) -> list[dict]:
             s = json.load(f)
         if "grid" not in s or "task" not in s:
             continue  # a shared-parts summary (read through its qGDP run) or an unscored run
-        entries = [(s.get("algo") or f"qgdp-{s['variant']}", s["grid"])]
-        entries += [(name, e["grid"]) for name, e in (s.get("shared") or {}).items()]
-        for method, g in entries:
+        entries = [(s.get("algo") or f"qgdp-{s['variant']}", s["grid"], s)]
+        entries += [(name, e["grid"], e) for name, e in (s.get("shared") or {}).items()]
+        for method, g, e in entries:
+            train_s = sum((e.get("dispatch_seconds") or {}).values()) or None
             out.append({"task": s["task"], "method": method, "profile": s["profile"],
                         "settings": g["selection"]["full_grid"]["num_pairs"],
+                        "train_s": train_s, "device_kind": s.get("device_kind"),
                         "oracle": _seed_values(g["per_seed"], "full_grid", "oracle"),
                         "held_out": _seed_values(g["per_seed"], "full_grid", "held_out"),
                         "run_dir": os.path.dirname(path)})
@@ -384,12 +386,17 @@ def methods_table(rows: list[dict]) -> str:
     groups: dict = {}
     for r in rows:
         groups.setdefault((r["task"], r["method"], r["profile"]), []).append(r)
-    out = ["| task | method | settings picked from | seeds | oracle | held-out |",
-           "|---|---|---:|---:|---|---|"]
+    out = ["| task | method | settings picked from | seeds | oracle | held-out | "
+           "training s per run (compile included) | device |",
+           "|---|---|---:|---:|---|---|---:|---|"]
     for (task, method, profile), rs in sorted(groups.items()):
         settings = sorted({r["settings"] for r in rs})
         o = [v for r in rs for v in r["oracle"]]
         h = [v for r in rs for v in r["held_out"]]
+        secs = [r["train_s"] for r in rs if r["train_s"]]
+        devs = sorted({r["device_kind"] for r in rs if r["device_kind"]})
         out.append(f"| {task} | {method} | {','.join(map(str, settings))} | {len(o)} | "
-                   f"{_fmt(_stats(o))} | {_fmt(_stats(h))} |")
+                   f"{_fmt(_stats(o))} | {_fmt(_stats(h))} | "
+                   f"{'–' if not secs else ', '.join(f'{x:.0f}' for x in secs)} | "
+                   f"{', '.join(devs) or '–'} |")
     return "\n".join(out)
