@@ -148,7 +148,7 @@ def run_shared(names, args, run_dir: str, state, qcfg, ds, data, profile) -> dic
     """The shared-parts baselines of one finished qGDP run (``state``: its seed-stacked
     AgentState), scored with the run's evaluation seed: diffusion_bc and idql_qgdp without
     training; iql_awr trained (checkpointed, resumable) on the frozen critic first. Writes
-    RUN/shared/NAME/{grid/grid.json, ...}; returns {name: light summary}."""
+    RUN/shared/NAME/{result.json, grid/grid.json, ...}; returns {name: light summary}."""
     from experiments import train as train_cli
     from qgdp_jax import agents, training
     from qgdp_jax.agents import shared
@@ -184,7 +184,8 @@ def run_shared(names, args, run_dir: str, state, qcfg, ds, data, profile) -> dic
                            backend=data.backend, info={"algo": name, "num_seeds": n_seeds})
         entry.update(eval_seconds=secs, num_settings=len(grid),
                      grid=train_cli.grid_without_episodes(g))
-        write_json(os.path.join(where, "summary.json"), entry, default=float)
+        # result.json, not summary.json: the suite and report.collect take those for runs
+        write_json(os.path.join(where, "result.json"), entry, default=float)
         out[name] = entry
         print("\n".join(SCORE_HEAD + [score_line(name, g)]), flush=True)
     return out

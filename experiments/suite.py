@@ -38,7 +38,7 @@ from experiments.common import atomic_open, write_json, write_text
 LIGHT = ("summary.json", "config.json", "metrics.jsonl", "report.md", "losses.png",
          "grid/grid.json", "grid/heatmap.png", "grid/score_vs_q.png",
          *(f"shared/{n}/{f}" for n in ("diffusion_bc", "idql_qgdp", "iql_awr")
-           for f in ("summary.json", "grid/grid.json", "metrics.jsonl")))
+           for f in ("result.json", "grid/grid.json", "metrics.jsonl")))
 # the paper's tables (copied from the project's reference folder into the package)
 PAPER = os.path.join(os.path.dirname(__import__("qgdp_jax").__file__), "assets",
                      "paper_results.json")

@@ -366,7 +366,7 @@ def method_rows(root: str) -> list[dict]:
         with open(path) as f:
             s = json.load(f)
         if "grid" not in s or "task" not in s:
-            continue  # a shared-parts summary (read through its qGDP run) or an unscored run
+            continue  # an unscored run
         entries = [(s.get("algo") or f"qgdp-{s['variant']}", s["grid"], s)]
         entries += [(name, e["grid"], e) for name, e in (s.get("shared") or {}).items()]
         for method, g, e in entries:
