@@ -2,7 +2,7 @@
 
     python -m experiments.suite run [--tasks table1|T1,T2] [--variants q,geq] [--seeds 3] [--seed 0]
         [--seed-runs 0,1,2] [--profile paper] [--root runs/suite] [--export OUT.tar.gz]
-        [--wall-budget SECONDS]
+        [--wall-budget SECONDS] [--algos qgdp,iql,dql,idql,td3bc,bc]
     python -m experiments.suite report [--root runs/suite] [--profile paper]
         [--out docs/results/locomotion_table.md]
 
@@ -19,6 +19,9 @@ finished.
 ``--wall-budget`` starts no new run after that many seconds. ``report`` writes the Table 1 and
 Table 4 analogs (``qgdp_jax.report``) with the paper's numbers beside them, and the Table 1
 analog as a bar chart (OUT.png beside ``--out OUT.md``, else ROOT/table1.png).
+``--algos`` adds baselines (docs/baselines.md), one run per (task, baseline) in
+ROOT/TASK/ALGO/... (``qgdp``, the default, stands for the ``--variants``); ``--shared`` is
+handed to the qGDP runs only.
 """
 
 from __future__ import annotations
@@ -33,7 +36,9 @@ from experiments.common import (ArgumentParser, UserError, at_least, atomic_open
                                 read_json, write_json, write_text)
 
 LIGHT = ("summary.json", "config.json", "metrics.jsonl", "report.md", "losses.png",
-         "grid/grid.json", "grid/heatmap.png", "grid/score_vs_q.png")
+         "grid/grid.json", "grid/heatmap.png", "grid/score_vs_q.png",
+         *(f"shared/{n}/{f}" for n in ("diffusion_bc", "idql_qgdp", "iql_awr")
+           for f in ("result.json", "grid/grid.json", "metrics.jsonl")))
 # the paper's tables (copied from the project's reference folder into the package)
 PAPER = os.path.join(os.path.dirname(__import__("qgdp_jax").__file__), "assets",
                      "paper_results.json")
@@ -56,7 +61,8 @@ def _export(root: str, path: str) -> None:
 
 
 # train's flags that the suite sets itself for every run
-SUITE_FLAGS = ("--task", "--variant", "--seeds", "--seed", "--profile", "--run-dir")
+SUITE_FLAGS = ("--task", "--variant", "--algo", "--shared", "--seeds", "--seed", "--profile",
+               "--run-dir")
 
 
 def _plan(a) -> list[tuple[str, str, list[str]]]:
@@ -95,19 +101,26 @@ def _plan(a) -> list[tuple[str, str, list[str]]]:
     if clash:
         raise UserError(f"{', '.join(clash)} after --: the suite sets train's "
                         f"{', '.join(SUITE_FLAGS)} for each run; use its own --tasks, "
-                        "--variants, --seeds, --seed, --profile, --root")
+                        "--variants, --algos, --shared, --seeds, --seed, --profile, --root")
+    from qgdp_jax import agents
+    algos = choice_list(a.algos, "--algos", agents.ALGOS)
     output_dir(a.root, "--root")
     if a.export:
         output_file(a.export, "--export")
+    # (folder name, train arguments): qGDP's variants, then each baseline
+    shared = ["--shared", a.shared] if a.shared else []
+    methods = [(v, ["--variant", v, *shared]) for v in (variants if "qgdp" in algos else [])]
+    methods += [(x, ["--algo", x]) for x in algos if x != "qgdp"]
     runs = []
     for task in tasks:
-        for variant in variants:
+        for variant, method_args in methods:
             for folder, n_seeds, seed in layouts:
                 run_dir = os.path.join(a.root, task, variant, folder)
-                argv = ["--task", task, "--variant", variant, "--seeds", str(n_seeds),
+                argv = ["--task", task, *method_args, "--seeds", str(n_seeds),
                         "--seed", str(seed), "--profile", a.profile,
                         "--run-dir", run_dir] + a.train_args
-                if not os.path.exists(os.path.join(run_dir, "summary.json")):
+                if "--algo" not in method_args and not os.path.exists(
+                        os.path.join(run_dir, "summary.json")):  # a baseline checks its own
                     train.validate(train._parser().parse_args(argv))
                 runs.append((f"{task} {variant} {folder}", run_dir, argv))
     return runs
@@ -159,6 +172,11 @@ def report(a) -> int:
                 + f"\n\n![Table 1 analog]({os.path.basename(png)})"
                 + "\n\n## Table 4 analog (runtime)\n\n"
                 + rp.runtime(rows, paper.get("table4_runtime")) + "\n")
+        methods = [m for m in rp.method_rows(a.root) if a.profile in (None, m["profile"])]
+        if any(not m["method"].startswith("qgdp-") for m in methods):
+            text += ("\n## Baselines beside qGDP (same data, evaluation seeds and episodes; "
+                     "oracle / held-out per seed, mean ± std over seeds; docs/baselines.md)\n\n"
+                     + rp.methods_table(methods) + "\n")
     except ValueError as e:  # mixed profiles or datasets in one table
         raise UserError(str(e)) from None
     write_json(os.path.join(a.root, "rows.json"), rows, indent=1)
@@ -176,6 +194,10 @@ def main(argv=None) -> int:
     r = sub.add_parser("run")
     r.add_argument("--tasks", default="table1", help="'table1' (the 9 tasks) or a comma list")
     r.add_argument("--variants", default="q,geq")
+    r.add_argument("--algos", default="qgdp",
+                   help="qgdp (its --variants) and/or baselines: bc, iql, td3bc, dql, idql")
+    r.add_argument("--shared", default=None, metavar="NAMES",
+                   help="qGDP runs also score diffusion_bc,idql_qgdp,iql_awr from their parts")
     r.add_argument("--seeds", type=int, default=None, help="seeds vmapped in one run (3)")
     r.add_argument("--seed", type=int, default=None,
                    help="base seed of the vmapped run, 0 (its seeds are split from this key)")
