@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from qgdp_jax import labels
 
@@ -42,3 +43,52 @@ def test_geq_labels_change_with_key():
     a = labels.geq_labels(jax.random.key(0), counts, 101)
     b = labels.geq_labels(jax.random.key(1), counts, 101)
     assert not np.array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_upper_unit_q_labels_by_hand():
+    # N = 5: levels 0, .25, .5, .75, 1. Upper end of the interval a sample lies in: k / (N - 1).
+    k = jnp.asarray([0, 1, 2, 4, 5], jnp.int32)
+    np.testing.assert_allclose(labels.quantile_labels(k, 5, "upper"), [0.0, 0.25, 0.5, 1.0, 1.25])
+    np.testing.assert_allclose(labels.quantile_labels(k, 5, "lower"), [-0.25, 0.0, 0.25, 0.75, 1.0])
+    # N = 11: a sample between the 0.9 and 0.9999 quantiles (k = 10) carries 1.0 ("upper"), 0.9 ("lower")
+    ten = jnp.asarray([10], jnp.int32)
+    np.testing.assert_allclose(labels.quantile_labels(ten, 11, "upper"), [1.0])
+    np.testing.assert_allclose(labels.quantile_labels(ten, 11, "lower"), [0.9], rtol=1e-6)
+
+
+def test_upper_unit_geq_labels_by_hand():
+    counts = jnp.full((200_000,), 3, jnp.int32)  # exceeds levels 0, .25, .5 -> upper ends .25, .5, .75
+    y = np.asarray(labels.geq_labels(jax.random.key(0), counts, 5, "upper"))
+    values, freq = np.unique(y, return_counts=True)
+    np.testing.assert_allclose(values, [0.25, 0.5, 0.75])
+    np.testing.assert_allclose(freq / freq.sum(), [1 / 3] * 3, atol=0.01)
+    # the same key draws the same index: "upper" is "lower" moved up one step, per sample
+    lower = np.asarray(labels.geq_labels(jax.random.key(0), counts, 5, "lower"))
+    np.testing.assert_allclose(y, lower + 0.25)
+    edge = labels.geq_labels(jax.random.key(2), jnp.asarray([0, 1], jnp.int32), 5, "upper")
+    np.testing.assert_allclose(edge, [0.0, 0.25])  # empty set -> 0, one level -> its upper end
+    many = jnp.full((5000,), 4, jnp.int32)
+    g = labels.geq_labels(jax.random.key(1), many, 5, "upper")
+    assert float(g.max()) == float(labels.quantile_labels(many, 5, "upper")[0]) == 1.0
+
+
+def test_label_unit_dispatch_and_config():
+    from qgdp_jax.config import ConfigError, QGDPConfig
+    k = jnp.asarray([0, 3], jnp.int32)
+    np.testing.assert_allclose(labels.labels_for_batch("q", jax.random.key(0), k, 5, "upper"),
+                               [0.0, 0.75])
+    with pytest.raises(ValueError, match="label_unit"):
+        labels.quantile_labels(k, 5, "middle")
+    assert QGDPConfig().label_unit == "lower"
+    assert QGDPConfig(label_unit="upper").label_unit == "upper"
+    with pytest.raises(ConfigError, match="label_unit"):
+        QGDPConfig(label_unit="top")
+
+
+def test_agent_labels_follow_the_configured_unit():
+    from qgdp_jax.agent import make_agent
+    from qgdp_jax.config import QGDPConfig
+    k = jnp.asarray([0, 10, 11], jnp.int32)
+    for unit, want in (("lower", [-0.1, 0.9, 1.0]), ("upper", [0.0, 1.0, 1.1])):
+        agent = make_agent(QGDPConfig(variant="q", label_unit=unit, hidden_dim=8), 1, 2)
+        np.testing.assert_allclose(agent.labels_for(jax.random.key(0), k), want, rtol=1e-6)

@@ -252,7 +252,7 @@ def _make_agent(cfg: QGDPConfig, obs_dim: int, action_dim: int) -> Agent:
         return jax.lax.map(one, (s, a)).reshape(-1)[:n]
 
     def labels_for(key, counts):
-        return labels.labels_for_batch(cfg.variant, key, counts, cfg.num_quantiles)
+        return labels.labels_for_batch(cfg.variant, key, counts, cfg.num_quantiles, cfg.label_unit)
 
     # ---- actor phase ------------------------------------------------------------------
     def actor_loss(eps_params, batch: ActorBatch, key):

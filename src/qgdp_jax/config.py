@@ -25,6 +25,10 @@ class QGDPConfig:
 
     variant: Literal["q", "geq"] = "q"
     num_quantiles: int | None = None
+    # Label of a sample whose Q exceeds k quantiles: "lower" (k - 1)/(N - 1), the level of the
+    # highest quantile it beats (eq. 12 in quantile units); "upper" k/(N - 1), one step higher
+    # (labels.py; docs/method.md says which the toy study supports).
+    label_unit: Literal["lower", "upper"] = "lower"
     # IQL critic (eq. 7-9); expectile 0.7 locomotion, 0.9 antmaze.
     expectile: float = 0.7
     discount: float = 0.99
@@ -147,3 +151,4 @@ def validate_config(c: QGDPConfig) -> None:
     _either("critic_pass", c.critic_pass, "packed", "split")
     _either("mish_backward", c.mish_backward, "autodiff", "recompute")
     _either("sample_variance", c.sample_variance, "posterior", "beta")
+    _either("label_unit", c.label_unit, "lower", "upper")
