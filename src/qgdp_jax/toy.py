@@ -307,6 +307,11 @@ class StudySettings:
     (param "eta": weight of the normalised -Q term, one warm-started run each); IDQL over
     ``idql_inv_temperatures`` (param "inv_temperature": beta in softmax(beta (Q - V)) over
     ``IDQL_CANDIDATES`` candidates, 0 = behaviour diffusion).
+
+    ``num_seeds`` seeds ``seed, seed + 1, ...`` each draw their own data, initialisations and
+    noise; they run as one vmapped program per stage. ``label_unit`` is the qGDP agents'
+    ``QGDPConfig.label_unit``; ``baselines=False`` trains and samples the two qGDP methods only
+    (the baselines never read a label, so a label-unit ablation does not need them).
     """
 
     critic_steps: int = 2000
@@ -324,25 +329,47 @@ class StudySettings:
     dql_etas: tuple = (0.01, 0.03, 0.1, 0.3)
     idql_inv_temperatures: tuple = (0.0, 0.3, 1.0, 3.0, 10.0)
     seed: int = 0
+    num_seeds: int = 5
+    label_unit: str = "lower"
+    baselines: bool = True
     datasets: tuple = DATASETS
 
     def qgdp_config(self, variant: str) -> QGDPConfig:
         return QGDPConfig(variant=variant, batch_size=self.batch_size, hidden_dim=self.hidden_dim,
                           learning_rate=self.learning_rate, critic_steps=self.critic_steps,
                           actor_steps=self.actor_steps, max_action=MAX_ACTION,
-                          sample_variance=SAMPLE_VARIANCE)
+                          sample_variance=SAMPLE_VARIANCE, label_unit=self.label_unit)
 
 
 FULL = StudySettings()
 QUICK = StudySettings(critic_steps=300, actor_steps=600, bc_steps=600, reward_steps=400,
-                      dql_steps=100, num_samples=256, q_grid=(0.5, 0.7, 0.9, 1.0, 1.1, 1.3))
+                      dql_steps=100, num_samples=256, q_grid=(0.5, 0.7, 0.9, 1.0, 1.1, 1.3),
+                      num_seeds=2)
+
+# sample_metrics keys averaged over seeds (``n`` is the same for every seed)
+SEED_METRICS = ("mean_reward", "mean_radius", "radius_std", "frac_outside", "diversity",
+                "angular_coverage")
+PER_SEED_KEYS = ("mean_reward", "frac_outside")
 
 
-def record(dataset: str, method: str, param: str, value: float, guidance, points,
+def seed_summary(per_seed: list[dict]) -> dict[str, Any]:
+    """Mean and std (numpy's, ddof 0) over seeds of each ``SEED_METRICS`` entry: ``m``, ``m_std``;
+    ``per_seed`` keeps the seeds' own ``PER_SEED_KEYS`` values."""
+    out: dict[str, Any] = {"n": per_seed[0]["n"], "num_seeds": len(per_seed)}
+    for k in SEED_METRICS:
+        v = np.asarray([m[k] for m in per_seed], np.float64)
+        out[k], out[f"{k}_std"] = float(v.mean()), float(v.std())
+    out["per_seed"] = {k: [float(m[k]) for m in per_seed] for k in PER_SEED_KEYS}
+    return out
+
+
+def record(dataset: str, method: str, param: str, value: float, guidance, points_per_seed,
            extra: dict | None = None) -> dict[str, Any]:
+    """One summary record: a setting's metrics over seeds. points_per_seed (S, n, 2)."""
     rec = {"dataset": dataset, "method": method, "param": param, "value": float(value),
            "guidance": None if guidance is None else float(guidance)}
-    rec.update(sample_metrics(points, REWARD_SETS[dataset]))
+    rset = REWARD_SETS[dataset]
+    rec.update(seed_summary([sample_metrics(p, rset) for p in points_per_seed]))
     if extra:
         rec.update(extra)
     return rec
@@ -353,20 +380,27 @@ QGDP_METHODS = {"qgdp-q": "q", "qgdp-geq": "geq"}
 METHODS = ("diffuser", "dql", "idql", "qgdp-q", "qgdp-geq")
 SWEEP_PARAM = {"qgdp-q": "q", "qgdp-geq": "q", "diffuser": "scale", "dql": "eta",
                "idql": "inv_temperature"}
+QGDP_STAGES, BASELINE_STAGES = 6, 5   # progress() calls per dataset
 
 
 def run_study(settings: StudySettings = FULL, progress: Callable[[str], None] = lambda s: None):
-    """Train and sample all five methods on the three datasets.
+    """Train and sample all five methods on the three datasets, ``num_seeds`` seeds at once.
 
-    Returns (records, samples, info): ``records`` the summary.json list; ``samples`` maps
-    (dataset, method, value, guidance) -> generated points (n, 2) in original coordinates;
-    ``data`` in info maps dataset -> (points, rewards); info also holds stage times (s).
+    Returns (records, samples, info): ``records`` the summary.json list (mean/std over seeds);
+    ``samples`` maps (dataset, method, value, guidance) -> the first seed's generated points
+    (n, 2) in original coordinates; ``data`` in info maps dataset -> the first seed's (points,
+    rewards); info also holds stage times (s) and each seed's final losses.
     ``progress(stage)`` is called after each stage (for a progress bar).
+
+    Seed ``seed + i`` draws every key exactly as a one-seed study of that seed would; each stage is
+    one jitted ``vmap`` over the seeds, compiled once for the three datasets (same shapes).
     """
     import time
     from qgdp_jax.agent import make_agent
 
     st = settings
+    if st.num_seeds < 1:
+        raise ValueError(f"num_seeds must be >= 1, got {st.num_seeds}")
     agents = {m: make_agent(st.qgdp_config(v), 1, 2) for m, v in QGDP_METHODS.items()}
     agent_q = agents["qgdp-q"]
     cfg = agent_q.config
@@ -376,11 +410,14 @@ def run_study(settings: StudySettings = FULL, progress: Callable[[str], None] = 
     states = jnp.zeros((n, 1))
     qs = jnp.asarray(st.q_grid, jnp.float32)
     lams = jnp.asarray(st.guidance_grid, jnp.float32)
+    vjit = lambda f, in_axes=0: jax.jit(jax.vmap(f, in_axes=in_axes))   # over seeds
 
-    # jitted pieces, compiled once and reused for the three datasets (same shapes)
-    critic_scan = {m: jax.jit(a.critic_scan, static_argnums=3) for m, a in agents.items()}
-    actor_scan = {m: jax.jit(a.actor_scan, static_argnums=4) for m, a in agents.items()}
-    label_counts = {m: jax.jit(a.label_counts) for m, a in agents.items()}
+    init = {m: vjit(a.init) for m, a in agents.items()}
+    critic_scan = {m: vjit(lambda s, d, k, a=a: a.critic_scan(s, d, k, st.critic_steps))
+                   for m, a in agents.items()}
+    actor_scan = {m: vjit(lambda s, d, c, k, a=a: a.actor_scan(s, d, c, k, st.actor_steps))
+                  for m, a in agents.items()}
+    label_counts = {m: vjit(a.label_counts) for m, a in agents.items()}
 
     def qgdp_grid(agent):
         def grid(params, key):
@@ -389,12 +426,14 @@ def run_study(settings: StudySettings = FULL, progress: Callable[[str], None] = 
             per_q = jax.vmap(lambda q, k, lam: agent.sample(params, states, q, lam, k),
                              in_axes=(0, 0, None))
             return jax.vmap(lambda ks, lam: per_q(qs, ks, lam))(keys, lams)  # (L, Q, n, 2)
-        return jax.jit(grid)
+        return vjit(grid)
 
     sample_grid = {m: qgdp_grid(a) for m, a in agents.items()}
-    bc_train = jax.jit(lambda p, d, k: train_bc(eps_module, sched, cfg, p, d, k, st.bc_steps))
-    reward_train = jax.jit(lambda p, d, k: train_reward_net(rnet, sched, cfg, p, d, k,
-                                                            st.reward_steps))
+    bc_init = vjit(lambda k: agent_q.init(k).actor.params)
+    bc_train = vjit(lambda p, d, k: train_bc(eps_module, sched, cfg, p, d, k, st.bc_steps))
+    reward_init = vjit(rnet.init)
+    reward_train = vjit(lambda p, d, k: train_reward_net(rnet, sched, cfg, p, d, k,
+                                                         st.reward_steps))
 
     def q_fn_of(critic_params):
         return lambda s, a: agent_q.q_value(critic_params, s, a)
@@ -403,97 +442,102 @@ def run_study(settings: StudySettings = FULL, progress: Callable[[str], None] = 
         return lambda s: agent_q.value(critic_params, s)
 
     etas = jnp.asarray(st.dql_etas, jnp.float32)
-    dql_train = jax.jit(jax.vmap(
+    dql_train = vjit(jax.vmap(
         lambda p, d, k, eta, qp: train_dql(eps_module, sched, cfg, q_fn_of(qp), p, d, k, eta,
                                            st.dql_steps),
-        in_axes=(None, None, 0, 0, None)))
-    dql_sample = jax.jit(jax.vmap(
-        lambda p, k: uncond_chain(eps_module, sched, p, k, states, cfg)))
+        in_axes=(None, None, 0, 0, None)), in_axes=(0, 0, 0, None, 0))
+    dql_sample = vjit(jax.vmap(lambda p, k: uncond_chain(eps_module, sched, p, k, states, cfg)))
     scales = jnp.asarray(st.diffuser_scales, jnp.float32)
-    diff_sample = jax.jit(jax.vmap(
+    diff_sample = vjit(jax.vmap(
         lambda bp, rp, k, sc: diffuser_sample(eps_module, sched, cfg, bp, rnet, rp, k, states, sc),
-        in_axes=(None, None, 0, 0)))
+        in_axes=(None, None, 0, 0)), in_axes=(0, 0, 0, None))
     betas = jnp.asarray(st.idql_inv_temperatures, jnp.float32)
-    idql = jax.jit(jax.vmap(
+    idql = vjit(jax.vmap(
         lambda bp, qp, vp, k, b: idql_sample(eps_module, sched, cfg, bp, q_fn_of(qp), v_fn_of(vp),
                                              k, states, b),
-        in_axes=(None, None, None, 0, 0)))
+        in_axes=(None, None, None, 0, 0)), in_axes=(0, 0, 0, 0, None))
+    split_each = lambda ks, num: jax.vmap(lambda k: jax.random.split(k, num))(ks)  # (S, num, 2)
 
     records, samples = [], {}
-    info: dict[str, Any] = {"times_s": {}, "data": {}, "losses": {}}
+    info: dict[str, Any] = {"times_s": {}, "data": {}, "losses": {}, "data_metrics": {},
+                            "seeds": [st.seed + i for i in range(st.num_seeds)]}
     raw = lambda x: np.asarray(x, np.float64) * ACTION_SCALE
+    per_seed_floats = lambda tree: {k: [float(x) for x in np.ravel(v)] for k, v in tree.items()}
 
     def timed(name, t0):
         info["times_s"][name] = info["times_s"].get(name, 0.0) + time.time() - t0
         progress(name)
         return time.time()
 
-    root = jax.random.PRNGKey(st.seed)
+    def add(ds_name, method, param, values, guidance, pts):
+        """pts (S, len(values), n, 2) scaled; records one setting per value."""
+        for i, v in enumerate(values):
+            p = raw(pts[:, i])
+            samples[(ds_name, method, float(v), guidance)] = p[0]
+            records.append(record(ds_name, method, param, v, guidance, p))
+
+    roots = jnp.stack([jax.random.PRNGKey(s) for s in info["seeds"]])
+    gen = jax.jit(jax.vmap(generate, in_axes=(0, None)))
     for d_i, ds_name in enumerate(st.datasets):
         rset = REWARD_SETS[ds_name]
-        keys = iter(jax.random.split(jax.random.fold_in(root, d_i), 32))
-        pts, rew, _ = generate(next(keys), jnp.asarray(rset, jnp.float32))
-        info["data"][ds_name] = (np.asarray(pts), np.asarray(rew))
-        dataset = make_toy_dataset(pts, rew)
+        # (S, 32, 2): column j is every seed's j-th key, as a one-seed study draws them
+        key_table = jax.vmap(lambda r: jax.random.split(jax.random.fold_in(r, d_i), 32))(roots)
+        keys = iter(key_table[:, j] for j in range(key_table.shape[1]))
+        pts, rew, _ = gen(next(keys), jnp.asarray(rset, jnp.float32))
+        pts, rew = np.asarray(pts), np.asarray(rew)
+        info["data"][ds_name] = (pts[0], rew[0])
+        seed_sets = [make_toy_dataset(p, r) for p, r in zip(pts, rew)]
+        dataset = jax.tree.map(lambda *xs: jnp.stack(xs), *seed_sets)
         t0 = time.time()
         # qGDP-Q and qGDP-GeQ: the library's own path
         trained = {}
-        for m, agent in agents.items():
-            state = agent.init(next(keys))
-            state, cm = critic_scan[m](state, dataset, next(keys), st.critic_steps)
+        for m in agents:
+            state = init[m](next(keys))
+            state, cm = critic_scan[m](state, dataset, next(keys))
             jax.block_until_ready(state)
             t0 = timed(f"{m} critic", t0)
             counts = label_counts[m](state, dataset)
-            state, am = actor_scan[m](state, dataset, counts, next(keys), st.actor_steps)
+            state, am = actor_scan[m](state, dataset, counts, next(keys))
             jax.block_until_ready(state)
             t0 = timed(f"{m} actor", t0)
             trained[m] = state
-            info["losses"][f"{ds_name}/{m}"] = {k: float(v) for k, v in {**cm, **am}.items()}
-            grid = np.asarray(sample_grid[m](state.actor.params, next(keys)))
+            info["losses"][f"{ds_name}/{m}"] = per_seed_floats({**cm, **am})
+            grid = np.asarray(sample_grid[m](state.actor.params, next(keys)))  # (S, L, Q, n, 2)
             for li, lam in enumerate(st.guidance_grid):
-                for qi, q in enumerate(st.q_grid):
-                    p = raw(grid[li, qi])
-                    samples[(ds_name, m, float(q), float(lam))] = p
-                    records.append(record(ds_name, m, "q", q, lam, p))
+                add(ds_name, m, "q", st.q_grid, float(lam), grid[:, li])
             t0 = timed(f"{m} sample", t0)
+        info["data_metrics"][ds_name] = seed_summary([sample_metrics(p, rset) for p in pts])
+        if not st.baselines:
+            continue
         critic = trained["qgdp-q"].critic
         # shared behaviour diffusion (Diffuser, IDQL; DQL's warm start)
-        bc_params, bm = bc_train(agent_q.init(next(keys)).actor.params, dataset, next(keys))
+        bc_params, bm = bc_train(bc_init(next(keys)), dataset, next(keys))
         jax.block_until_ready(bc_params)
         t0 = timed("behaviour diffusion", t0)
         # Diffuser
-        rparams, rm = reward_train(rnet.init(next(keys)), dataset, next(keys))
+        rparams, rm = reward_train(reward_init(next(keys)), dataset, next(keys))
         jax.block_until_ready(rparams)
         t0 = timed("diffuser reward net", t0)
-        out = np.asarray(diff_sample(bc_params, rparams, jax.random.split(next(keys), len(scales)),
+        out = np.asarray(diff_sample(bc_params, rparams, split_each(next(keys), len(scales)),
                                      scales))
-        for i, sc in enumerate(st.diffuser_scales):
-            p = raw(out[i])
-            samples[(ds_name, "diffuser", float(sc), None)] = p
-            records.append(record(ds_name, "diffuser", "scale", sc, None, p))
+        add(ds_name, "diffuser", "scale", st.diffuser_scales, None, out)
         t0 = timed("diffuser sample", t0)
         # DQL (warm-started from the behaviour diffusion, one run per eta, vmapped)
-        dparams, dm = dql_train(bc_params, dataset, jax.random.split(next(keys), len(etas)), etas,
+        dparams, dm = dql_train(bc_params, dataset, split_each(next(keys), len(etas)), etas,
                                 critic.target_q)
-        out = np.asarray(dql_sample(dparams, jax.random.split(next(keys), len(etas))))
-        for i, eta in enumerate(st.dql_etas):
-            p = raw(out[i])
-            samples[(ds_name, "dql", float(eta), None)] = p
-            records.append(record(ds_name, "dql", "eta", eta, None, p))
+        out = np.asarray(dql_sample(dparams, split_each(next(keys), len(etas))))
+        add(ds_name, "dql", "eta", st.dql_etas, None, out)
         t0 = timed("dql", t0)
         # IDQL
         out = np.asarray(idql(bc_params, critic.target_q, critic.params,
-                              jax.random.split(next(keys), len(betas)), betas))
-        for i, b in enumerate(st.idql_inv_temperatures):
-            p = raw(out[i])
-            samples[(ds_name, "idql", float(b), None)] = p
-            records.append(record(ds_name, "idql", "inv_temperature", b, None, p))
+                              split_each(next(keys), len(betas)), betas))
+        add(ds_name, "idql", "inv_temperature", st.idql_inv_temperatures, None, out)
         t0 = timed("idql", t0)
         info["losses"][f"{ds_name}/baselines"] = {
-            "bc_loss": float(bm["diffusion_loss"]), "reward_loss": float(rm["reward_loss"]),
-            **{f"dql_bc_loss_eta{e}": float(v) for e, v in zip(st.dql_etas, dm["bc_loss"])}}
-        info["data_metrics"] = info.get("data_metrics", {})
-        info["data_metrics"][ds_name] = sample_metrics(pts, rset)
+            "bc_loss": per_seed_floats(bm)["diffusion_loss"],
+            "reward_loss": per_seed_floats(rm)["reward_loss"],
+            **{f"dql_bc_loss_eta{e}": [float(x) for x in np.asarray(dm["bc_loss"])[:, i]]
+               for i, e in enumerate(st.dql_etas)}}
     return records, samples, info
 
 
@@ -534,8 +578,10 @@ def plot_figure1(data, path):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(1, 3, figsize=(12, 4), constrained_layout=True)
-    for ax, name in zip(axes, DATASETS):
+    names = [d for d in DATASETS if d in data]
+    fig, axes = plt.subplots(1, len(names), figsize=(4 * len(names), 4), constrained_layout=True,
+                             squeeze=False)
+    for ax, name in zip(axes[0], names):
         pts, rew = data[name]
         sc = ax.scatter(pts[:, 0], pts[:, 1], c=rew, s=1, cmap="viridis", rasterized=True)
         ax.set_aspect("equal"), ax.set_title(f"{name} (10,000 samples)", fontsize=10)
@@ -548,11 +594,13 @@ def plot_figure2(data, samples, settings: StudySettings, path):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(3, 5, figsize=(15, 9.3), constrained_layout=True)
+    names = [d for d in DATASETS if d in data]
+    fig, axes = plt.subplots(len(names), 5, figsize=(15, 3.1 * len(names)),
+                             constrained_layout=True, squeeze=False)
     sweeps = {"diffuser": ("scale", settings.diffuser_scales),
               "dql": ("eta", settings.dql_etas),
               "idql": ("1/T", settings.idql_inv_temperatures)}
-    for r, ds in enumerate(DATASETS):
+    for r, ds in enumerate(names):
         for c, m in enumerate(METHODS):
             ax = axes[r, c]
             if m in sweeps:
@@ -583,5 +631,51 @@ def plot_figure3(data, samples, settings: StudySettings, path):
             _panel(ax, data["increasing"][0], f"increasing / {METHOD_TITLES[m]}, lambda={lam:g}")
             _overlay(ax, [(f"q={q:g}", samples[("increasing", m, float(q), float(lam))])
                           for q in qv])
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+REWARD_Q_GUIDANCE = (0.3, 1.0, 3.0)
+
+
+def reward_curves(records, method: str, dataset: str, guidance: float):
+    """(q values, mean_reward mean over seeds, std over seeds) of one qGDP sweep, sorted by q."""
+    rows = sorted((r["value"], r["mean_reward"], r.get("mean_reward_std", 0.0)) for r in records
+                  if r["method"] == method and r["dataset"] == dataset
+                  and r["guidance"] == guidance)
+    return tuple(np.asarray(c, np.float64) for c in zip(*rows)) if rows else None
+
+
+def plot_reward_vs_q(runs: dict, path):
+    """Mean reward vs q with +-1 std bands over seeds, rows qGDP-Q / qGDP-GeQ, columns datasets.
+
+    ``runs`` maps a legend name (e.g. the label unit) to a summary.json record list; each run is
+    drawn in its own line style, each lambda in its own colour."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    styles = ("-", "--", ":", "-.")
+    colours = dict(zip(REWARD_Q_GUIDANCE, ("tab:blue", "tab:orange", "tab:red")))
+    present = {r["dataset"] for records in runs.values() for r in records}
+    names = [d for d in DATASETS if d in present]
+    fig, axes = plt.subplots(2, len(names), figsize=(4 * len(names), 6.4),
+                             constrained_layout=True, squeeze=False)
+    for r, m in enumerate(QGDP_METHODS):
+        for c, ds in enumerate(names):
+            ax = axes[r, c]
+            for (name, records), ls in zip(runs.items(), styles):
+                for lam, colour in colours.items():
+                    curve = reward_curves(records, m, ds, lam)
+                    if curve is None:
+                        continue
+                    q, mu, sd = curve
+                    ax.plot(q, mu, ls, color=colour, lw=1.2, label=f"{name}, lambda={lam:g}")
+                    ax.fill_between(q, mu - sd, mu + sd, color=colour, alpha=0.15, lw=0)
+            ax.axvline(1.0, color="0.5", lw=0.6, ls=":")
+            ax.axhline(max(REWARD_SETS[ds]), color="0.5", lw=0.6, ls=":")
+            ax.set_title(f"{ds} / {METHOD_TITLES[m]}", fontsize=9)
+            ax.set_xlabel("q"), ax.set_ylabel("mean reward (mean +- std over seeds)")
+            ax.tick_params(labelsize=7)
+    axes[0, 0].legend(fontsize=6)
     fig.savefig(path, dpi=80)
     plt.close(fig)
