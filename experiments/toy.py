@@ -7,7 +7,7 @@ Writes DIR/summary.json (one record per dataset x method x setting: each metric'
 over the S seeds, and every seed's mean_reward and frac_outside), DIR/run_info.json (settings,
 stage times, every seed's final losses, dataset metrics), DIR/figure{1,2,3}.png (the first seed's
 samples) and DIR/figure4.png (mean reward vs q with std bands over seeds; ``--compare NAME=DIR``
-adds another run's curves, e.g. the other label unit).
+adds another run's curves, e.g. the other label unit) and DIR/tables.md (the tables, mean ± std).
 All logic lives in ``qgdp_jax.toy``; this is only the command line.
 """
 
@@ -88,6 +88,7 @@ def main(argv=None) -> list[dict]:
         records, samples, info = toy.run_study(settings, progress)
     train_s = time.time() - t0
     write_json(str(args.out / "summary.json"), records, indent=1)
+    (args.out / "tables.md").write_text(toy.markdown_tables(records))
     if not args.no_figures:
         toy.plot_figure1(info["data"], args.out / "figure1.png")
         if settings.baselines:

@@ -67,6 +67,27 @@ def test_metrics_on_the_data_itself():
     assert d["angular_coverage"] == pytest.approx(1 / 36)
 
 
+def test_seed_summary_by_hand():
+    base = {"n": 4, "mean_radius": 1.0, "radius_std": 0.0, "diversity": 1.0, "angular_coverage": 1.0}
+    per_seed = [{**base, "mean_reward": 1.0, "frac_outside": 0.0},
+                {**base, "mean_reward": 3.0, "frac_outside": 0.5}]
+    s = toy.seed_summary(per_seed)
+    assert s["num_seeds"] == 2 and s["n"] == 4
+    assert s["mean_reward"] == 2.0 and s["mean_reward_std"] == 1.0   # numpy std, ddof 0
+    assert s["frac_outside"] == 0.25 and s["frac_outside_std"] == 0.25
+    assert s["mean_radius_std"] == 0.0
+    assert s["per_seed"] == {"mean_reward": [1.0, 3.0], "frac_outside": [0.0, 0.5]}
+
+
+def test_reward_curves_sorts_and_keeps_std():
+    recs = [{"method": "qgdp-q", "dataset": "increasing", "guidance": 1.0, "value": v,
+             "mean_reward": m, "mean_reward_std": s} for v, m, s in ((1.1, 9.0, 0.3), (0.5, 5.0, 0.1))]
+    q, mu, sd = toy.reward_curves(recs, "qgdp-q", "increasing", 1.0)
+    np.testing.assert_allclose(q, [0.5, 1.1]), np.testing.assert_allclose(mu, [5.0, 9.0])
+    np.testing.assert_allclose(sd, [0.1, 0.3])
+    assert toy.reward_curves(recs, "qgdp-geq", "increasing", 1.0) is None
+
+
 def test_dataset_is_a_bandit():
     pts, rew, _ = toy.generate(jax.random.PRNGKey(0), jnp.arange(1.0, 11.0))
     ds = toy.make_toy_dataset(pts, rew)
@@ -99,7 +120,11 @@ def test_quick_run_schema(quick_run):
             assert r["param"] == "q" and isinstance(r["guidance"], float)
         else:
             assert r["guidance"] is None
-        assert r["n"] == toy.QUICK.num_samples
+        assert r["n"] == toy.QUICK.num_samples and r["num_seeds"] == toy.QUICK.num_seeds == 2
+        for k in toy.PER_SEED_KEYS:   # the mean over seeds is the mean of the seeds' values
+            assert len(r["per_seed"][k]) == 2
+            assert r[k] == pytest.approx(np.mean(r["per_seed"][k]))
+            assert r[f"{k}_std"] == pytest.approx(np.std(r["per_seed"][k]))
         for k in ("value", "mean_reward", "mean_radius", "frac_outside", "diversity"):
             assert isinstance(r[k], float) and math.isfinite(r[k]), (k, r)
         assert 0.0 <= r["frac_outside"] <= 1.0 and 0.0 <= r["diversity"] <= 1.0
@@ -114,15 +139,35 @@ def test_quick_run_schema(quick_run):
             assert grid == {(q, l) for q in toy.QUICK.q_grid for l in toy.QUICK.guidance_grid}
     assert {0.5, 0.7, 0.9, 1.0, 1.1, 1.3} <= set(toy.FULL.q_grid)
     assert set(toy.FULL.guidance_grid) == {0.3, 1.0, 3.0}
-    for f in ("figure1.png", "figure2.png", "figure3.png", "run_info.json"):
+    assert toy.FULL.num_seeds >= 5 and toy.FULL.label_unit == "lower"
+    # seeds draw their own data and training noise: they differ
+    assert any(r["mean_reward_std"] > 0 for r in records)
+    for f in ("figure1.png", "figure2.png", "figure3.png", "figure4.png", "run_info.json",
+              "tables.md"):
         assert (quick_run / f).stat().st_size > 0
 
 
 def test_quick_run_qgdp_q_reward_rises_with_q_on_increasing(quick_run):
     """Paper's first claim in its most robust form (seen in every run so far): on 'increasing',
-    asking qGDP-Q for a higher quantile gives higher-reward samples (q 0.5 -> 1.0, lambda >= 1)."""
+    asking qGDP-Q for a higher quantile gives higher-reward samples (q 0.5 -> 1.0, lambda >= 1;
+    mean over the quick run's two seeds)."""
     records = json.loads((quick_run / "summary.json").read_text())
     r = {(x["value"], x["guidance"]): x["mean_reward"] for x in records
          if x["dataset"] == "increasing" and x["method"] == "qgdp-q"}
     for lam in (1.0, 3.0):
         assert r[(1.0, lam)] > r[(0.5, lam)] + 1.0, (lam, r)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--seeds", "0"], "--seeds must be >= 1"),
+    (["--datasets", "spiral"], "--datasets must name"),
+    (["--label-unit", "middle"], "invalid choice"),
+    (["--compare", "nodir"], "--compare wants NAME=DIR"),
+])
+def test_cli_rejects_bad_input(tmp_path, capsys, argv, message):
+    from experiments import toy as cli
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as e:
+        cli.main(argv + ["--out", str(out)])
+    assert e.value.code == 2 and message in capsys.readouterr().err
+    assert not out.exists()

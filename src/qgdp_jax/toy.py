@@ -679,3 +679,41 @@ def plot_reward_vs_q(runs: dict, path):
     axes[0, 0].legend(fontsize=6)
     fig.savefig(path, dpi=80)
     plt.close(fig)
+
+
+def markdown_tables(records) -> str:
+    """The study's tables as markdown, every cell ``mean ± std`` over seeds: mean reward vs q for
+    qGDP-Q / qGDP-GeQ per dataset and lambda, the share outside radius 5.4 on 'increasing', and
+    each baseline's sweep."""
+    def cell(r, k, fmt="{:.2f}"):
+        return f"{fmt.format(r[k])} ± {fmt.format(r.get(k + '_std', 0.0))}"
+
+    seeds = sorted({r.get("num_seeds", 1) for r in records})
+    out = [f"Seeds per setting: {', '.join(map(str, seeds))}; cells are mean ± std over seeds.", ""]
+    qv = sorted({r["value"] for r in records if r["method"] in QGDP_METHODS})
+    head = "| dataset | method | λ | " + " | ".join(f"q={q:g}" for q in qv) + " |"
+    rule = "|---" * (3 + len(qv)) + "|"
+    for metric, only in (("mean_reward", None), ("frac_outside", "increasing")):
+        out += [f"**{metric}**" + (f" ({only})" if only else ""), "", head, rule]
+        for ds in DATASETS:
+            if only and ds != only:
+                continue
+            for m in QGDP_METHODS:
+                lams = sorted({r["guidance"] for r in records if r["method"] == m
+                               and r["dataset"] == ds})
+                for lam in lams:
+                    row = {r["value"]: r for r in records if r["method"] == m
+                           and r["dataset"] == ds and r["guidance"] == lam}
+                    out.append(f"| {ds} | {METHOD_TITLES[m]} | {lam:g} | "
+                               + " | ".join(cell(row[q], metric) if q in row else "" for q in qv)
+                               + " |")
+        out.append("")
+    base = [r for r in records if r["method"] not in QGDP_METHODS]
+    if base:
+        out += ["**baselines** (mean_reward; frac_outside)", "",
+                "| dataset | method | setting | mean_reward | frac_outside |", "|---|---|---|---|---|"]
+        for r in base:
+            out.append(f"| {r['dataset']} | {METHOD_TITLES[r['method']]} | {r['param']} "
+                       f"{r['value']:g} | {cell(r, 'mean_reward')} | {cell(r, 'frac_outside')} |")
+        out.append("")
+    return "\n".join(out)
