@@ -25,7 +25,7 @@ from experiments.common import write_json
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--quick", action="store_true", help="small smoke-test run (<= 3 min)")
+    p.add_argument("--quick", action="store_true", help="small smoke-test run (2 seeds, few steps)")
     p.add_argument("--out", required=True, type=Path, help="output directory")
     p.add_argument("--seed", type=int, default=0, help="first seed; seeds are seed..seed+S-1")
     p.add_argument("--seeds", type=int, default=None,
