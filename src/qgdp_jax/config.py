@@ -27,6 +27,10 @@ class QGDPConfig:
 
     variant: Literal["q", "geq"] = "q"
     num_quantiles: int | None = None
+    # Label of a sample whose Q exceeds k quantiles: "lower" (k - 1)/(N - 1), the level of the
+    # highest quantile it beats (eq. 12 in quantile units); "upper" k/(N - 1), one step higher
+    # (labels.py; docs/method.md says which the toy study supports).
+    label_unit: Literal["lower", "upper"] = "lower"
     # IQL critic (eq. 7-9); expectile 0.7 locomotion, 0.9 antmaze.
     expectile: float = 0.7
     discount: float = 0.99
