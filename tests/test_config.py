@@ -22,6 +22,8 @@ FIELDS = {
     "scan_unroll": ([2.0, True], [0], [4]),
     "critic_pass": (["fused", 1, None], [], ["split"]),
     "mish_backward": (["remat", True], [], ["recompute"]),
+    "seed_batching": (["folded", 2, None], [], ["fold"]),
+    "label_unit": (["middle", 0, None], [], ["upper"]),
     "hidden_dim": ([32.0, "32"], [0], [8]),
     "num_layers": ([2.5, None], [0], [1, 4]),
     "embed_dim": ([16.0, "16"], [0, -2, 3], [2, 32]),
