@@ -1,6 +1,17 @@
 """Train D4RL-protocol behaviour policies (SAC) in the MJX envs and measure reference scores.
 
     python -m experiments.behaviour ENV --wall-seconds 180 --out DIR [--snapshot-every 6400]
+    python -m experiments.behaviour ENV --physics gym --run-dir RUN --out DIR --wall-seconds 480
+        # v2: Gymnasium-v5 physics (gym_mjx), resumable across calls, stops at a plateau
+
+With ``--run-dir`` the run is resumable (``train_resumable``): each call trains for
+``--wall-seconds``, then leaves an orbax checkpoint (with the replay buffer, and a light one
+without it for a fresh machine) and its partial artefacts in RUN and exits with status 3; the
+same command continues it. It stops when the return plateaus (``sac.plateau``: the last 20% of
+env steps added < 5% of the return, on in-loop evaluations every ``--eval-every`` env steps)
+or at ``--max-steps``, then scores the snapshots and writes DIR/ENV_policies.npz and
+DIR/ENV_curve.json (status 0). Snapshots are taken every ``--snapshot-every`` env steps up to
+``--dense-until`` (medium-replay is regenerated from them), plus the final (expert) one.
 
 Snapshots are scored after training, in batched rollouts. Writes DIR/ENV_policies.npz (float16
 actor snapshots 0..medium plus the expert, stacked on a leading axis, their env steps and
@@ -22,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments.common import atomic_open, write_json
-from qgdp_jax import envs, sac
+from qgdp_jax import datasets, envs, sac
 
 
 def _device() -> str:
@@ -98,7 +109,7 @@ def train(env_name: str, out: str, wall_seconds: float, snapshot_every: int, max
 
 
 def _score_and_save(env_name, out, env, actor, spec, snaps, snap_steps, curve, cfg, result,
-                    eval_episodes, ref_episodes, episode_length, key, t_start):
+                    eval_episodes, ref_episodes, episode_length, key, t_start, action_dim=None):
     """Score all snapshots, measure reference returns, pick medium, prune, write artefacts.
 
     Kept in the artefact: snapshots 0..medium (medium-replay regenerates from them) and the
@@ -113,7 +124,8 @@ def _score_and_save(env_name, out, env, actor, spec, snaps, snap_steps, curve, c
     eval_s = time.time() - t0
     ref_eval = sac.make_evaluator(env, actor, ref_episodes, episode_length)
     exp_ret = np.asarray(ref_eval(sac.params_from_numpy(snaps[-1]), ke))
-    rand_ret = np.asarray(random_returns(env, spec.action_dim, ref_episodes, episode_length, kr))
+    action_dim = spec.action_dim if action_dim is None else action_dim
+    rand_ret = np.asarray(random_returns(env, action_dim, ref_episodes, episode_length, kr))
     cand = snap_eval[:-1]
     med = int(np.argmin(np.abs(cand - exp_ret.mean() / 3.0))) if len(cand) else 0
     keep = list(range(med + 1)) + [len(snaps) - 1]
@@ -179,23 +191,25 @@ def finalize(env_name: str, out: str, eval_episodes: int, ref_episodes: int,
 
 
 
-def write_references(assets: str = "src/qgdp_jax/assets") -> dict:
-    """Copy random/expert reference returns from behaviour/ENV_curve.json into
-    reference_scores.json (the table ``envs.normalized_score`` reads)."""
+def write_references(assets: str = "src/qgdp_jax/assets", recipe: str = "v1") -> dict:
+    """Copy random/expert reference returns from behaviour/ENV_curve.json (v2:
+    behaviour_v2/, into the ``mjx_v2`` table) into reference_scores.json (the table
+    ``envs.normalized_score`` reads)."""
     path = os.path.join(assets, "reference_scores.json")
     with open(path) as f:
         table = json.load(f)
+    sub, name = ("behaviour_v2", "mjx_v2") if recipe == "v2" else ("behaviour", "mjx")
     for env_name in envs.ENVS:
-        cpath = os.path.join(assets, "behaviour", f"{env_name}_curve.json")
+        cpath = os.path.join(assets, sub, f"{env_name}_curve.json")
         if not os.path.exists(cpath):
             continue
         with open(cpath) as f:
             ref = json.load(f).get("reference")
         if ref:
-            table["mjx"][env_name] = dict(
+            table.setdefault(name, {})[env_name] = dict(
                 random=ref["random"], expert=ref["expert"], random_std=ref["random_std"],
                 expert_std=ref["expert_std"], episodes=ref["episodes"],
-                expert_policy=f"behaviour/{env_name}_policies.npz expert snapshot, stochastic",
+                expert_policy=f"{sub}/{env_name}_policies.npz expert snapshot, stochastic",
                 measured_on=ref.get("measured_on", "unknown"))
     write_json(path, table, indent=1)
     return table
@@ -235,6 +249,154 @@ def plot_curves(assets: str = "src/qgdp_jax/assets/behaviour",
     return out
 
 
+# ----------------------------------------------------------------------------- resumable (v2)
+
+_CFG_KEYS = ("physics", "seed", "episode_length", "chunk_iters", "snapshot_every", "dense_until",
+             "eval_every")
+
+
+def train_resumable(env_name: str, physics: str, run_dir: str, out: str, wall_seconds: float,
+                    cfg: sac.SACConfig, *, snapshot_every: int, dense_until: int,
+                    eval_every: int, max_steps: int, min_steps: int, plateau_frac: float,
+                    plateau_tol: float, chunk_iters: int, eval_episodes: int,
+                    ref_episodes: int, episode_length: int, seed: int, refill_steps: int,
+                    full_every_s: float, save_every_s: float = 60.0) -> str:
+    """SAC until the return plateaus, resumable across calls of ``wall_seconds`` each;
+    returns "done" (artefacts written to ``out``) or "cut" (state left in ``run_dir``)."""
+    t_start = time.time()
+    recipe = "v2" if physics == "gym" else "v1"
+    env = datasets.make_physics_env(env_name, episode_length, physics)
+    obs_dim, action_dim = datasets.obs_action_dims(env_name, recipe)
+    init, train_chunk, actor = sac.make_sac(env, obs_dim, action_dim, cfg)
+    evaluate = sac.make_evaluator(env, actor, eval_episodes, episode_length)
+    key = jax.random.PRNGKey(seed)
+    key, k0 = jax.random.split(key)
+    ts = init(k0)
+    run = dict(env=env_name, physics=physics, seed=seed, episode_length=episode_length,
+               chunk_iters=chunk_iters, snapshot_every=snapshot_every, dense_until=dense_until,
+               eval_every=eval_every, config=cfg._asdict(), partial=True, curve=[], evals=[],
+               resumes=[], calls=0, train_wall_s=0.0)
+    snaps, snap_steps = [], []
+    full_dir, light_dir = os.path.join(run_dir, "full"), os.path.join(run_dir, "light")
+    cpath = os.path.join(run_dir, f"{env_name}_curve.json")
+    if os.path.exists(cpath):
+        with open(cpath) as f:
+            prev = json.load(f)
+        want = {k: run[k] for k in _CFG_KEYS} | {"config": json.loads(json.dumps(run["config"]))}
+        have = {k: prev.get(k) for k in _CFG_KEYS} | {"config": prev.get("config")}
+        if want != have:
+            raise SystemExit(f"error: {run_dir} holds a run with other settings "
+                             f"({sorted(k for k in want if want[k] != have[k])}); "
+                             f"use another --run-dir")
+        run = prev
+        z = np.load(os.path.join(run_dir, f"{env_name}_policies.npz"))
+        n = len(z["snap_steps"])
+        snaps = [{k[6:]: z[k][i] for k in z.files if k.startswith("actor/")} for i in range(n)]
+        snap_steps = [int(x) for x in z["snap_steps"]]
+        full_step, light_step = sac.latest_checkpoint(full_dir), sac.latest_checkpoint(light_dir)
+        if full_step is not None and full_step >= (light_step or -1):
+            ts = sac.restore_train_state(full_dir, ts, with_buffer=True)
+            run["resumes"].append(dict(env_steps=int(full_step), kind="full"))
+        elif light_step is not None:
+            ts = sac.restore_train_state(light_dir, ts, with_buffer=False,
+                                         refill_steps=refill_steps)
+            run["resumes"].append(dict(env_steps=int(light_step), kind="light (buffer refilled)",
+                                       refill_steps=refill_steps))
+        # snapshots taken after the restored step belong to a lost stretch: drop them
+        step0 = int(ts.env_steps)
+        keep = [i for i, s in enumerate(snap_steps) if s <= step0]
+        snaps, snap_steps = [snaps[i] for i in keep], [snap_steps[i] for i in keep]
+        run["curve"] = [r for r in run["curve"] if r["env_steps"] <= step0][:len(snaps)]
+        run["evals"] = [r for r in run["evals"] if r["env_steps"] <= step0]
+        _log(f"[{env_name}] resumed at env step {step0} ({run['resumes'][-1]['kind']})")
+    run["calls"] = run.get("calls", 0) + 1
+    step = int(ts.env_steps)
+    next_snap = (snap_steps[-1] + snapshot_every) if snap_steps else cfg.warmup_steps
+    next_eval = (run["evals"][-1]["env_steps"] + eval_every) if run["evals"] else eval_every
+    ret_sum = ret_cnt = 0.0
+    t_train = time.time()
+    wall0 = float(run.get("train_wall_s", 0.0))
+    last_save = last_full = time.time()
+    status = "cut"
+
+    def save(full: bool):
+        run["train_wall_s"] = round(wall0 + time.time() - t_train, 2)
+        run["env_steps"] = step
+        if snaps:
+            _save(run_dir, env_name, snaps, snap_steps, [float("nan")] * len(snaps), -1, cfg, run)
+        else:
+            write_json(cpath, run, indent=1)
+        sac.save_train_state(light_dir, ts, step, with_buffer=False)
+        if full:
+            sac.save_train_state(full_dir, ts, step, with_buffer=True)
+
+    while True:
+        ts, m = train_chunk(ts, chunk_iters)
+        step = int(ts.env_steps)
+        m = jax.device_get(m)
+        ret_sum += float(m["ret_sum"])
+        ret_cnt += float(m["ret_cnt"])
+        if step >= next_snap and step <= dense_until:
+            snaps.append(sac.params_to_numpy(sac.round_params(ts.actor)))
+            snap_steps.append(step)
+            run["curve"].append(dict(env_steps=step, wall_s=round(wall0 + time.time() - t_train, 2),
+                                     train_return=ret_sum / max(ret_cnt, 1),
+                                     train_episodes=int(ret_cnt), alpha=float(m["alpha"]),
+                                     q=float(m["q"]), critic_loss=float(m["critic_loss"])))
+            ret_sum = ret_cnt = 0.0
+            next_snap = step + snapshot_every
+        finished = step >= max_steps
+        if step >= next_eval:
+            key, ke = jax.random.split(key)
+            r = np.asarray(evaluate(sac.round_params(ts.actor), ke))
+            run["evals"].append(dict(env_steps=step, wall_s=round(wall0 + time.time() - t_train, 2),
+                                     eval_return=float(r.mean()), eval_std=float(r.std())))
+            next_eval = step + eval_every
+            pl = sac.plateau([e["env_steps"] for e in run["evals"]],
+                             [e["eval_return"] for e in run["evals"]], plateau_frac, plateau_tol)
+            run["plateau"] = pl
+            _log(f"[{env_name}] step {step} eval {r.mean():.1f} ± {r.std():.1f} "
+                 f"plateau gain {pl.get('gain', float('nan')):.1f} ({'yes' if pl['reached'] else 'no'})")
+            finished |= pl["reached"] and step >= min_steps
+        if finished:
+            status = "done"
+            break
+        if time.time() - t_start > wall_seconds:
+            break
+        if time.time() - last_save > save_every_s:
+            full = time.time() - last_full > full_every_s
+            save(full)
+            last_save = time.time()
+            last_full = last_full if not full else last_save
+    if status == "cut":
+        save(True)
+        _log(f"[{env_name}] cut at env step {step} after {time.time() - t_start:.0f} s; "
+             f"the same command resumes it")
+        return status
+    if not snap_steps or snap_steps[-1] != step:
+        snaps.append(sac.params_to_numpy(sac.round_params(ts.actor)))
+        snap_steps.append(step)
+        run["curve"].append(dict(env_steps=step, wall_s=round(wall0 + time.time() - t_train, 2),
+                                 train_return=ret_sum / max(ret_cnt, 1),
+                                 train_episodes=int(ret_cnt)))
+    save(False)
+    result = {k: v for k, v in run.items() if k not in ("partial", "curve")}
+    result.update(device=_device(), env_steps=step, stopped="plateau" if step < max_steps
+                  else "max_steps", train_wall_s=run["train_wall_s"])
+    res = _score_and_save(env_name, out, env, actor, None, snaps, snap_steps, run["curve"], cfg,
+                          result, eval_episodes, ref_episodes, episode_length, key, t_start,
+                          action_dim=action_dim)
+    if physics == "gym":  # does medium-replay reach D4RL's size? (before trimming tails)
+        want = datasets.recipes.load_recipe("v2")["envs"][env_name]["medium_replay_min"]
+        res["medium_replay_env_steps"] = res["medium_env_steps"]
+        res["medium_replay_meets_d4rl_size"] = bool(res["medium_env_steps"] >= want)
+        if res["medium_env_steps"] < want or res["medium_env_steps"] > dense_until:
+            _log(f"[{env_name}] warning: medium point at {res['medium_env_steps']} env steps "
+                 f"(D4RL size {want}, dense snapshots up to {dense_until})")
+        write_json(os.path.join(out, f"{env_name}_curve.json"), res, indent=1)
+    return status
+
+
 def random_returns(env, action_dim, num_episodes, episode_length, key):
     v_reset, v_step = jax.vmap(env.reset), jax.vmap(env.step)
 
@@ -261,8 +423,10 @@ def main(argv=None):
     if argv[:1] == ["plot"]:  # python -m experiments.behaviour plot
         print(plot_curves())
         return
-    if argv[:1] == ["references"]:  # python -m experiments.behaviour references
-        print(json.dumps(write_references(*argv[1:2])["mjx"], indent=1))
+    if argv[:1] == ["references"]:  # python -m experiments.behaviour references [ASSETS [v2]]
+        rec = argv[2] if len(argv) > 2 else "v1"
+        print(json.dumps(write_references(*argv[1:3])["mjx_v2" if rec == "v2" else "mjx"],
+                         indent=1))
         return
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("env", choices=envs.ENVS)
@@ -285,6 +449,23 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--finalize", action="store_true",
                    help="no training: add reference scores/medium choice to a cut run in --out")
+    p.add_argument("--physics", choices=("brax", "gym"), default="brax",
+                   help="brax: brax's MJX envs (v1 datasets); gym: Gymnasium-v5 physics "
+                        "(qgdp_jax.gym_mjx, v2 datasets; needs --run-dir)")
+    p.add_argument("--run-dir", help="resumable run folder (orbax checkpoints, partial artefacts)")
+    p.add_argument("--dense-until", type=int, default=600_000,
+                   help="snapshot every --snapshot-every env steps up to here (medium-replay)")
+    p.add_argument("--eval-every", type=int, default=102_400,
+                   help="in-loop evaluation (plateau criterion) every this many env steps")
+    p.add_argument("--plateau-frac", type=float, default=0.2)
+    p.add_argument("--plateau-tol", type=float, default=0.05)
+    p.add_argument("--min-steps", type=int, default=1_000_000,
+                   help="no plateau stop before this many env steps")
+    p.add_argument("--refill-steps", type=int, default=51_200,
+                   help="after a resume from the light checkpoint (no buffer): env steps of the "
+                        "current policy collected before updates resume")
+    p.add_argument("--full-checkpoint-every", type=float, default=240.0,
+                   help="seconds between checkpoints that include the replay buffer")
     a = p.parse_args(argv)
     if a.finalize:
         finalize(a.env, a.out, a.eval_episodes, a.ref_episodes, a.episode_length, a.seed)
@@ -293,9 +474,20 @@ def main(argv=None):
                         batch_size=a.batch_size, buffer_size=a.buffer_size,
                         warmup_steps=a.warmup_steps, discount=a.discount, lr=a.lr,
                         hidden=tuple(a.hidden))
+    if a.run_dir:
+        status = train_resumable(
+            a.env, a.physics, a.run_dir, a.out, a.wall_seconds, cfg, snapshot_every=a.snapshot_every,
+            dense_until=a.dense_until, eval_every=a.eval_every, max_steps=a.max_steps,
+            min_steps=a.min_steps, plateau_frac=a.plateau_frac, plateau_tol=a.plateau_tol,
+            chunk_iters=a.chunk_iters, eval_episodes=a.eval_episodes,
+            ref_episodes=a.ref_episodes, episode_length=a.episode_length, seed=a.seed,
+            refill_steps=a.refill_steps, full_every_s=a.full_checkpoint_every)
+        return 0 if status == "done" else 3
+    if a.physics != "brax":
+        p.error("--physics gym needs --run-dir (the resumable trainer)")
     train(a.env, a.out, a.wall_seconds, a.snapshot_every, a.max_steps, cfg, a.chunk_iters,
           a.eval_episodes, a.ref_episodes, a.episode_length, a.seed)
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -1,13 +1,19 @@
 """Build and inspect the MJX D4RL-protocol datasets, or inspect real D4RL/Minari data.
 
-    python -m experiments.datasets build TASK [--seed 0] [--data-dir DIR] [--force]
-    python -m experiments.datasets info TASK [--no-build]        # prints JSON
+    python -m experiments.datasets build TASK [--recipe v1|v2] [--seed 0] [--data-dir DIR] [--force]
+    python -m experiments.datasets info TASK [--recipe v2] [--no-build]   # prints JSON
+    python -m experiments.datasets export TASK --recipe v2 --d4rl-out FILE.hdf5
     python -m experiments.datasets info --d4rl hopper-medium-v2  # a real D4RL hdf5 (name or path)
     python -m experiments.datasets info --minari mujoco/hopper/medium-v0
 
-TASK is ENV-KIND, ENV in {hopper, walker2d, halfcheetah}, KIND in {random, medium,
-medium-replay, medium-expert, expert}. Datasets are cached under $QGDP_DATA_DIR
-(default ~/.cache/qgdp_jax). Errors print one line and exit with status 2.
+TASK is ENV-KIND, ENV in {hopper, walker2d, halfcheetah} (v2 also ant), KIND in {random,
+medium, medium-replay, medium-expert, expert}. Datasets are cached under $QGDP_DATA_DIR
+(default ~/.cache/qgdp_jax): v1 as D4RL hdf5, v2 as Minari datasets under DIR/minari
+(``MINARI_DATASETS_PATH=DIR/minari`` then ``minari.load_dataset("mjx/hopper/medium-v2")``).
+A v2 build that does not reproduce the sha256 committed in assets/recipes/v2.json is refused
+(exit 2, nothing written) unless --accept-sha256-mismatch. On CPU, XLA is capped to AVX2
+(``--xla_cpu_max_isa=AVX2`` in XLA_FLAGS, set here before JAX starts) so the bytes are the
+same on every x86 machine with AVX2. Errors print one line and exit with status 2.
 """
 
 from __future__ import annotations
@@ -18,7 +24,7 @@ import sys
 import time
 
 from experiments.common import write_json
-from qgdp_jax import d4rl_io, datasets, envs
+from qgdp_jax import d4rl_io, datasets, envs, recipes
 from qgdp_jax.data import DataError, episode_returns
 
 
@@ -73,16 +79,28 @@ def report(stats_json: str) -> str:
 
 
 def main(argv=None) -> int:
+    recipes.pin_cpu_isa()  # before anything starts JAX: XLA reads its flags once
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="cmd", required=True)
     b = sub.add_parser("build", help="generate TASK into the cache")
     i = sub.add_parser("info", help="print JSON statistics")
-    for q in (b, i):
+    x = sub.add_parser("export", help="write a built TASK as D4RL hdf5 (or v1 as Minari)")
+    for q in (b, i, x):
         q.add_argument("--seed", type=int, default=0)
         q.add_argument("--data-dir", default=None)
+        q.add_argument("--recipe", choices=recipes.RECIPES, default=recipes.DEFAULT_RECIPE,
+                       help=f"v1: brax MJX physics, D4RL hdf5; v2: Gymnasium-v5 physics, Minari "
+                            f"(default {recipes.DEFAULT_RECIPE})")
+    for q in (b, i):
+        q.add_argument("--accept-sha256-mismatch", action="store_true",
+                       help="v2: keep a build whose sha256 differs from the committed recipe's")
     b.add_argument("task")
     b.add_argument("--force", action="store_true")
-    for q in (b, i):
+    x.add_argument("task")
+    x.add_argument("--d4rl-out", help="D4RL-schema hdf5 file to write")
+    x.add_argument("--minari", action="store_true",
+                   help="v1 only: also write it as Minari dataset mjx-v1/ENV/KIND-v1")
+    for q in (b, i, x):
         q.add_argument("--num-envs", type=int, default=None,
                        help="parallel envs for random/medium/expert (default: 1000 on a GPU, "
                             "100 on CPU; medium-replay: the SAC run's)")
@@ -99,25 +117,43 @@ def main(argv=None) -> int:
     if a.cmd == "report":
         print(report(a.stats_json))
         return 0
+    kw = dict(recipe=a.recipe, transitions=a.transitions, num_envs=a.num_envs)
+    if a.recipe == "v2" and a.cmd != "export":
+        kw["accept_mismatch"] = a.accept_sha256_mismatch
     try:
+        if a.cmd == "export":
+            if not a.d4rl_out and not a.minari:
+                p.error("export needs --d4rl-out FILE or --minari")
+            if a.minari and a.recipe != "v1":
+                p.error("--minari exports v1 sets (v2 sets are Minari datasets already)")
+            ekw = dict(transitions=a.transitions, num_envs=a.num_envs)
+            if a.d4rl_out:
+                digest = datasets.export_d4rl(a.task, a.d4rl_out, a.seed, a.data_dir, a.recipe,
+                                              **ekw)
+                print(f"wrote {a.d4rl_out} (sha256 {digest})")
+            if a.minari:
+                print(f"wrote {datasets.export_minari(a.task, a.seed, a.data_dir, **ekw)}")
+            return 0
         if a.cmd == "build":
             t0 = time.time()
-            path = datasets.build(a.task, a.seed, a.data_dir, force=a.force,
-                                  num_envs=a.num_envs, transitions=a.transitions, verbose=True)
-            datasets.verify(path)
+            path = datasets.build(a.task, a.seed, a.data_dir, force=a.force, verbose=True, **kw)
+            if a.recipe == "v1":
+                datasets.verify(path)
+            else:
+                datasets.load_arrays(a.task, a.seed, a.data_dir, build_missing=False, **kw)
             print(f"built {path} in {time.time() - t0:.1f}s")
         else:
             if a.d4rl or a.minari:
                 out = _real_info(a)
             elif len(a.task) == 1:
                 out = datasets.info(a.task[0], a.seed, a.data_dir, build_missing=not a.no_build,
-                                     transitions=a.transitions, num_envs=a.num_envs)
+                                    **kw)
             elif a.task:
                 out = []
                 for t in a.task:
                     t0 = time.time()
                     out.append(datasets.info(t, a.seed, a.data_dir, build_missing=not a.no_build,
-                                     transitions=a.transitions, num_envs=a.num_envs))
+                                             **kw))
                     out[-1]["info_seconds"] = round(time.time() - t0, 2)
                     print(json.dumps(out[-1]), flush=True)
                     if a.json_out:

@@ -41,11 +41,12 @@ from importlib import resources
 
 import numpy as np
 
-from qgdp_jax import envs
+from qgdp_jax import envs, recipes
 from qgdp_jax.data import DataError, Dataset, episode_returns, make_dataset
 from qgdp_jax.files import atomic_open, atomic_path
+from qgdp_jax.recipes import RecipeMismatchError  # noqa: F401  (re-exported for callers)
 
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 1  # v1; v2's is in assets/recipes/v2.json
 CHUNK = 50  # env steps per jitted scan call
 
 
@@ -65,9 +66,36 @@ def default_num_envs() -> int:
     return 100 if jax.default_backend() == "cpu" else 1000
 
 
-def dataset_path(task: str, seed: int = 0, root: str | None = None) -> str:
+def dataset_path(task: str, seed: int = 0, root: str | None = None,
+                 recipe: str | None = None) -> str:
+    """v1: ``DIR/ENV-KIND-seedS.hdf5``; v2: the Minari dataset folder
+    ``DIR/minari/mjx/ENV/KIND-v2`` (seed 0) or ``.../KIND-seedS-v2``."""
     env, kind = envs.parse_task(task)
+    if recipes.check_recipe(recipe) == "v2":
+        from qgdp_jax.minari_io import dataset_dir
+        return dataset_dir(minari_id(task, seed), minari_root(root))
     return os.path.join(data_dir(root), f"{env}-{kind}-seed{seed}.hdf5")
+
+
+def minari_root(root: str | None = None) -> str:
+    """The Minari root of the cache: ``MINARI_DATASETS_PATH=$(this) minari.load_dataset(...)``."""
+    return os.path.join(data_dir(root), "minari")
+
+
+def minari_id(task: str, seed: int = 0) -> str:
+    """``hopper-medium-replay`` -> ``mjx/hopper/medium-replay-v2`` (seed 0), or
+    ``mjx/hopper/medium-replay-seed1-v2``."""
+    env, kind = envs.parse_task(task)
+    return f"mjx/{env}/{kind}{'' if seed == 0 else f'-seed{seed}'}-v2"
+
+
+def obs_action_dims(env_name: str, recipe: str | None = None) -> tuple[int, int]:
+    """(obs_dim, action_dim) of ``env_name`` in the recipe's physics (v2 ant: 105 obs)."""
+    if recipes.check_recipe(recipe) == "v2":
+        e = recipes.load_recipe("v2")["envs"][env_name]
+        return int(e["obs_dim"]), int(e["action_dim"])
+    spec = envs.env_spec(env_name)
+    return spec.obs_dim, spec.action_dim
 
 
 def sha256_file(path: str) -> str:
@@ -80,18 +108,20 @@ def sha256_file(path: str) -> str:
 
 # ----------------------------------------------------------------------------- artefacts
 
-def artefact_path(env_name: str, assets: str | None = None) -> str:
+def artefact_path(env_name: str, assets: str | None = None, recipe: str | None = None) -> str:
     if assets is not None:
         return os.path.join(assets, f"{env_name}_policies.npz")
-    return str(resources.files("qgdp_jax").joinpath(f"assets/behaviour/{env_name}_policies.npz"))
+    sub = "behaviour_v2" if recipes.check_recipe(recipe) == "v2" else "behaviour"
+    return str(resources.files("qgdp_jax").joinpath(f"assets/{sub}/{env_name}_policies.npz"))
 
 
-def load_behaviour(env_name: str, assets: str | None = None) -> dict:
+def load_behaviour(env_name: str, assets: str | None = None, recipe: str | None = None) -> dict:
     """The committed SAC snapshots of ``env_name``: params per snapshot plus metadata."""
-    path = artefact_path(env_name, assets)
+    path = artefact_path(env_name, assets, recipe)
     if not os.path.exists(path):
+        phys = " --physics gym" if recipes.check_recipe(recipe) == "v2" else ""
         raise DataError(f"no behaviour artefact for {env_name!r} at {path} "
-                        f"(train one with `python -m experiments.behaviour {env_name}`)")
+                        f"(train one with `python -m experiments.behaviour {env_name}{phys}`)")
     z = np.load(path)
     meta = {k: z[k] for k in z.files if not k.startswith("actor/")}
     actor = {k[len("actor/"):]: z[k] for k in z.files if k.startswith("actor/")}
@@ -108,16 +138,27 @@ def snapshot_params(beh: dict, i: int):
 
 # ----------------------------------------------------------------------------- rollouts
 
+def make_physics_env(env_name: str, episode_length: int, physics: str = "brax"):
+    """``physics="brax"``: ``envs.make_env`` (v1); ``"gym"``: ``gym_mjx.make_gym_env`` (v2)."""
+    if physics == "gym":
+        from qgdp_jax import gym_mjx
+        return gym_mjx.make_gym_env(env_name, episode_length)
+    if physics != "brax":
+        raise DataError(f"unknown physics {physics!r} (brax|gym)")
+    return envs.make_env(env_name, episode_length)
+
+
 @functools.lru_cache(maxsize=None)
-def _rollout_fn(env_name: str, episode_length: int, num_envs: int, hidden: tuple):
+def _rollout_fn(env_name: str, episode_length: int, num_envs: int, hidden: tuple,
+                physics: str = "brax"):
     """jit(chunk): (params, use_policy, state, key) -> (state, transitions (CHUNK, N, ...))."""
     import jax
     import jax.numpy as jnp
     from qgdp_jax import sac
 
-    env = envs.make_env(env_name, episode_length)
-    spec = envs.env_spec(env_name)
-    actor = sac.Actor(spec.action_dim, hidden)
+    env = make_physics_env(env_name, episode_length, physics)
+    action_dim = obs_action_dims(env_name, "v2" if physics == "gym" else "v1")[1]
+    actor = sac.Actor(action_dim, hidden)
     v_reset, v_step = jax.vmap(env.reset), jax.vmap(env.step)
 
     def step(carry, k):
@@ -149,18 +190,21 @@ def _rollout_fn(env_name: str, episode_length: int, num_envs: int, hidden: tuple
 
 
 def rollout_segments(env_name: str, segments, num_envs: int, key, hidden=(256, 256),
-                     episode_length: int = envs.EPISODE_LENGTH, progress=None) -> dict:
+                     episode_length: int = envs.EPISODE_LENGTH, progress=None,
+                     physics: str = "brax", complete_only: bool = False) -> dict:
     """Roll ``num_envs`` parallel envs through ``segments`` = [(params or None, steps_per_env)],
     episodes continuing across segments; returns env-major flat arrays with the last
-    transition of every stream flagged as a timeout (unless terminal)."""
+    transition of every stream flagged as a timeout (unless terminal). ``complete_only``:
+    instead drop each stream's unfinished last episode (v2 medium-replay: complete episodes
+    only, so every stream ends on a termination or a 1000-step time limit)."""
     import jax
     import jax.numpy as jnp
     from qgdp_jax import sac
 
-    reset, chunk = _rollout_fn(env_name, episode_length, num_envs, tuple(hidden))
-    spec = envs.env_spec(env_name)
-    dummy = jax.tree.map(jnp.zeros_like, sac.Actor(spec.action_dim, tuple(hidden)).init(
-        jax.random.PRNGKey(0), jnp.zeros((1, spec.obs_dim))))
+    reset, chunk = _rollout_fn(env_name, episode_length, num_envs, tuple(hidden), physics)
+    obs_dim, action_dim = obs_action_dims(env_name, "v2" if physics == "gym" else "v1")
+    dummy = jax.tree.map(jnp.zeros_like, sac.Actor(action_dim, tuple(hidden)).init(
+        jax.random.PRNGKey(0), jnp.zeros((1, obs_dim))))
     key, k0 = jax.random.split(key)
     state = reset(k0)
     parts = []
@@ -184,10 +228,15 @@ def rollout_segments(env_name: str, segments, num_envs: int, key, hidden=(256, 2
         x = np.swapaxes(x, 0, 1)  # env-major
         out[name] = x.reshape((-1,) + x.shape[2:])
     t = total
-    last = np.arange(num_envs) * t + t - 1
-    out["timeouts"][last] = np.where(out["terminals"][last] > 0, 0.0, 1.0)
     out["terminals"] = out["terminals"] > 0
     out["timeouts"] = out["timeouts"] > 0
+    if complete_only:
+        ends = (out["terminals"] | out["timeouts"]).reshape(num_envs, t)
+        stop = np.where(ends.any(1), t - np.argmax(ends[:, ::-1], 1), 0)  # rows kept per stream
+        keep = (np.arange(t)[None, :] < stop[:, None]).reshape(-1)
+        return {k: v[keep] for k, v in out.items()}
+    last = np.arange(num_envs) * t + t - 1
+    out["timeouts"][last] = ~out["terminals"][last]
     return out
 
 
@@ -211,10 +260,17 @@ def _plan(env_name: str, kind: str, beh: dict | None, transitions: int, num_envs
 def build(task: str, seed: int = 0, root: str | None = None, *, force: bool = False,
           transitions: int = 1_000_000, num_envs: int | None = None,
           episode_length: int = envs.EPISODE_LENGTH, assets: str | None = None,
-          verbose: bool = False) -> str:
-    """Generate ``task`` into the cache (unless present) and return its path."""
+          verbose: bool = False, recipe: str | None = None,
+          accept_mismatch: bool = False) -> str:
+    """Generate ``task`` into the cache (unless present) and return its path (v2: the Minari
+    dataset folder; a build that does not reproduce the recipe's committed sha256 raises
+    ``RecipeMismatchError`` and writes nothing, unless ``accept_mismatch``)."""
     import jax
 
+    if recipes.check_recipe(recipe) == "v2":
+        return _build_v2(task, seed, root, force=force, transitions=transitions,
+                         num_envs=num_envs, episode_length=episode_length, assets=assets,
+                         verbose=verbose, accept_mismatch=accept_mismatch)
     env_name, kind = envs.parse_task(task)
     path = dataset_path(task, seed, root)
     if os.path.exists(path) and os.path.exists(path + ".sha256") and not force:
@@ -285,9 +341,12 @@ def verify(path: str) -> str:
 
 
 def load_arrays(task: str, seed: int = 0, root: str | None = None, *, build_missing: bool = True,
-                verbose: bool = False, **build_kw) -> dict:
+                verbose: bool = False, recipe: str | None = None, **build_kw) -> dict:
     """Raw D4RL-schema arrays of a generated task (built on first use), sha256-checked."""
     from qgdp_jax.d4rl_io import DatasetNotFoundError, read_d4rl_hdf5
+    if recipes.check_recipe(recipe) == "v2":
+        return _load_arrays_v2(task, seed, root, build_missing=build_missing, verbose=verbose,
+                               **build_kw)
     path = dataset_path(task, seed, root)
     if not os.path.exists(path):
         if not build_missing:
@@ -318,19 +377,20 @@ def load_arrays(task: str, seed: int = 0, root: str | None = None, *, build_miss
 
 def load(task: str, seed: int = 0, root: str | None = None, **kw) -> tuple[Dataset, np.ndarray]:
     """``(Dataset, episode_ends)`` of a generated task, built and cached on first use."""
-    return from_arrays(task, load_arrays(task, seed, root, **kw))
+    return from_arrays(task, load_arrays(task, seed, root, **kw), kw.get("recipe"))
 
 
-def from_arrays(task: str, raw: dict) -> tuple[Dataset, np.ndarray]:
+def from_arrays(task: str, raw: dict, recipe: str | None = None) -> tuple[Dataset, np.ndarray]:
     """``(Dataset, episode_ends)`` of raw D4RL-schema arrays of ``task`` (``load_arrays``)."""
     from qgdp_jax.d4rl_io import d4rl_transitions
     arrays, ends = d4rl_transitions(raw)
     env_name, _ = envs.parse_task(task)
-    spec = envs.env_spec(env_name)
-    return make_dataset(**arrays, obs_dim=spec.obs_dim, action_dim=spec.action_dim), ends
+    obs_dim, action_dim = obs_action_dims(env_name, recipe)
+    return make_dataset(**arrays, obs_dim=obs_dim, action_dim=action_dim), ends
 
 
-def stats(task: str, raw: dict, episode_length: int = envs.EPISODE_LENGTH) -> dict:
+def stats(task: str, raw: dict, episode_length: int = envs.EPISODE_LENGTH,
+          recipe: str | None = None) -> dict:
     """transitions, episodes, return statistics and normalized behaviour score of raw arrays.
 
     ``episodes``/``*_return`` count every episode, including the unfinished one that ends each
@@ -351,19 +411,24 @@ def stats(task: str, raw: dict, episode_length: int = envs.EPISODE_LENGTH) -> di
                mean_length=float(lengths.mean()),
                complete_episodes=int(complete.sum()), complete_mean_return=float(cret.mean()),
                complete_std_return=float(cret.std()))
+    ref = "mjx_v2" if recipes.check_recipe(recipe) == "v2" else "mjx"
     try:
-        out["normalized_score"] = float(envs.normalized_score(env_name, cret.mean()))
+        out["normalized_score"] = float(envs.normalized_score(env_name, cret.mean(), ref))
     except envs.EnvError:
         out["normalized_score"] = None
+    out["recipe"] = recipes.check_recipe(recipe)
     return out
 
 
-def provenance(task: str, seed: int = 0, root: str | None = None) -> dict:
+def provenance(task: str, seed: int = 0, root: str | None = None,
+               recipe: str | None = None) -> dict:
     """Which file a generated task is: its sha256 (from the sidecar that ``load_arrays`` has
     checked; not re-hashed), its recipe (the hdf5 attributes: task, seed, stream layout,
     artefact sha256, generator version) and the device and seconds of its build. A CPU build and
     a GPU build of one task differ (1M sets: 100 vs 1000 streams, another recipe; medium-replay:
     the same recipe, but float rounding in the physics), so results name the file they used."""
+    if recipes.check_recipe(recipe) == "v2":
+        return _provenance_v2(task, seed, root)
     import h5py
     path = dataset_path(task, seed, root)
     with open(path + ".sha256") as f:
@@ -379,14 +444,179 @@ def provenance(task: str, seed: int = 0, root: str | None = None) -> dict:
 
 
 def info(task: str, seed: int = 0, root: str | None = None, **kw) -> dict:
+    recipe = recipes.check_recipe(kw.get("recipe"))
     out = stats(task, load_arrays(task, seed, root, **kw),
-                kw.get("episode_length", envs.EPISODE_LENGTH))
-    prov = provenance(task, seed, root)  # load_arrays has checked the sha256: not hashed again
-    out.update(seed=seed, path=dataset_path(task, seed, root), sha256=prov["sha256"])
+                kw.get("episode_length", envs.EPISODE_LENGTH), recipe)
+    prov = provenance(task, seed, root, recipe)  # load_arrays has checked the sha256
+    out.update(seed=seed, path=dataset_path(task, seed, root, recipe), sha256=prov["sha256"])
     if "built_on" in prov:
         out.update(build_seconds=prov["build_seconds"], device=prov["built_on"])
+    if recipe == "v2":
+        env_name, kind = envs.parse_task(task)
+        out.update(minari_id=minari_id(task, seed), minari_root=minari_root(root),
+                   platform=prov["platform"], recipe_check=prov["recipe_check"])
+        if kind == "medium-replay":
+            want = recipes.load_recipe("v2")["envs"][env_name]["medium_replay_min"]
+            out.update(d4rl_size_min=want, meets_d4rl_size=out["transitions"] >= want)
     return out
 
 
 def info_json(task: str, **kw) -> str:
     return json.dumps(info(task, **kw), indent=1)
+
+
+# ----------------------------------------------------------------------------- v2 (Gymnasium-v5)
+
+_V2_SIDECAR = "qgdp_recipe.json"  # beside data/ in the Minari folder: recipe, digests, build
+
+
+def _v2_layout(n: int) -> str:
+    return f"{n}envs"
+
+
+def _build_v2(task, seed, root, *, force, transitions, num_envs, episode_length, assets,
+              verbose, accept_mismatch) -> str:
+    """v2: gym_mjx physics, medium-replay of complete episodes, Minari on disk, content
+    sha256 checked against the committed recipe before anything is written."""
+    import jax
+
+    from qgdp_jax import minari_io
+    table = recipes.load_recipe("v2")
+    env_name, kind = envs.parse_task(task)
+    folder = dataset_path(task, seed, root, "v2")
+    if os.path.exists(os.path.join(folder, _V2_SIDECAR)) and not force:
+        return folder
+    t0 = time.time()
+    if kind == "medium-expert":
+        parts = [_load_arrays_v2(f"{env_name}-{k}", seed, root, transitions=transitions,
+                                 num_envs=num_envs, episode_length=episode_length,
+                                 assets=assets, verbose=verbose,
+                                 accept_mismatch=accept_mismatch) for k in ("medium", "expert")]
+        arrays = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        beh = load_behaviour(env_name, assets, "v2")
+        n = json.load(open(os.path.join(dataset_path(f"{env_name}-medium", seed, root, "v2"),
+                                        _V2_SIDECAR)))["recipe"]["num_envs"]
+    else:
+        n = default_num_envs() if num_envs is None else num_envs
+        if transitions % n:
+            raise DataError(f"transitions {transitions} must be a multiple of num_envs {n}")
+        beh = None if kind == "random" else load_behaviour(env_name, assets, "v2")
+        plan, n = _plan(env_name, kind, beh, transitions, n)
+        hidden = beh["hidden"] if beh else (256, 256)
+        segments = [(None if i is None else snapshot_params(beh, i), t) for i, t in plan]
+        key = jax.random.fold_in(jax.random.PRNGKey(seed), envs.TASKS.index(f"{env_name}-{kind}"))
+
+        def progress(done, total):
+            if verbose and (done % (10 * CHUNK) == 0 or done == total):
+                print(f"{task} (v2): {done * n}/{total * n} env steps, {time.time() - t0:.0f}s",
+                      flush=True)
+
+        arrays = rollout_segments(env_name, segments, n, key, hidden, episode_length, progress,
+                                  physics="gym", complete_only=kind == "medium-replay")
+    digest = recipes.content_sha256(arrays)
+    platform = recipes.platform_key()
+    check = recipes.check_committed(table, task, seed, platform, _v2_layout(n), digest,
+                                    accept_mismatch)
+    if check != "match" and verbose:
+        print(f"{task} (v2): {check}: sha256 {digest} is not the committed one for "
+              f"{platform}/{_v2_layout(n)}", flush=True)
+    try:
+        lo, hi = envs.reference_scores(env_name, "mjx_v2")
+        ref = dict(random=lo, expert=hi)
+    except envs.EnvError:
+        ref = {}
+    minari_io.write_minari(
+        minari_id(task, seed), arrays, minari_root(root), env_id=table["envs"][env_name]["gym_id"],
+        max_episode_steps=episode_length, ref_min_score=ref.get("random"),
+        ref_max_score=ref.get("expert"), algorithm_name="qgdp_jax SAC behaviour (issue 70 v2)",
+        description=f"{task} generated in Gymnasium-v5 physics (qgdp_jax.gym_mjx), recipe v2, "
+                    f"seed {seed}", requirements=["qgdp_jax"])
+    side = dict(recipe=dict(task=task, seed=seed, recipe="v2", num_envs=n,
+                            generator_version=table["generator_version"],
+                            physics=table["physics"], episode_length=episode_length,
+                            artefact_sha256=beh["sha256"] if beh else "",
+                            transitions_requested=transitions),
+                content_sha256=digest, platform=platform, layout=_v2_layout(n),
+                recipe_check=check, transitions=int(len(arrays["rewards"])),
+                built_on=str(jax.devices()[0]), seconds=round(time.time() - t0, 2))
+    with atomic_open(os.path.join(folder, _V2_SIDECAR)) as f:
+        json.dump(side, f, indent=1)
+    return folder
+
+
+def _sidecar_v2(task, seed, root) -> dict:
+    with open(os.path.join(dataset_path(task, seed, root, "v2"), _V2_SIDECAR)) as f:
+        return json.load(f)
+
+
+def _load_arrays_v2(task, seed, root, *, build_missing=True, verbose=False,
+                    accept_mismatch=False, **build_kw) -> dict:
+    from qgdp_jax import minari_io
+    from qgdp_jax.d4rl_io import DatasetNotFoundError
+    folder = dataset_path(task, seed, root, "v2")
+    if not os.path.exists(os.path.join(folder, _V2_SIDECAR)):
+        if not build_missing:
+            raise DatasetNotFoundError(f"{task} (recipe v2, seed {seed}) not built at {folder}; "
+                                       f"run `python -m experiments.datasets build {task} "
+                                       f"--recipe v2`")
+        _build_v2(task, seed, root, force=True, verbose=verbose, accept_mismatch=accept_mismatch,
+                  **{k: build_kw.get(k, d) for k, d in (
+                      ("transitions", 1_000_000), ("num_envs", None),
+                      ("episode_length", envs.EPISODE_LENGTH), ("assets", None))})
+    side = _sidecar_v2(task, seed, root)
+    raw = minari_io.read_minari_arrays(folder)
+    got = recipes.content_sha256(raw)
+    if got != side["content_sha256"]:
+        raise DatasetIntegrityError(f"sha256 mismatch for {folder} (expected "
+                                    f"{side['content_sha256'][:16]}..., got {got[:16]}...); "
+                                    f"rebuild with `python -m experiments.datasets build {task} "
+                                    f"--recipe v2 --force`")
+    env_name, kind = envs.parse_task(task)
+    rec = side["recipe"]
+    if kind != "random":
+        beh = load_behaviour(env_name, build_kw.get("assets"), "v2")
+        if rec["artefact_sha256"] != beh["sha256"]:
+            raise DatasetIntegrityError(f"{folder} was generated from another behaviour "
+                                        f"artefact than {beh['path']}; rebuild it with "
+                                        f"`python -m experiments.datasets build {task} "
+                                        f"--recipe v2 --force`")
+    n = build_kw.get("transitions", 1_000_000)
+    want = {"random": n, "medium": n, "expert": n, "medium-expert": 2 * n}.get(kind)
+    ep_len = build_kw.get("episode_length", envs.EPISODE_LENGTH)
+    if (want is not None and len(raw["rewards"]) != want) or rec["episode_length"] != ep_len:
+        raise DatasetIntegrityError(f"{folder} holds {len(raw['rewards'])} transitions "
+                                    f"(episode_length {rec['episode_length']}), not the {want} "
+                                    f"requested; rebuild with --force or use another --data-dir")
+    return raw
+
+
+def _provenance_v2(task, seed, root) -> dict:
+    side = _sidecar_v2(task, seed, root)
+    return {"sha256": side["content_sha256"], "recipe": dict(side["recipe"]),
+            "built_on": side.get("built_on"), "build_seconds": side.get("seconds"),
+            "platform": side.get("platform"), "recipe_check": side.get("recipe_check")}
+
+
+def export_d4rl(task: str, out_path: str, seed: int = 0, root: str | None = None,
+                recipe: str | None = None, **kw) -> str:
+    """Write a generated task (either recipe) as a D4RL-schema hdf5 at ``out_path`` (readable
+    by ``d4rl_io.load_d4rl`` and D4RL-style loaders); returns its sha256."""
+    from qgdp_jax.d4rl_io import write_d4rl_hdf5
+    raw = load_arrays(task, seed, root, recipe=recipe, build_missing=False, **kw)
+    prov = provenance(task, seed, root, recipe)
+    attrs = {k: v for k, v in prov["recipe"].items() if isinstance(v, (int, float, str))}
+    with atomic_path(out_path) as tmp:
+        write_d4rl_hdf5(tmp, raw, attrs=attrs)
+        digest = sha256_file(tmp)
+    return digest
+
+
+def export_minari(task: str, seed: int = 0, root: str | None = None, **kw) -> str:
+    """A v1 (brax-physics) task as a Minari dataset ``mjx-v1/ENV/KIND-v1`` under the cache's
+    Minari root (spaces only: no Gymnasium env reproduces brax's models)."""
+    from qgdp_jax import minari_io
+    env_name, kind = envs.parse_task(task)
+    raw = load_arrays(task, seed, root, recipe="v1", build_missing=False, **kw)
+    sid = f"mjx-v1/{env_name}/{kind}{'' if seed == 0 else f'-seed{seed}'}-v1"
+    return minari_io.write_minari(sid, raw, minari_root(root),
+                                  description=f"{task} (recipe v1, brax MJX physics), seed {seed}")

@@ -138,18 +138,20 @@ def _reference_table() -> dict:
 def reference_scores(env_name: str, reference: str = "mjx") -> tuple[float, float]:
     """(random, expert) mean episode returns used for normalization.
 
-    ``reference="mjx"``: measured in these MJX envs (committed JSON). ``"d4rl"``: D4RL's
+    ``reference="mjx"``: measured in these MJX envs (committed JSON); ``"mjx_v2"``: measured
+    in ``gym_mjx`` for the v2 datasets. ``"d4rl"``: D4RL's
     REF_MIN_SCORE/REF_MAX_SCORE (for real D4RL data)."""
     _check_env(env_name)
     table = _reference_table()
     if reference == "d4rl":
         ref = table["d4rl"][env_name]
         return float(ref["random"]), float(ref["expert"])
-    if reference != "mjx":
-        raise EnvError(f"unknown reference {reference!r} (mjx|d4rl)")
-    ref = table["mjx"].get(env_name)
+    if reference not in ("mjx", "mjx_v2"):
+        raise EnvError(f"unknown reference {reference!r} (mjx|mjx_v2|d4rl)")
+    # mjx_v2: measured in qgdp_jax.gym_mjx (Gymnasium-v5 physics) by experiments.behaviour
+    ref = table.get(reference, {}).get(env_name)
     if ref is None or ref.get("expert") is None or ref.get("random") is None:
-        raise EnvError(f"no MJX reference scores for {env_name!r} yet in "
+        raise EnvError(f"no {reference} reference scores for {env_name!r} yet in "
                        f"qgdp_jax/assets/reference_scores.json")
     return float(ref["random"]), float(ref["expert"])
 

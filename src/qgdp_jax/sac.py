@@ -12,6 +12,7 @@ The actor is a tanh-squashed Gaussian MLP; ``policy_apply(params, obs, key)`` sa
 
 from __future__ import annotations
 
+import os
 from typing import Any, NamedTuple
 
 import flax.linen as nn
@@ -104,6 +105,7 @@ class TrainState(NamedTuple):
     buffer: Buffer
     key: jax.Array
     env_steps: jax.Array
+    learn_from: jax.Array  # no updates before this env step (warm-up; refill after a resume)
 
 
 def make_sac(env, obs_dim: int, action_dim: int, cfg: SACConfig = SACConfig()):
@@ -133,7 +135,7 @@ def make_sac(env, obs_dim: int, action_dim: int, cfg: SACConfig = SACConfig()):
                      jnp.zeros((), jnp.int32))
         ts = TrainState(ap, cp, cp, log_alpha, a_tx.init(ap), c_tx.init(cp),
                         t_tx.init(log_alpha), env_state, jnp.zeros(n), buf, k4,
-                        jnp.zeros((), jnp.int32))
+                        jnp.zeros((), jnp.int32), jnp.asarray(cfg.warmup_steps, jnp.int32))
         return jax.tree.map(jnp.copy, ts)  # distinct buffers: train_chunk donates its input
 
     def update(ts: TrainState, key):
@@ -205,7 +207,8 @@ def make_sac(env, obs_dim: int, action_dim: int, cfg: SACConfig = SACConfig()):
             z = jnp.zeros(())
             return ts, dict(critic_loss=z, actor_loss=z, q=z, alpha=jnp.exp(ts.log_alpha), entropy=z)
 
-        ts, m = jax.lax.cond(ts.env_steps >= cfg.warmup_steps, learn, skip, ts)
+        ts, m = jax.lax.cond(ts.env_steps >= jnp.maximum(cfg.warmup_steps, ts.learn_from),
+                             learn, skip, ts)
         m.update(ret_sum=fin_sum, ret_cnt=fin_cnt)
         return ts, m
 
@@ -291,3 +294,74 @@ def make_snapshot_evaluator(env, actor: Actor, num_episodes: int, episode_length
         return np.concatenate(out, 0)
 
     return evaluate_snapshots
+
+
+# ----------------------------------------------------------------------------- resumable runs
+
+_LIGHT = ("actor", "critic", "target", "log_alpha", "actor_opt", "critic_opt", "alpha_opt",
+          "key", "env_steps")
+
+
+def save_train_state(directory: str, ts: TrainState, step: int, *, with_buffer: bool,
+                     max_to_keep: int = 2) -> str:
+    """Orbax checkpoint of a SAC ``TrainState`` at ``step`` under ``directory``.
+
+    ``with_buffer``: everything (replay buffer and env states too, ~110 MB for hopper's 1M
+    buffer; a warm machine's resume is exact). Without: the networks, optimizer states, key
+    and step counter only (a few MB, small enough to come back from a GPU call and be carried
+    into a fresh machine); ``restore_train_state`` then starts an empty buffer and fresh envs."""
+    import orbax.checkpoint as ocp
+    tree = ts._asdict() if with_buffer else {k: getattr(ts, k) for k in _LIGHT}
+    opts = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True)
+    with ocp.CheckpointManager(os.path.abspath(directory), options=opts) as mngr:
+        mngr.save(int(step), args=ocp.args.StandardSave(tree))
+        mngr.wait_until_finished()
+    return os.path.join(os.path.abspath(directory), str(int(step)))
+
+
+def latest_checkpoint(directory: str):
+    import orbax.checkpoint as ocp
+    if not os.path.isdir(directory):
+        return None
+    with ocp.CheckpointManager(os.path.abspath(directory)) as mngr:
+        return mngr.latest_step()
+
+
+def restore_train_state(directory: str, like: TrainState, *, with_buffer: bool,
+                        refill_steps: int = 0, step: int | None = None) -> TrainState:
+    """Inverse of ``save_train_state`` into the structure of ``like`` (a fresh ``init``).
+    A light checkpoint keeps ``like``'s empty buffer and fresh envs and sets ``learn_from``
+    ``refill_steps`` ahead, so the policy refills the buffer before updates resume."""
+    import orbax.checkpoint as ocp
+    abstract = like._asdict() if with_buffer else {k: getattr(like, k) for k in _LIGHT}
+    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), abstract)
+    with ocp.CheckpointManager(os.path.abspath(directory)) as mngr:
+        step = mngr.latest_step() if step is None else step
+        tree = mngr.restore(step, args=ocp.args.StandardRestore(abstract))
+    if with_buffer:
+        return TrainState(**tree)
+    ts = like._replace(**tree)
+    return ts._replace(learn_from=(ts.env_steps + refill_steps).astype(jnp.int32))
+
+
+def plateau(steps, returns, frac: float = 0.2, tol: float = 0.05, window: int = 3) -> dict:
+    """Has the return plateaued? The last ``frac`` of training (env steps) added less than
+    ``tol`` of the current return: ``R(S) - R((1 - frac) S) < tol |R(S)|``, where ``R(S)`` is
+    the mean of the last ``window`` evaluations and ``R((1 - frac) S)`` the mean of the
+    ``window`` evaluations at or before step ``(1 - frac) S``. Needs ``window`` evaluations
+    before that point; returns the numbers it compared."""
+    steps = np.asarray(steps, np.float64)
+    returns = np.asarray(returns, np.float64)
+    out = dict(reached=False, frac=frac, tol=tol, window=window)
+    if len(steps) < 2 * window:
+        return out
+    cut = (1.0 - frac) * steps[-1]
+    before = np.flatnonzero(steps <= cut)
+    if len(before) < window:
+        return out
+    now = float(returns[-window:].mean())
+    then = float(returns[before[-window:]].mean())
+    gain = now - then
+    out.update(now=now, then=then, gain=gain, at_step=float(steps[-1]), from_step=float(cut),
+               reached=bool(gain < tol * abs(now)))
+    return out

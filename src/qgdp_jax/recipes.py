@@ -1,0 +1,137 @@
+"""Dataset recipe versions (v1: brax MJX physics, v2: Gymnasium-v5 physics), their committed
+sha256 fingerprints, and the XLA CPU settings that make a CPU build reproducible bit for bit.
+
+* ``v1`` (``GENERATOR_VERSION`` 1): brax's MJX envs (``qgdp_jax.envs``), D4RL-schema hdf5 in
+  the cache; the existing results name these files. Stays buildable and loadable.
+* ``v2``: generated and evaluated in ``qgdp_jax.gym_mjx`` (Hopper/Walker2d/HalfCheetah/Ant-v5
+  observations and rewards), behaviour artefacts in ``assets/behaviour_v2/``, stored as Minari
+  datasets ``mjx/ENV/KIND-v2`` under ``$QGDP_DATA_DIR/minari`` (D4RL hdf5 is an export). The
+  committed ``assets/recipes/v2.json`` holds per env the D4RL sizes the sets must reach and the
+  content sha256 of every built set per platform; a build that does not reproduce a committed
+  digest is refused (``RecipeMismatchError``) unless the caller accepts it.
+
+``DEFAULT_RECIPE`` stays ``"v1"`` until v2 behaviour artefacts are committed (the GPU training
+of issue 70); flip it then.
+
+Why CPU bytes differed between machines: XLA:CPU compiles for the host's instruction set
+(LLVM ``-mcpu=native`` features). On an AVX-512 host the vectorized loops (reductions, the
+small dots MJX's solver is made of) run 16 floats wide instead of 8, which reorders the float
+additions, so the same program rounds differently, and the chaotic dynamics amplify that.
+``--xla_cpu_max_isa=AVX2`` caps the features XLA may use; every 2-core x86 machine the project
+builds on has AVX2 + FMA, so capping there gives one program on all of them.
+``pin_cpu_isa()`` adds the flag to ``XLA_FLAGS``; it must run before JAX creates its CPU client
+(``experiments.datasets`` calls it first thing).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from importlib import resources
+
+import numpy as np
+
+from qgdp_jax.data import DataError
+
+RECIPES = ("v1", "v2")
+DEFAULT_RECIPE = "v1"
+CPU_ISA = "AVX2"
+_ISA_FLAG = "--xla_cpu_max_isa"
+CONTENT_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals",
+                "timeouts")
+
+
+class RecipeMismatchError(DataError):
+    """A build does not reproduce the sha256 its committed recipe names."""
+
+
+def check_recipe(recipe: str | None) -> str:
+    r = DEFAULT_RECIPE if recipe is None else str(recipe)
+    if r not in RECIPES:
+        raise DataError(f"unknown dataset recipe {recipe!r}; known: {', '.join(RECIPES)}")
+    return r
+
+
+def recipe_path(recipe: str) -> str:
+    return str(resources.files("qgdp_jax").joinpath(f"assets/recipes/{recipe}.json"))
+
+
+def load_recipe(recipe: str) -> dict:
+    """The committed recipe table of ``recipe`` (v2 only; v1 is the code of GENERATOR_VERSION 1)."""
+    recipe = check_recipe(recipe)
+    with open(recipe_path(recipe)) as f:
+        return json.load(f)
+
+
+# ----------------------------------------------------------------------------- CPU ISA
+
+def isa_cap(flags: str | None = None) -> str | None:
+    """The ``--xla_cpu_max_isa`` value in ``flags`` (default ``$XLA_FLAGS``), or None."""
+    flags = os.environ.get("XLA_FLAGS", "") if flags is None else flags
+    cap = None
+    for tok in flags.split():
+        if tok.startswith(_ISA_FLAG + "="):
+            cap = tok.split("=", 1)[1].upper()
+    return cap
+
+
+def pin_cpu_isa(isa: str = CPU_ISA) -> str:
+    """Add ``--xla_cpu_max_isa=ISA`` to ``XLA_FLAGS`` unless a cap is already set (an explicit
+    one wins); returns the cap in force. Raises if JAX's backends already exist, since XLA
+    reads its flags once, when the first client is created."""
+    have = isa_cap()
+    if have is not None:
+        return have
+    from jax._src import xla_bridge
+    if xla_bridge.backends_are_initialized():
+        raise RuntimeError(f"pin_cpu_isa: JAX is already initialised; set "
+                           f"XLA_FLAGS={_ISA_FLAG}={isa} before the first JAX computation")
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" {_ISA_FLAG}={isa}").strip()
+    return isa
+
+
+def platform_key() -> str:
+    """Which platform class a build's bytes belong to: ``cpu-AVX2`` (capped), ``cpu-native``
+    (uncapped: machine-dependent), or ``gpu-<device kind>``."""
+    import jax
+    d = jax.devices()[0]
+    if d.platform == "cpu":
+        return f"cpu-{isa_cap() or 'native'}"
+    return f"{d.platform}-{d.device_kind.replace(' ', '_')}"
+
+
+# ----------------------------------------------------------------------------- fingerprints
+
+def content_sha256(arrays: dict) -> str:
+    """sha256 of a dataset's content, independent of its container: for each D4RL key in
+    order, its name, dtype (float32 / bool as stored), shape and C-order bytes."""
+    h = hashlib.sha256()
+    for k in CONTENT_KEYS:
+        v = np.asarray(arrays[k])
+        v = v.astype(bool) if k in ("terminals", "timeouts") else v.astype(np.float32)
+        v = np.ascontiguousarray(v)
+        h.update(f"{k}:{v.dtype.str}:{v.shape};".encode())
+        h.update(v.tobytes())
+    return h.hexdigest()
+
+
+def committed_sha256(table: dict, task: str, seed: int, platform: str, layout: str):
+    """The digest the recipe commits for (task, seed, platform, layout), or None."""
+    return table.get("sha256", {}).get(f"{task}-seed{seed}", {}).get(f"{platform}/{layout}")
+
+
+def check_committed(table: dict, task: str, seed: int, platform: str, layout: str,
+                    digest: str, accept: bool = False) -> str:
+    """'match' | 'unrecorded' | 'accepted-mismatch'; raises RecipeMismatchError otherwise."""
+    want = committed_sha256(table, task, seed, platform, layout)
+    if want is None:
+        return "unrecorded"
+    if want == digest:
+        return "match"
+    if accept:
+        return "accepted-mismatch"
+    raise RecipeMismatchError(
+        f"{task} (seed {seed}, {platform}, {layout}) does not reproduce the committed recipe: "
+        f"sha256 {digest[:16]}... != {want[:16]}... in {os.path.basename(recipe_path('v2'))}; "
+        f"nothing was written (pass --accept-sha256-mismatch to keep it)")

@@ -1,0 +1,376 @@
+"""Recipe v2 (issue 70): reduced builds, Minari on disk, the committed-sha256 refusal, v1 and
+v2 side by side, the CPU ISA pin, resumable behaviour SAC and its plateau criterion.
+
+The build pipeline is exercised on a cheap stand-in for the physics (``_ToyEnv``, same obs and
+action sizes as hopper, random terminations) so these tests compile in seconds; the Gymnasium
+physics itself is checked by ``test_policy_returns_in_gymnasium_and_the_port`` and
+tests/test_gym_mjx.py."""
+
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from brax.envs.base import State
+
+from experiments import datasets as cli
+from qgdp_jax import d4rl_io, datasets, minari_io, recipes, sac
+
+ENV = "hopper"
+KW = dict(transitions=200, num_envs=2, episode_length=30)
+
+
+class _ToyEnv:
+    """hopper-sized (11 obs, 3 actions) linear system; terminates when |obs[0]| > 0.3, with
+    D4RL episode semantics (``terminal``/``truncation``/``steps``) like the real envs."""
+
+    def __init__(self, episode_length):
+        self.episode_length = episode_length
+
+    def reset(self, rng):
+        obs = 0.05 * jax.random.normal(rng, (11,))
+        z = jnp.zeros(())
+        return State(pipeline_state=None, obs=obs, reward=z, done=z, metrics={},
+                     info={"steps": z, "truncation": z, "terminal": z})
+
+    def step(self, s, a):
+        obs = 0.95 * s.obs + 0.1 * jnp.concatenate([a, a, a, a[:2]])
+        terminal = (jnp.abs(obs[0]) > 0.3).astype(jnp.float32)
+        steps = s.info["steps"] + 1
+        cut = (steps >= self.episode_length).astype(jnp.float32)
+        return s.replace(obs=obs, reward=a[0] - jnp.abs(obs).sum() * 0.1,
+                         done=jnp.maximum(terminal, cut),
+                         info={"steps": steps, "terminal": terminal,
+                               "truncation": cut * (1.0 - terminal)})
+
+
+@pytest.fixture
+def toy_physics(monkeypatch):
+    datasets._rollout_fn.cache_clear()
+    monkeypatch.setattr(datasets, "make_physics_env", lambda name, ep, physics="brax": _ToyEnv(ep))
+    yield
+    datasets._rollout_fn.cache_clear()
+
+
+@pytest.fixture(scope="module")
+def assets(tmp_path_factory):
+    """A fake behaviour artefact (random 16x16 actors), laid out like the committed ones;
+    medium-replay = 100 random steps, then snapshots 0 and 1 for 100 steps each, 2 streams."""
+    d = tmp_path_factory.mktemp("assets")
+    actor = sac.Actor(3, (16, 16))
+    snaps = [sac.params_to_numpy(actor.init(jax.random.PRNGKey(i), jnp.zeros((1, 11))))
+             for i in range(3)]
+    np.savez_compressed(d / f"{ENV}_policies.npz", snap_steps=np.array([200, 400, 600]),
+                        snap_eval=np.array([0.0, 1.0, 3.0]), medium_index=np.int64(2),
+                        expert_index=np.int64(2), num_envs=np.int64(2),
+                        warmup_steps=np.int64(200), hidden=np.array([16, 16]),
+                        **{f"actor/{k}": np.stack([s[k] for s in snaps]) for k in snaps[0]})
+    return str(d)
+
+
+def _episodes(raw):
+    return minari_io.episode_slices(raw["terminals"], raw["timeouts"])
+
+
+def test_v2_reduced_build_sizes_episodes_minari_round_trip(tmp_path, assets, toy_physics,
+                                                             monkeypatch):
+    root = str(tmp_path)
+    kw = dict(KW, assets=assets, recipe="v2")
+    rnd = datasets.load_arrays(f"{ENV}-random", 0, root, **kw)
+    assert rnd["observations"].shape == (200, 11) and rnd["actions"].shape == (200, 3)
+    # each of the 2 streams (100 steps) ends flagged: the unfinished episode is a timeout
+    assert rnd["timeouts"][99] or rnd["terminals"][99]
+    assert not (rnd["terminals"] & rnd["timeouts"]).any()
+    for a, b in _episodes(rnd):
+        np.testing.assert_array_equal(rnd["next_observations"][a:b - 1],
+                                      rnd["observations"][a + 1:b])
+    # medium-replay: 300 steps per stream from the plan, only complete episodes kept
+    rep = datasets.load_arrays(f"{ENV}-medium-replay", 0, root, **kw)
+    eps = _episodes(rep)
+    assert 0 < len(rep["rewards"]) <= 600 and len(eps) > 2
+    for a, b in eps:
+        assert rep["terminals"][b - 1] or (b - a == KW["episode_length"]
+                                           and rep["timeouts"][b - 1])
+    me = datasets.load_arrays(f"{ENV}-medium-expert", 0, root, **kw)
+    med = datasets.load_arrays(f"{ENV}-medium", 0, root, **kw)
+    assert len(me["rewards"]) == 400
+    np.testing.assert_array_equal(me["observations"][:200], med["observations"])
+
+    # Minari's own API reads the cache's Minari root: same episodes, same bytes
+    import minari
+    monkeypatch.setenv("MINARI_DATASETS_PATH", datasets.minari_root(root))
+    ds = minari.load_dataset(datasets.minari_id(f"{ENV}-medium-replay"))
+    assert ds.total_episodes == len(eps) and ds.total_steps == len(rep["rewards"])
+    assert ds.spec.env_spec.id == "Hopper-v5"
+    for ep, (a, b) in zip(ds.iterate_episodes(), eps):
+        np.testing.assert_array_equal(ep.observations[:-1], rep["observations"][a:b])
+        np.testing.assert_array_equal(ep.observations[-1], rep["next_observations"][b - 1])
+        np.testing.assert_array_equal(ep.actions, rep["actions"][a:b])
+        np.testing.assert_array_equal(ep.rewards, rep["rewards"][a:b])
+        np.testing.assert_array_equal(ep.terminations, rep["terminals"][a:b])
+        np.testing.assert_array_equal(ep.truncations, rep["timeouts"][a:b])
+    dsm, ends = d4rl_io.load_minari(datasets.minari_id(f"{ENV}-medium-replay"))
+    assert dsm.size == len(rep["rewards"]) and int(ends.sum()) == len(eps)
+
+    info = datasets.info(f"{ENV}-medium-replay", 0, root, **kw)
+    assert info["recipe"] == "v2" and info["minari_id"] == "mjx/hopper/medium-replay-v2"
+    assert info["sha256"] == recipes.content_sha256(rep) and info["recipe_check"] == "unrecorded"
+    assert info["complete_episodes"] == info["episodes"] == len(eps)
+    assert info["meets_d4rl_size"] is False and info["d4rl_size_min"] == 400_000
+    # same seed, same bytes; another seed, other data
+    again = datasets.build(f"{ENV}-medium-replay", 0, root, force=True, **kw)
+    assert datasets.provenance(f"{ENV}-medium-replay", 0, root, "v2")["sha256"] == info["sha256"]
+    assert os.path.basename(again) == "medium-replay-v2"
+    other = datasets.load_arrays(f"{ENV}-medium-replay", 1, root, **kw)
+    assert recipes.content_sha256(other) != info["sha256"]
+
+    # D4RL export of a v2 set reads back equal through the D4RL loader
+    out = str(tmp_path / "hopper_medium_replay-v2.hdf5")
+    datasets.export_d4rl(f"{ENV}-medium-replay", out, 0, root, "v2", **KW)
+    raw = d4rl_io.read_d4rl_hdf5(out)
+    for k in recipes.CONTENT_KEYS:
+        np.testing.assert_array_equal(raw[k], rep[k])
+
+
+def test_v2_build_that_misses_the_committed_sha256_is_refused(tmp_path, assets, toy_physics,
+                                                                monkeypatch, capsys):
+    root = str(tmp_path)
+    kw = dict(KW, assets=assets, recipe="v2")
+    folder = datasets.build(f"{ENV}-random", 0, root, **kw)
+    digest = datasets.provenance(f"{ENV}-random", 0, root, "v2")["sha256"]
+    table = recipes.load_recipe("v2")
+    key = f"{recipes.platform_key()}/2envs"
+
+    def committed(value):
+        t = json.loads(json.dumps(table))
+        t["sha256"] = {f"{ENV}-random-seed0": {key: value}}
+        monkeypatch.setattr(recipes, "load_recipe", lambda r: t)
+
+    committed(digest)   # the committed digest is reproduced: accepted, marked as a match
+    datasets.build(f"{ENV}-random", 0, root, force=True, **kw)
+    assert datasets.provenance(f"{ENV}-random", 0, root, "v2")["recipe_check"] == "match"
+    before = {n: open(os.path.join(dp, n), "rb").read()
+              for dp, _, names in os.walk(folder) for n in names}
+    committed("0" * 64)  # a recipe this build does not reproduce
+    with pytest.raises(recipes.RecipeMismatchError, match="does not reproduce the committed"):
+        datasets.build(f"{ENV}-random", 0, root, force=True, **kw)
+    after = {n: open(os.path.join(dp, n), "rb").read()
+             for dp, _, names in os.walk(folder) for n in names}
+    assert after == before  # nothing was written
+    monkeypatch.setenv("QGDP_DATA_DIR", root)
+    monkeypatch.setattr(datasets, "default_num_envs", lambda: 2)
+    argv = ["build", f"{ENV}-random", "--recipe", "v2", "--force", "--transitions", "200"]
+    monkeypatch.setattr(datasets, "artefact_path", lambda e, a=None, r=None: os.path.join(
+        assets, f"{e}_policies.npz"))
+    # the CLI builds with the default 1000-step episodes; refusal is one line, exit 2
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and "\n" not in err and "--accept-sha256-mismatch" in err
+    assert cli.main(argv + ["--accept-sha256-mismatch"]) == 0
+    side = datasets.provenance(f"{ENV}-random", 0, root, "v2")
+    assert side["recipe_check"] == "accepted-mismatch"
+
+
+def test_v1_and_v2_both_build_and_load(tmp_path, assets, toy_physics):
+    root = str(tmp_path)
+    v1 = datasets.build(f"{ENV}-random", 0, root, assets=assets, **KW)
+    v2 = datasets.build(f"{ENV}-random", 0, root, assets=assets, recipe="v2", **KW)
+    assert v1.endswith("hopper-random-seed0.hdf5") and os.path.isfile(v1)
+    assert os.path.isfile(minari_io.data_file(v2))
+    ds1, e1 = datasets.load(f"{ENV}-random", 0, root, assets=assets, **KW)
+    ds2, e2 = datasets.load(f"{ENV}-random", 0, root, assets=assets, recipe="v2", **KW)
+    assert ds1.size == ds2.size == 200 and ds1.observations.shape == ds2.observations.shape
+    assert datasets.info(f"{ENV}-random", 0, root, assets=assets, **KW)["recipe"] == "v1"
+    assert recipes.DEFAULT_RECIPE == "v1"   # until behaviour_v2 artefacts are committed
+    # v1 exports to Minari (spaces only) and reads back equal
+    folder = datasets.export_minari(f"{ENV}-random", 0, root, assets=assets, **KW)
+    back = minari_io.read_minari_arrays(folder)
+    raw = datasets.load_arrays(f"{ENV}-random", 0, root, assets=assets, **KW)
+    for k in recipes.CONTENT_KEYS:
+        np.testing.assert_array_equal(back[k], raw[k])
+    with pytest.raises(datasets.DataError, match="unknown dataset recipe"):
+        datasets.load(f"{ENV}-random", 0, root, recipe="v3")
+
+
+def test_content_sha256_and_isa_cap_parsing(monkeypatch):
+    raw = dict(observations=np.zeros((3, 2)), actions=np.zeros((3, 1)), rewards=np.arange(3.0),
+               next_observations=np.ones((3, 2)), terminals=np.array([0, 0, 1]),
+               timeouts=np.zeros(3))
+    d = recipes.content_sha256(raw)
+    assert d == recipes.content_sha256({k: np.asarray(v, np.float32) for k, v in raw.items()})
+    raw2 = dict(raw, rewards=np.array([0.0, 1.0, 2.5]))
+    assert recipes.content_sha256(raw2) != d
+    assert recipes.isa_cap("--foo=1 --xla_cpu_max_isa=avx2") == "AVX2"
+    assert recipes.isa_cap("--foo=1") is None
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_max_isa=SSE4_2")
+    assert recipes.pin_cpu_isa() == "SSE4_2"  # an explicit cap wins
+
+
+def test_pin_cpu_isa_sets_the_flag_before_jax_starts():
+    code = ("import os; os.environ.pop('XLA_FLAGS', None)\n"
+            "from qgdp_jax import recipes\n"
+            "print(recipes.pin_cpu_isa(), os.environ['XLA_FLAGS'])\n"
+            "import jax; jax.numpy.ones(1).block_until_ready()\n"
+            "print(recipes.platform_key())\n"
+            "os.environ.pop('XLA_FLAGS')\n"
+            "try:\n    recipes.pin_cpu_isa()\nexcept RuntimeError as e:\n    print('late', e)\n")
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                         timeout=300).stdout.splitlines()
+    assert out[0] == "AVX2 --xla_cpu_max_isa=AVX2" and out[1] == "cpu-AVX2"
+    assert out[2].startswith("late pin_cpu_isa: JAX is already initialised")
+
+
+# ----------------------------------------------------------------------------- behaviour SAC
+
+def test_plateau_criterion_on_constructed_curves():
+    steps = np.arange(1, 11) * 100_000
+    rising = np.linspace(100, 1000, 10)
+    flat = np.r_[np.linspace(100, 1000, 5), np.full(5, 1000.0) + [0, 5, -5, 3, 2]]
+    assert not sac.plateau(steps, rising)["reached"]
+    pl = sac.plateau(steps, flat)
+    # last 3 evals (1003, 1000, 1002.5 -> mean 1001.67) vs the 3 at or before 800k (1000, 1005, 995)
+    assert pl["reached"] and pl["then"] == pytest.approx(1000.0) and pl["now"] == pytest.approx(
+        (995 + 1003 + 1002) / 3)
+    assert not sac.plateau(steps[:4], flat[:4])["reached"]  # too few evaluations
+    # a gain of 50 on a return of 1050 (4.76%): not a plateau at tol 50/1050, one at 0.0477
+    r = np.full(10, 1000.0)
+    r[8:] = 1050.0
+    assert sac.plateau(steps, r, window=2)["gain"] == pytest.approx(50.0)
+    assert not sac.plateau(steps, r, tol=50 / 1050, window=2)["reached"]
+    assert sac.plateau(steps, r, tol=0.0477, window=2)["reached"]
+
+
+def _toy_sac(n_envs=4):
+    cfg = sac.SACConfig(num_envs=n_envs, updates_per_iter=2, batch_size=8, buffer_size=256,
+                        warmup_steps=16, hidden=(8, 8))
+    return cfg, *sac.make_sac(_ToyEnv(20), 11, 3, cfg)
+
+
+def test_sac_full_checkpoint_resume_is_exact_and_light_one_refills(tmp_path):
+    cfg, init, train_chunk, _ = _toy_sac()
+    straight = init(jax.random.PRNGKey(0))
+    for _ in range(4):
+        straight, _ = train_chunk(straight, 5)
+    ts = init(jax.random.PRNGKey(0))
+    for _ in range(2):
+        ts, _ = train_chunk(ts, 5)
+    sac.save_train_state(str(tmp_path / "full"), ts, int(ts.env_steps), with_buffer=True)
+    sac.save_train_state(str(tmp_path / "light"), ts, int(ts.env_steps), with_buffer=False)
+    assert sac.latest_checkpoint(str(tmp_path / "full")) == 40
+    resumed = sac.restore_train_state(str(tmp_path / "full"), init(jax.random.PRNGKey(9)),
+                                      with_buffer=True)
+    for _ in range(2):
+        resumed, _ = train_chunk(resumed, 5)
+    for a, b in zip(jax.tree.leaves(straight), jax.tree.leaves(resumed)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    light = sac.restore_train_state(str(tmp_path / "light"), init(jax.random.PRNGKey(9)),
+                                    with_buffer=False, refill_steps=8)
+    assert int(light.env_steps) == 40 and int(light.learn_from) == 48
+    assert int(light.buffer.size) == 0
+    np.testing.assert_array_equal(np.asarray(light.actor["params"]["Dense_0"]["kernel"]),
+                                  np.asarray(ts.actor["params"]["Dense_0"]["kernel"]))
+    before = [np.asarray(x) for x in jax.tree.leaves(light.critic)]  # train_chunk donates
+    light, _ = train_chunk(light, 1)   # env steps 41..44 < learn_from: collected, no update
+    for a, b in zip(before, jax.tree.leaves(light.critic)):
+        np.testing.assert_array_equal(a, np.asarray(b))
+    assert int(light.buffer.size) == 4
+    light, _ = train_chunk(light, 1)   # reaches 48: it learns again
+    assert any(not np.array_equal(a, np.asarray(b))
+               for a, b in zip(before, jax.tree.leaves(light.critic)))
+
+
+def test_train_resumable_cut_then_resumed_to_done(tmp_path, monkeypatch, toy_physics):
+    from experiments import behaviour
+    cfg = sac.SACConfig(num_envs=4, updates_per_iter=2, batch_size=8, buffer_size=512,
+                        warmup_steps=16, hidden=(8, 8))
+    kw = dict(snapshot_every=40, dense_until=200, eval_every=80, max_steps=400,
+              min_steps=10_000, plateau_frac=0.2, plateau_tol=0.05, chunk_iters=5,
+              eval_episodes=2, ref_episodes=3, episode_length=20, seed=0, refill_steps=8,
+              full_every_s=0.0)
+    run, out = str(tmp_path / "run"), str(tmp_path / "out")
+    assert behaviour.train_resumable(ENV, "gym", run, out, 0.0, cfg, **kw) == "cut"
+    assert sac.latest_checkpoint(os.path.join(run, "full")) == 20
+    assert not os.path.exists(out)
+    status = behaviour.train_resumable(ENV, "gym", run, out, 1e9, cfg, **kw)
+    assert status == "done"
+    beh = datasets.load_behaviour(ENV, out)
+    curve = json.load(open(os.path.join(out, f"{ENV}_curve.json")))
+    assert curve["resumes"][0] == {"env_steps": 20, "kind": "full"} and curve["calls"] == 2
+    assert curve["stopped"] == "max_steps" and curve["env_steps"] == 400
+    # dense snapshots every 40 steps from the warm-up up to 200, plus the final (expert) one
+    assert [r["env_steps"] for r in curve["curve"]] == [20, 60, 100, 140, 180, 400]
+    assert [e["env_steps"] for e in curve["evals"]] == [80, 160, 240, 320, 400]
+    assert beh["snap_steps"][-1] == 400 and beh["num_envs"] == 4
+    assert curve["medium_replay_meets_d4rl_size"] is False
+    with pytest.raises(SystemExit, match="other settings"):
+        behaviour.train_resumable(ENV, "gym", run, out, 0.0, cfg, **dict(kw, seed=1))
+
+
+# ----------------------------------------------------------------------------- Gymnasium
+
+_ROLL = r"""
+import json, sys
+import jax, numpy as np
+import gymnasium as gym
+from qgdp_jax import datasets, gym_mjx
+assert jax.config.jax_enable_x64
+name, T = sys.argv[1], int(sys.argv[2])
+beh = datasets.load_behaviour(name)
+W = {k: np.asarray(v[beh["expert_index"]], np.float64) for k, v in beh["actor"].items()}
+L = len(beh["hidden"])
+def policy(o):   # the snapshot's deterministic action, the same numpy code for both simulators
+    x = o
+    for l in range(L):
+        x = np.maximum(x @ W[f"params/Dense_{l}/kernel"] + W[f"params/Dense_{l}/bias"], 0)
+    out = x @ W[f"params/Dense_{L}/kernel"] + W[f"params/Dense_{L}/bias"]
+    return np.tanh(out[: out.shape[-1] // 2]).astype(np.float32)
+env = gym_mjx.make_gym_env(name, T)
+step = jax.jit(env.step)
+g = gym.make(gym_mjx.gym_id(name), max_episode_steps=T)
+o, _ = g.reset(seed=0)
+u = g.unwrapped
+s = gym_mjx.state_from_qpos_qvel(env, u.data.qpos.copy(), u.data.qvel.copy())
+rg = rm = 0.0
+ends = [None, None]
+err = []
+for t in range(T):
+    if ends[0] is None:
+        o, r, term, trunc, _ = g.step(policy(o))
+        rg += float(r)
+        if term or trunc:
+            ends[0] = [t + 1, bool(term)]
+    if ends[1] is None:
+        s = step(s, policy(np.asarray(s.obs)))
+        rm += float(s.reward)
+        if float(s.done) > 0:
+            ends[1] = [t + 1, bool(s.info["terminal"] > 0)]
+    if ends[0] is None and ends[1] is None:
+        err.append(float(np.abs(np.asarray(s.obs) - o).max()))
+    if ends[0] and ends[1]:
+        break
+print("JSON" + json.dumps(dict(gym=rg, port=rm, ends=ends, obs_err=err)))
+"""
+
+
+@pytest.mark.slow
+def test_policy_returns_in_gymnasium_and_the_port():
+    """A trained snapshot (v1 hopper expert, deterministic; hopper's obs layout is the same in
+    brax and Gymnasium) rolled in ``gymnasium.make("Hopper-v5")`` and in ``gym_mjx`` (float64)
+    from the same start gives the same episode: same length and end, returns within 1e-6."""
+    pytest.importorskip("imageio")
+    flags = "--xla_backend_optimization_level=1 --xla_llvm_disable_expensive_passes=true"
+    env = dict(os.environ, JAX_ENABLE_X64="1", JAX_PLATFORMS="cpu",
+               XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " " + flags).strip())
+    p = subprocess.run([sys.executable, "-c", _ROLL, "hopper", "200"], capture_output=True,
+                       text=True, env=env, timeout=900)
+    lines = [ln for ln in p.stdout.splitlines() if ln.startswith("JSON")]
+    assert p.returncode == 0 and lines, p.stderr[-3000:]
+    r = json.loads(lines[-1][4:])
+    assert r["ends"][0] == r["ends"][1]
+    assert abs(r["gym"] - r["port"]) <= 1e-6 * max(1.0, abs(r["gym"]))
+    assert max(r["obs_err"]) < 1e-6 and r["gym"] > 50.0  # a policy that hops, not a fall
