@@ -52,7 +52,7 @@ D4RL_COUNTS = {
     "random": ("1M", "-"), "medium": ("1M", "-"), "expert": ("1M", "-"),
     "medium-expert": ("2M", "-"),
     "medium-replay": {"halfcheetah": ("202k", "202"), "hopper": ("-", "2041"),
-                      "walker2d": ("-", "1093")},
+                      "walker2d": ("-", "1093"), "ant": ("-", "-")},
 }
 
 
@@ -79,7 +79,7 @@ def report(stats_json: str) -> str:
 
 
 def main(argv=None) -> int:
-    recipes.pin_cpu_isa()  # before anything starts JAX: XLA reads its flags once
+    recipes.pin_cpu_isa(strict=False)  # before anything starts JAX: XLA reads its flags once
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="cmd", required=True)
     b = sub.add_parser("build", help="generate TASK into the cache")
@@ -113,9 +113,24 @@ def main(argv=None) -> int:
     i.add_argument("--minari", help="a local Minari dataset id")
     r = sub.add_parser("report", help="markdown table of an info --json-out file")
     r.add_argument("stats_json")
+    rs = sub.add_parser("record-sha256", help="commit the sha256 of v2 sets (an info "
+                                              "--recipe v2 --json-out file) into the recipe")
+    rs.add_argument("stats_json")
+    rs.add_argument("--recipe-file", default=None, help="default: the package's v2.json")
     a = p.parse_args(argv)
     if a.cmd == "report":
         print(report(a.stats_json))
+        return 0
+    if a.cmd == "record-sha256":
+        try:
+            with open(a.stats_json) as f:
+                rows = json.load(f)
+            table = recipes.record_sha256(rows if isinstance(rows, list) else [rows],
+                                          a.recipe_file)
+        except (OSError, ValueError, KeyError, DataError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        print(f"{sum(len(v) for v in table['sha256'].values())} digests in the recipe")
         return 0
     kw = dict(recipe=a.recipe, transitions=a.transitions, num_envs=a.num_envs)
     if a.recipe == "v2" and a.cmd != "export":

@@ -130,7 +130,7 @@ def test_v2_reduced_build_sizes_episodes_minari_round_trip(tmp_path, assets, toy
 
     # D4RL export of a v2 set reads back equal through the D4RL loader
     out = str(tmp_path / "hopper_medium_replay-v2.hdf5")
-    datasets.export_d4rl(f"{ENV}-medium-replay", out, 0, root, "v2", **KW)
+    datasets.export_d4rl(f"{ENV}-medium-replay", out, 0, root, "v2", assets=assets, **KW)
     raw = d4rl_io.read_d4rl_hdf5(out)
     for k in recipes.CONTENT_KEYS:
         np.testing.assert_array_equal(raw[k], rep[k])
@@ -194,6 +194,27 @@ def test_v1_and_v2_both_build_and_load(tmp_path, assets, toy_physics):
         np.testing.assert_array_equal(back[k], raw[k])
     with pytest.raises(datasets.DataError, match="unknown dataset recipe"):
         datasets.load(f"{ENV}-random", 0, root, recipe="v3")
+
+
+def test_record_sha256_writes_the_recipe_and_refuses_to_change_a_digest(tmp_path, capsys):
+    path = str(tmp_path / "v2.json")
+    with open(recipes.recipe_path("v2")) as f:
+        open(path, "w").write(f.read())
+    row = dict(task="hopper-random", seed=0, recipe="v2", platform="cpu-AVX2",
+               layout="100envs", sha256="ab" * 32)
+    json.dump([row], open(tmp_path / "info.json", "w"))
+    assert cli.main(["record-sha256", str(tmp_path / "info.json"), "--recipe-file", path]) == 0
+    table = json.load(open(path))
+    assert table["sha256"] == {"hopper-random-seed0": {"cpu-AVX2/100envs": "ab" * 32}}
+    assert recipes.committed_sha256(table, "hopper-random", 0, "cpu-AVX2", "100envs") == "ab" * 32
+    assert recipes.check_committed(table, "hopper-random", 0, "cpu-AVX2", "100envs",
+                                   "ab" * 32) == "match"
+    assert recipes.check_committed(table, "hopper-random", 0, "gpu-H100", "1000envs",
+                                   "cd" * 32) == "unrecorded"
+    json.dump([dict(row, sha256="cd" * 32)], open(tmp_path / "info.json", "w"))
+    assert cli.main(["record-sha256", str(tmp_path / "info.json"), "--recipe-file", path]) == 2
+    assert "already commits" in capsys.readouterr().err
+    assert json.load(open(path)) == table
 
 
 def test_content_sha256_and_isa_cap_parsing(monkeypatch):

@@ -454,7 +454,8 @@ def info(task: str, seed: int = 0, root: str | None = None, **kw) -> dict:
     if recipe == "v2":
         env_name, kind = envs.parse_task(task)
         out.update(minari_id=minari_id(task, seed), minari_root=minari_root(root),
-                   platform=prov["platform"], recipe_check=prov["recipe_check"])
+                   platform=prov["platform"], layout=prov["layout"],
+                   recipe_check=prov["recipe_check"])
         if kind == "medium-replay":
             want = recipes.load_recipe("v2")["envs"][env_name]["medium_replay_min"]
             out.update(d4rl_size_min=want, meets_d4rl_size=out["transitions"] >= want)
@@ -594,7 +595,8 @@ def _provenance_v2(task, seed, root) -> dict:
     side = _sidecar_v2(task, seed, root)
     return {"sha256": side["content_sha256"], "recipe": dict(side["recipe"]),
             "built_on": side.get("built_on"), "build_seconds": side.get("seconds"),
-            "platform": side.get("platform"), "recipe_check": side.get("recipe_check")}
+            "platform": side.get("platform"), "layout": side.get("layout"),
+            "recipe_check": side.get("recipe_check")}
 
 
 def export_d4rl(task: str, out_path: str, seed: int = 0, root: str | None = None,

@@ -76,15 +76,18 @@ def isa_cap(flags: str | None = None) -> str | None:
     return cap
 
 
-def pin_cpu_isa(isa: str = CPU_ISA) -> str:
+def pin_cpu_isa(isa: str = CPU_ISA, strict: bool = True) -> str | None:
     """Add ``--xla_cpu_max_isa=ISA`` to ``XLA_FLAGS`` unless a cap is already set (an explicit
-    one wins); returns the cap in force. Raises if JAX's backends already exist, since XLA
-    reads its flags once, when the first client is created."""
+    one wins); returns the cap in force. If JAX's backends already exist (XLA reads its flags
+    once, when the first client is created) it raises, or with ``strict=False`` leaves
+    ``XLA_FLAGS`` alone and returns None (builds then report platform ``cpu-native``)."""
     have = isa_cap()
     if have is not None:
         return have
     from jax._src import xla_bridge
     if xla_bridge.backends_are_initialized():
+        if not strict:
+            return None
         raise RuntimeError(f"pin_cpu_isa: JAX is already initialised; set "
                            f"XLA_FLAGS={_ISA_FLAG}={isa} before the first JAX computation")
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" {_ISA_FLAG}={isa}").strip()
@@ -135,3 +138,27 @@ def check_committed(table: dict, task: str, seed: int, platform: str, layout: st
         f"{task} (seed {seed}, {platform}, {layout}) does not reproduce the committed recipe: "
         f"sha256 {digest[:16]}... != {want[:16]}... in {os.path.basename(recipe_path('v2'))}; "
         f"nothing was written (pass --accept-sha256-mismatch to keep it)")
+
+
+def record_sha256(rows: list, path: str | None = None) -> dict:
+    """Write the content sha256 of built v2 sets (``datasets info --recipe v2`` rows: task,
+    seed, platform, layout, sha256) into the recipe file (default: the package's v2.json);
+    an entry that is already there with another digest is an error, not overwritten."""
+    path = path or recipe_path("v2")
+    with open(path) as f:
+        table = json.load(f)
+    shas = table.setdefault("sha256", {})
+    for r in rows:
+        if r.get("recipe") != "v2":
+            raise DataError(f"{r.get('task')}: not a v2 row (recipe {r.get('recipe')!r})")
+        slot = shas.setdefault(f"{r['task']}-seed{r['seed']}", {})
+        k = f"{r['platform']}/{r['layout']}"
+        if slot.get(k, r["sha256"]) != r["sha256"]:
+            raise RecipeMismatchError(f"{r['task']} seed {r['seed']} {k}: the recipe already "
+                                      f"commits {slot[k][:16]}..., this build gave "
+                                      f"{r['sha256'][:16]}...")
+        slot[k] = r["sha256"]
+    from qgdp_jax.files import atomic_open
+    with atomic_open(path) as f:
+        f.write(json.dumps(table, indent=1) + "\n")
+    return table

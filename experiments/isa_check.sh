@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# Same bytes on every CPU: build one small dataset under several XLA CPU instruction-set caps
+# and print the sha256 of each (v1: the hdf5 file; v2: the content digest).
+#
+#   bash experiments/isa_check.sh [TASK] [RECIPE] [CAPS...]
+#   e.g. bash experiments/isa_check.sh hopper-random v1 native AVX2 AVX SSE4_2
+#
+# "native" is XLA's default (the host's full instruction set). On a machine with AVX2 the
+# AVX2 row is the one every machine must reproduce (the datasets CLI caps XLA to AVX2); the
+# rows below it show that the cap is in force (other caps, other bytes). Run it on a second
+# machine and compare its AVX2 row with docs/datasets_v2.md.
+set -eu
+task=${1:-hopper-random}; recipe=${2:-v1}; shift $(( $# < 2 ? $# : 2 ))
+caps=${*:-native AVX2 AVX}
+tmp=$(mktemp -d)
+grep -m1 "model name" /proc/cpuinfo || true
+echo "avx512f: $(grep -c avx512f /proc/cpuinfo || true) cores, avx2: $(grep -c avx2 /proc/cpuinfo || true) cores"
+for cap in $caps; do
+  flags=""
+  [ "$cap" = native ] || flags="--xla_cpu_max_isa=$cap"
+  XLA_FLAGS="$flags" JAX_PLATFORMS=cpu python -c "
+import sys
+from qgdp_jax import datasets, recipes
+task, recipe, root = sys.argv[1], sys.argv[2], sys.argv[3]
+datasets.build(task, 0, root, transitions=2000, num_envs=4, recipe=recipe)
+prov = datasets.provenance(task, 0, root, recipe)
+print(f'{sys.argv[4]:>7} {recipes.platform_key():>12} {prov[\"sha256\"]}')
+" "$task" "$recipe" "$tmp/$cap" "$cap" 2>/dev/null
+done
+rm -rf "$tmp"
