@@ -334,50 +334,6 @@ def test_train_resumable_cut_then_resumed_to_done(tmp_path, monkeypatch, toy_phy
 
 # ----------------------------------------------------------------------------- Gymnasium
 
-_ROLL = r"""
-import json, sys
-import jax, numpy as np
-import gymnasium as gym
-from qgdp_jax import datasets, gym_mjx
-assert jax.config.jax_enable_x64
-name, T = sys.argv[1], int(sys.argv[2])
-beh = datasets.load_behaviour(name)
-W = {k: np.asarray(v[beh["expert_index"]], np.float64) for k, v in beh["actor"].items()}
-L = len(beh["hidden"])
-def policy(o):   # the snapshot's deterministic action, the same numpy code for both simulators
-    x = o
-    for l in range(L):
-        x = np.maximum(x @ W[f"params/Dense_{l}/kernel"] + W[f"params/Dense_{l}/bias"], 0)
-    out = x @ W[f"params/Dense_{L}/kernel"] + W[f"params/Dense_{L}/bias"]
-    return np.tanh(out[: out.shape[-1] // 2]).astype(np.float32)
-env = gym_mjx.make_gym_env(name, T)
-step = jax.jit(env.step)
-g = gym.make(gym_mjx.gym_id(name), max_episode_steps=T)
-o, _ = g.reset(seed=0)
-u = g.unwrapped
-s = gym_mjx.state_from_qpos_qvel(env, u.data.qpos.copy(), u.data.qvel.copy())
-rg = rm = 0.0
-ends = [None, None]
-err = []
-for t in range(T):
-    if ends[0] is None:
-        o, r, term, trunc, _ = g.step(policy(o))
-        rg += float(r)
-        if term or trunc:
-            ends[0] = [t + 1, bool(term)]
-    if ends[1] is None:
-        s = step(s, policy(np.asarray(s.obs)))
-        rm += float(s.reward)
-        if float(s.done) > 0:
-            ends[1] = [t + 1, bool(s.info["terminal"] > 0)]
-    if ends[0] is None and ends[1] is None:
-        err.append(float(np.abs(np.asarray(s.obs) - o).max()))
-    if ends[0] and ends[1]:
-        break
-print("JSON" + json.dumps(dict(gym=rg, port=rm, ends=ends, obs_err=err)))
-"""
-
-
 @pytest.mark.slow
 def test_policy_returns_in_gymnasium_and_the_port():
     """A trained snapshot (v1 hopper expert, deterministic; hopper's obs layout is the same in
@@ -387,11 +343,12 @@ def test_policy_returns_in_gymnasium_and_the_port():
     flags = "--xla_backend_optimization_level=1 --xla_llvm_disable_expensive_passes=true"
     env = dict(os.environ, JAX_ENABLE_X64="1", JAX_PLATFORMS="cpu",
                XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " " + flags).strip())
-    p = subprocess.run([sys.executable, "-c", _ROLL, "hopper", "200"], capture_output=True,
-                       text=True, env=env, timeout=900)
-    lines = [ln for ln in p.stdout.splitlines() if ln.startswith("JSON")]
+    p = subprocess.run([sys.executable, "-m", "experiments.gym_check", "hopper", "--steps",
+                        "200"], capture_output=True, text=True, env=env, timeout=900,
+                       cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    lines = [ln for ln in p.stdout.splitlines() if ln.startswith("{")]
     assert p.returncode == 0 and lines, p.stderr[-3000:]
-    r = json.loads(lines[-1][4:])
-    assert r["ends"][0] == r["ends"][1]
-    assert abs(r["gym"] - r["port"]) <= 1e-6 * max(1.0, abs(r["gym"]))
-    assert max(r["obs_err"]) < 1e-6 and r["gym"] > 50.0  # a policy that hops, not a fall
+    r = json.loads(lines[-1])
+    assert r["x64"] and r["ends"][0] == r["ends"][1] == [200, False]
+    assert abs(r["gymnasium_return"] - r["port_return"]) <= 1e-6 * abs(r["gymnasium_return"])
+    assert r["max_obs_err"] < 1e-6 and r["gymnasium_return"] > 200.0  # it hops, not a fall
