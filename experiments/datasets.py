@@ -113,6 +113,11 @@ def main(argv=None) -> int:
     i.add_argument("--minari", help="a local Minari dataset id")
     r = sub.add_parser("report", help="markdown table of an info --json-out file")
     r.add_argument("stats_json")
+    rc = sub.add_parser("replay-check", help="v2 medium-replay: regenerated episode returns per "
+                                             "snapshot interval against the training curve")
+    rc.add_argument("task")
+    rc.add_argument("--seed", type=int, default=0)
+    rc.add_argument("--data-dir", default=None)
     rs = sub.add_parser("record-sha256", help="commit the sha256 of v2 sets (an info "
                                               "--recipe v2 --json-out file) into the recipe")
     rs.add_argument("stats_json")
@@ -120,6 +125,13 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     if a.cmd == "report":
         print(report(a.stats_json))
+        return 0
+    if a.cmd == "replay-check":
+        try:
+            print(json.dumps(datasets.replay_vs_curve(a.task, a.seed, a.data_dir), indent=1))
+        except (OSError, d4rl_io.DatasetNotFoundError, DataError, envs.EnvError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
         return 0
     if a.cmd == "record-sha256":
         try:

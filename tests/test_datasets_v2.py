@@ -95,6 +95,17 @@ def test_v2_reduced_build_sizes_episodes_minari_round_trip(tmp_path, assets, toy
     for a, b in eps:
         assert rep["terminals"][b - 1] or (b - a == KW["episode_length"]
                                            and rep["timeouts"][b - 1])
+    side = datasets._sidecar_v2(f"{ENV}-medium-replay", 0, root)
+    assert len(side["stream_rows"]) == 2 and sum(side["stream_rows"]) == len(rep["rewards"])
+    # regenerated returns per snapshot interval beside the training curve's
+    curve = str(tmp_path / "curve.json")
+    json.dump({"curve": [{"train_return": float(i), "train_episodes": i} for i in range(3)]},
+              open(curve, "w"))
+    rows = datasets.replay_vs_curve(f"{ENV}-medium-replay", 0, root, curve, assets)
+    assert [(r["from_env_step"], r["to_env_step"], r["policy"]) for r in rows] == [
+        (0, 200, "uniform"), (200, 400, "snapshot 0"), (400, 600, "snapshot 1")]
+    assert sum(r["replay_episodes"] for r in rows) == len(eps)
+    assert [r["train_return"] for r in rows] == [0.0, 1.0, 2.0]
     me = datasets.load_arrays(f"{ENV}-medium-expert", 0, root, **kw)
     med = datasets.load_arrays(f"{ENV}-medium", 0, root, **kw)
     assert len(me["rewards"]) == 400

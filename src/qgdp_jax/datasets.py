@@ -234,7 +234,9 @@ def rollout_segments(env_name: str, segments, num_envs: int, key, hidden=(256, 2
         ends = (out["terminals"] | out["timeouts"]).reshape(num_envs, t)
         stop = np.where(ends.any(1), t - np.argmax(ends[:, ::-1], 1), 0)  # rows kept per stream
         keep = (np.arange(t)[None, :] < stop[:, None]).reshape(-1)
-        return {k: v[keep] for k, v in out.items()}
+        out = {k: v[keep] for k, v in out.items()}
+        out["stream_rows"] = stop.astype(np.int64)  # not a D4RL key: the caller pops it
+        return out
     last = np.arange(num_envs) * t + t - 1
     out["timeouts"][last] = ~out["terminals"][last]
     return out
@@ -514,6 +516,7 @@ def _build_v2(task, seed, root, *, force, transitions, num_envs, episode_length,
 
         arrays = rollout_segments(env_name, segments, n, key, hidden, episode_length, progress,
                                   physics="gym", complete_only=kind == "medium-replay")
+    stream_rows = arrays.pop("stream_rows", None)
     digest = recipes.content_sha256(arrays)
     platform = recipes.platform_key()
     check = recipes.check_committed(table, task, seed, platform, _v2_layout(n), digest,
@@ -539,6 +542,7 @@ def _build_v2(task, seed, root, *, force, transitions, num_envs, episode_length,
                             transitions_requested=transitions),
                 content_sha256=digest, platform=platform, layout=_v2_layout(n),
                 recipe_check=check, transitions=int(len(arrays["rewards"])),
+                stream_rows=None if stream_rows is None else [int(x) for x in stream_rows],
                 built_on=str(jax.devices()[0]), seconds=round(time.time() - t0, 2))
     with atomic_open(os.path.join(folder, _V2_SIDECAR)) as f:
         json.dump(side, f, indent=1)
@@ -622,3 +626,48 @@ def export_minari(task: str, seed: int = 0, root: str | None = None, **kw) -> st
     sid = f"mjx-v1/{env_name}/{kind}{'' if seed == 0 else f'-seed{seed}'}-v1"
     return minari_io.write_minari(sid, raw, minari_root(root),
                                   description=f"{task} (recipe v1, brax MJX physics), seed {seed}")
+
+
+def replay_vs_curve(task: str, seed: int = 0, root: str | None = None,
+                    curve_path: str | None = None, assets: str | None = None) -> list[dict]:
+    """How close a v2 medium-replay regeneration is to the training run it stands in for:
+    per snapshot interval i (policy snapshot i between ``snap_steps[i]`` and ``[i+1]``, and
+    the uniform warm-up before ``snap_steps[0]``), the mean return of the regenerated episodes
+    that end in it against the training curve's mean return of the episodes that finished in
+    it (``curve[i+1]['train_return']``). Episode end steps are per-stream step x num_envs,
+    the streams running in lockstep as in training."""
+    env_name, kind = envs.parse_task(task)
+    if kind != "medium-replay":
+        raise DataError(f"replay_vs_curve needs a medium-replay task, not {task!r}")
+    side = _sidecar_v2(task, seed, root)
+    raw = load_arrays(task, seed, root, recipe="v2", build_missing=False, assets=assets,
+                      episode_length=side["recipe"]["episode_length"])
+    beh = load_behaviour(env_name, assets, "v2")
+    cpath = curve_path or artefact_path(env_name, assets, "v2").replace("_policies.npz",
+                                                                         "_curve.json")
+    with open(cpath) as f:
+        curve = json.load(f)["curve"]
+    n = side["recipe"]["num_envs"]
+    rows, start = side["stream_rows"], 0
+    end_steps, rets = [], []
+    for r in rows:   # each stream: a prefix of complete episodes
+        sl = slice(start, start + r)
+        term, tout = raw["terminals"][sl], raw["timeouts"][sl]
+        ends = np.flatnonzero(term | tout)
+        ret = episode_returns(raw["rewards"][sl], term | tout)
+        end_steps += list((ends + 1) * n)
+        rets += list(ret)
+        start += r
+    end_steps, rets = np.asarray(end_steps), np.asarray(rets)
+    edges = [0] + [int(x) for x in beh["snap_steps"][: beh["medium_index"] + 1]]
+    out = []
+    for i in range(len(edges) - 1):
+        m = (end_steps > edges[i]) & (end_steps <= edges[i + 1])
+        c = curve[i] if i < len(curve) else {}
+        out.append(dict(from_env_step=edges[i], to_env_step=edges[i + 1],
+                        policy="uniform" if i == 0 else f"snapshot {i - 1}",
+                        replay_episodes=int(m.sum()),
+                        replay_return=float(rets[m].mean()) if m.any() else None,
+                        train_episodes=c.get("train_episodes"),
+                        train_return=c.get("train_return")))
+    return out
