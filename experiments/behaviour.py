@@ -289,6 +289,9 @@ def train_resumable(env_name: str, physics: str, run_dir: str, out: str, wall_se
                              f"({sorted(k for k in want if want[k] != have[k])}); "
                              f"use another --run-dir")
         run = prev
+        if run.get("done") and os.path.exists(os.path.join(out, f"{env_name}_policies.npz")):
+            _log(f"[{env_name}] {run_dir} is finished; artefacts in {out}")
+            return "done"
         z = np.load(os.path.join(run_dir, f"{env_name}_policies.npz"))
         n = len(z["snap_steps"])
         snaps = [{k[6:]: z[k][i] for k in z.files if k.startswith("actor/")} for i in range(n)]
@@ -380,7 +383,7 @@ def train_resumable(env_name: str, physics: str, run_dir: str, out: str, wall_se
                                  train_return=ret_sum / max(ret_cnt, 1),
                                  train_episodes=int(ret_cnt)))
     save(False)
-    result = {k: v for k, v in run.items() if k not in ("partial", "curve")}
+    result = {k: v for k, v in run.items() if k not in ("partial", "curve", "done")}
     result.update(device=_device(), env_steps=step, stopped="plateau" if step < max_steps
                   else "max_steps", train_wall_s=run["train_wall_s"])
     res = _score_and_save(env_name, out, env, actor, None, snaps, snap_steps, run["curve"], cfg,
@@ -394,6 +397,8 @@ def train_resumable(env_name: str, physics: str, run_dir: str, out: str, wall_se
             _log(f"[{env_name}] warning: medium point at {res['medium_env_steps']} env steps "
                  f"(D4RL size {want}, dense snapshots up to {dense_until})")
         write_json(os.path.join(out, f"{env_name}_curve.json"), res, indent=1)
+    run["done"] = True
+    write_json(cpath, run, indent=1)
     return status
 
 

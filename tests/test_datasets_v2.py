@@ -339,6 +339,9 @@ def test_train_resumable_cut_then_resumed_to_done(tmp_path, monkeypatch, toy_phy
     assert [e["env_steps"] for e in curve["evals"]] == [80, 160, 240, 320, 400]
     assert beh["snap_steps"][-1] == 400 and beh["num_envs"] == 4
     assert curve["medium_replay_meets_d4rl_size"] is False
+    mtime = os.path.getmtime(os.path.join(out, f"{ENV}_policies.npz"))
+    assert behaviour.train_resumable(ENV, "gym", run, out, 1e9, cfg, **kw) == "done"
+    assert os.path.getmtime(os.path.join(out, f"{ENV}_policies.npz")) == mtime  # not retrained
     with pytest.raises(SystemExit, match="other settings"):
         behaviour.train_resumable(ENV, "gym", run, out, 0.0, cfg, **dict(kw, seed=1))
 
