@@ -359,7 +359,8 @@ def train_resumable(env_name: str, physics: str, run_dir: str, out: str, wall_se
                              [e["eval_return"] for e in run["evals"]], plateau_frac, plateau_tol)
             run["plateau"] = pl
             _log(f"[{env_name}] step {step} eval {r.mean():.1f} ± {r.std():.1f} "
-                 f"plateau gain {pl.get('gain', float('nan')):.1f} ({'yes' if pl['reached'] else 'no'})")
+                 f"plateau gain {pl.get('gain', float('nan')):.1f} "
+                 f"({'yes' if pl['reached'] else 'no'})")
             finished |= pl["reached"] and step >= min_steps
         if finished:
             status = "done"
@@ -481,7 +482,8 @@ def main(argv=None):
                         hidden=tuple(a.hidden))
     if a.run_dir:
         status = train_resumable(
-            a.env, a.physics, a.run_dir, a.out, a.wall_seconds, cfg, snapshot_every=a.snapshot_every,
+            a.env, a.physics, a.run_dir, a.out, a.wall_seconds, cfg,
+            snapshot_every=a.snapshot_every,
             dense_until=a.dense_until, eval_every=a.eval_every, max_steps=a.max_steps,
             min_steps=a.min_steps, plateau_frac=a.plateau_frac, plateau_tol=a.plateau_tol,
             chunk_iters=a.chunk_iters, eval_episodes=a.eval_episodes,

@@ -14,7 +14,6 @@ import sys
 import time
 
 import jax
-import jax.numpy as jnp
 
 from experiments.common import write_json
 from qgdp_jax import datasets, envs
