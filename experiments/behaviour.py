@@ -251,6 +251,10 @@ def plot_curves(assets: str = "src/qgdp_jax/assets/behaviour",
 
 # ----------------------------------------------------------------------------- resumable (v2)
 
+class RunSettingsError(ValueError):
+    """A --run-dir holds a run made with other settings."""
+
+
 _CFG_KEYS = ("physics", "seed", "episode_length", "chunk_iters", "snapshot_every", "dense_until",
              "eval_every")
 
@@ -285,9 +289,9 @@ def train_resumable(env_name: str, physics: str, run_dir: str, out: str, wall_se
         want = {k: run[k] for k in _CFG_KEYS} | {"config": json.loads(json.dumps(run["config"]))}
         have = {k: prev.get(k) for k in _CFG_KEYS} | {"config": prev.get("config")}
         if want != have:
-            raise SystemExit(f"error: {run_dir} holds a run with other settings "
-                             f"({sorted(k for k in want if want[k] != have[k])}); "
-                             f"use another --run-dir")
+            raise RunSettingsError(f"{run_dir} holds a run with other settings "
+                                   f"({sorted(k for k in want if want[k] != have[k])}); "
+                                   f"use another --run-dir")
         run = prev
         if run.get("done") and os.path.exists(os.path.join(out, f"{env_name}_policies.npz")):
             _log(f"[{env_name}] {run_dir} is finished; artefacts in {out}")
@@ -481,7 +485,20 @@ def main(argv=None):
                         warmup_steps=a.warmup_steps, discount=a.discount, lr=a.lr,
                         hidden=tuple(a.hidden))
     if a.run_dir:
-        status = train_resumable(
+        try:
+            status = _run_resumable(a, cfg)
+        except RunSettingsError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        return 0 if status == "done" else 3
+    if a.physics != "brax":
+        p.error("--physics gym needs --run-dir (the resumable trainer)")
+    train(a.env, a.out, a.wall_seconds, a.snapshot_every, a.max_steps, cfg, a.chunk_iters,
+          a.eval_episodes, a.ref_episodes, a.episode_length, a.seed)
+
+
+def _run_resumable(a, cfg):
+    return train_resumable(
             a.env, a.physics, a.run_dir, a.out, a.wall_seconds, cfg,
             snapshot_every=a.snapshot_every,
             dense_until=a.dense_until, eval_every=a.eval_every, max_steps=a.max_steps,
@@ -489,11 +506,6 @@ def main(argv=None):
             chunk_iters=a.chunk_iters, eval_episodes=a.eval_episodes,
             ref_episodes=a.ref_episodes, episode_length=a.episode_length, seed=a.seed,
             refill_steps=a.refill_steps, full_every_s=a.full_checkpoint_every)
-        return 0 if status == "done" else 3
-    if a.physics != "brax":
-        p.error("--physics gym needs --run-dir (the resumable trainer)")
-    train(a.env, a.out, a.wall_seconds, a.snapshot_every, a.max_steps, cfg, a.chunk_iters,
-          a.eval_episodes, a.ref_episodes, a.episode_length, a.seed)
 
 
 if __name__ == "__main__":

@@ -342,7 +342,7 @@ def test_train_resumable_cut_then_resumed_to_done(tmp_path, monkeypatch, toy_phy
     mtime = os.path.getmtime(os.path.join(out, f"{ENV}_policies.npz"))
     assert behaviour.train_resumable(ENV, "gym", run, out, 1e9, cfg, **kw) == "done"
     assert os.path.getmtime(os.path.join(out, f"{ENV}_policies.npz")) == mtime  # not retrained
-    with pytest.raises(SystemExit, match="other settings"):
+    with pytest.raises(behaviour.RunSettingsError, match="other settings"):
         behaviour.train_resumable(ENV, "gym", run, out, 0.0, cfg, **dict(kw, seed=1))
 
 

@@ -101,15 +101,22 @@ def write_minari(dataset_id: str, arrays: dict, root: str, *, env_id: str | None
               code_permalink=code_permalink, requirements=requirements,
               observation_space=gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32),
               action_space=gym.spaces.Box(-1.0, 1.0, (act_dim,), np.float32))
+    # The env spec and reference scores are added to the metadata afterwards: passing the
+    # spec to create_dataset_from_buffers would gym.make the env, which imports Gymnasium's
+    # renderer (glfw, imageio), absent on headless GPU machines.
+    extra = {}
     if env_id is not None:
         spec = dataclasses.replace(gym.spec(env_id), max_episode_steps=max_episode_steps)
-        kw.update(env=spec, eval_env=spec)
+        extra.update(env_spec=spec.to_json(), eval_env_spec=spec.to_json())
         if ref_min_score is not None and ref_max_score is not None:
-            kw.update(ref_min_score=float(ref_min_score), ref_max_score=float(ref_max_score))
+            extra.update(ref_min_score=float(ref_min_score), ref_max_score=float(ref_max_score))
     try:
         with _minari_root(stage), warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)   # env_spec/eval_env None notices
-            minari.create_dataset_from_buffers(dataset_id, list(episode_buffers(arrays)), **kw)
+            ds = minari.create_dataset_from_buffers(dataset_id, list(episode_buffers(arrays)),
+                                                    **kw)
+            if extra:
+                ds.storage.update_metadata(extra)
         if os.path.exists(final):
             old = final + ".old"
             shutil.rmtree(old, ignore_errors=True)
