@@ -22,8 +22,8 @@ settings it also runs on CPU (tests/smoke).
 
 from __future__ import annotations
 
-import argparse
 import json
+import math
 import os
 import sys
 import time
@@ -32,7 +32,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.common import atomic_open, write_json
+from experiments.common import (ArgumentParser, UserError, at_least, atomic_open, cli_main,
+                                exit_status, finite_positive, input_file, output_dir, read_json,
+                                write_json)
 from qgdp_jax import datasets, envs, sac
 
 
@@ -169,12 +171,15 @@ def finalize(env_name: str, out: str, eval_episodes: int, ref_episodes: int,
              episode_length: int, seed: int) -> dict:
     """Complete an artefact whose run was cut before scoring (a partial save): score every
     snapshot, measure random/expert returns, choose medium and prune, as a full run does."""
-    path = os.path.join(out, f"{env_name}_policies.npz")
-    z = dict(np.load(path))
-    with open(os.path.join(out, f"{env_name}_curve.json")) as f:
-        result = json.load(f)
-    if not result.get("partial"):
-        raise SystemExit(f"{path} is already complete (not a partial save)")
+    path = input_file(os.path.join(out, f"{env_name}_policies.npz"), "--finalize --out")
+    result = read_json(os.path.join(out, f"{env_name}_curve.json"), "--finalize --out")
+    if not (isinstance(result, dict) and result.get("partial")):
+        raise UserError(f"--finalize: {path} is already complete (not a partial save); "
+                        "--finalize completes a cut run's partial save")
+    try:
+        z = dict(np.load(path))
+    except (OSError, ValueError) as e:
+        raise UserError(f"--finalize: {path} is not a readable .npz ({e})") from None
     env = envs.make_env(env_name, episode_length)
     spec = envs.env_spec(env_name)
     cfg = sac.SACConfig(**{k: tuple(v) if isinstance(v, list) else v
@@ -251,12 +256,39 @@ def plot_curves(assets: str = "src/qgdp_jax/assets/behaviour",
 
 # ----------------------------------------------------------------------------- resumable (v2)
 
-class RunSettingsError(ValueError):
-    """A --run-dir holds a run made with other settings."""
+class RunSettingsError(UserError):
+    """A --run-dir holds a run made with other settings (bad input: exit 2)."""
 
 
 _CFG_KEYS = ("physics", "seed", "episode_length", "chunk_iters", "snapshot_every", "dense_until",
              "eval_every")
+
+
+def run_settings(physics: str, cfg: sac.SACConfig, *, seed: int, episode_length: int,
+                 chunk_iters: int, snapshot_every: int, dense_until: int,
+                 eval_every: int) -> dict:
+    """The settings a resumable run is continued only with (``_CFG_KEYS`` and the SAC config)."""
+    return dict(physics=physics, seed=seed, episode_length=episode_length,
+                chunk_iters=chunk_iters, snapshot_every=snapshot_every, dense_until=dense_until,
+                eval_every=eval_every, config=json.loads(json.dumps(cfg._asdict())))
+
+
+def check_run_dir(run_dir: str, env_name: str, want: dict) -> dict | None:
+    """The run recorded in ``run_dir`` (None if it holds none yet), checked against ``want``
+    (``run_settings``) before anything is built or written: RunSettingsError if it was made
+    with other settings, UserError if its record is not a JSON object."""
+    cpath = os.path.join(run_dir, f"{env_name}_curve.json")
+    if not os.path.exists(cpath):
+        return None
+    prev = read_json(cpath, "--run-dir")
+    if not isinstance(prev, dict):
+        raise UserError(f"--run-dir {cpath}: not a run record (a JSON object)")
+    have = {k: prev.get(k) for k in _CFG_KEYS} | {"config": prev.get("config")}
+    if want != have:
+        raise RunSettingsError(f"{run_dir} holds a run with other settings "
+                               f"({sorted(k for k in want if want[k] != have[k])}); "
+                               f"use another --run-dir")
+    return prev
 
 
 def train_resumable(env_name: str, physics: str, run_dir: str, out: str, wall_seconds: float,
@@ -283,15 +315,10 @@ def train_resumable(env_name: str, physics: str, run_dir: str, out: str, wall_se
     snaps, snap_steps = [], []
     full_dir, light_dir = os.path.join(run_dir, "full"), os.path.join(run_dir, "light")
     cpath = os.path.join(run_dir, f"{env_name}_curve.json")
-    if os.path.exists(cpath):
-        with open(cpath) as f:
-            prev = json.load(f)
-        want = {k: run[k] for k in _CFG_KEYS} | {"config": json.loads(json.dumps(run["config"]))}
-        have = {k: prev.get(k) for k in _CFG_KEYS} | {"config": prev.get("config")}
-        if want != have:
-            raise RunSettingsError(f"{run_dir} holds a run with other settings "
-                                   f"({sorted(k for k in want if want[k] != have[k])}); "
-                                   f"use another --run-dir")
+    prev = check_run_dir(run_dir, env_name, run_settings(
+        physics, cfg, seed=seed, episode_length=episode_length, chunk_iters=chunk_iters,
+        snapshot_every=snapshot_every, dense_until=dense_until, eval_every=eval_every))
+    if prev is not None:
         run = prev
         if run.get("done") and os.path.exists(os.path.join(out, f"{env_name}_policies.npz")):
             _log(f"[{env_name}] {run_dir} is finished; artefacts in {out}")
@@ -428,17 +455,24 @@ def random_returns(env, action_dim, num_episodes, episode_length, key):
     return run(key)
 
 
+@cli_main
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["plot"]:  # python -m experiments.behaviour plot
         print(plot_curves())
-        return
+        return 0
     if argv[:1] == ["references"]:  # python -m experiments.behaviour references [ASSETS [v2]]
+        assets = argv[1] if len(argv) > 1 else "src/qgdp_jax/assets"
         rec = argv[2] if len(argv) > 2 else "v1"
-        print(json.dumps(write_references(*argv[1:3])["mjx_v2" if rec == "v2" else "mjx"],
+        if rec not in ("v1", "v2") or len(argv) > 3:
+            raise UserError(f"references [ASSETS [v1|v2]]: the recipe is v1 or v2, got "
+                            f"{' '.join(argv[2:])!r}")
+        input_file(os.path.join(assets, "reference_scores.json"), "references ASSETS")
+        output_dir(assets, "references ASSETS")
+        print(json.dumps(write_references(assets, rec)["mjx_v2" if rec == "v2" else "mjx"],
                          indent=1))
-        return
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+        return 0
+    p = ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("env", choices=envs.ENVS)
     p.add_argument("--out", required=True)
     p.add_argument("--wall-seconds", type=float, default=180)
@@ -477,24 +511,45 @@ def main(argv=None):
     p.add_argument("--full-checkpoint-every", type=float, default=240.0,
                    help="seconds between checkpoints that include the replay buffer")
     a = p.parse_args(argv)
+    for flag in ("max_steps", "snapshot_every", "num_envs", "updates_per_iter", "batch_size",
+                 "buffer_size", "chunk_iters", "eval_episodes", "ref_episodes", "episode_length"):
+        at_least(getattr(a, flag), 1, "--" + flag.replace("_", "-"))
+    at_least(a.warmup_steps, 0, "--warmup-steps")
+    at_least(a.seed, 0, "--seed")
+    at_least(min(a.hidden), 1, "--hidden")
+    for flag in ("wall_seconds", "lr"):
+        finite_positive(getattr(a, flag), "--" + flag.replace("_", "-"))
+    if not 0.0 <= a.discount <= 1.0:
+        raise UserError(f"--discount must lie in [0, 1], got {a.discount}")
+    for flag in ("dense_until", "eval_every"):
+        at_least(getattr(a, flag), 1, "--" + flag.replace("_", "-"))
+    for flag in ("min_steps", "refill_steps"):
+        at_least(getattr(a, flag), 0, "--" + flag.replace("_", "-"))
+    finite_positive(a.full_checkpoint_every, "--full-checkpoint-every")
+    if not 0.0 < a.plateau_frac <= 1.0:
+        raise UserError(f"--plateau-frac must lie in (0, 1], got {a.plateau_frac}")
+    if not (math.isfinite(a.plateau_tol) and a.plateau_tol >= 0):
+        raise UserError(f"--plateau-tol must be a finite number >= 0, got {a.plateau_tol}")
+    if a.physics != "brax" and not a.run_dir and not a.finalize:
+        raise UserError("--physics gym needs --run-dir (the resumable trainer)")
+    output_dir(a.out, "--out")
     if a.finalize:
         finalize(a.env, a.out, a.eval_episodes, a.ref_episodes, a.episode_length, a.seed)
-        return
+        return 0
     cfg = sac.SACConfig(num_envs=a.num_envs, updates_per_iter=a.updates_per_iter,
                         batch_size=a.batch_size, buffer_size=a.buffer_size,
                         warmup_steps=a.warmup_steps, discount=a.discount, lr=a.lr,
                         hidden=tuple(a.hidden))
     if a.run_dir:
-        try:
-            status = _run_resumable(a, cfg)
-        except RunSettingsError as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 2
-        return 0 if status == "done" else 3
-    if a.physics != "brax":
-        p.error("--physics gym needs --run-dir (the resumable trainer)")
+        output_dir(a.run_dir, "--run-dir")
+        check_run_dir(a.run_dir, a.env, run_settings(
+            a.physics, cfg, seed=a.seed, episode_length=a.episode_length,
+            chunk_iters=a.chunk_iters, snapshot_every=a.snapshot_every,
+            dense_until=a.dense_until, eval_every=a.eval_every))
+        return 0 if _run_resumable(a, cfg) == "done" else 3
     train(a.env, a.out, a.wall_seconds, a.snapshot_every, a.max_steps, cfg, a.chunk_iters,
           a.eval_episodes, a.ref_episodes, a.episode_length, a.seed)
+    return 0
 
 
 def _run_resumable(a, cfg):
@@ -509,4 +564,4 @@ def _run_resumable(a, cfg):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(exit_status(main()))

@@ -8,14 +8,14 @@ envs (finished envs are not reset, which does not change the cost of a step).
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
 
 import jax
 
-from experiments.common import write_json
+from experiments.common import (ArgumentParser, at_least, cli_main, exit_status, output_file,
+                                write_json)
 from qgdp_jax import datasets, envs
 
 
@@ -48,8 +48,9 @@ def steps_per_second(env_name: str, physics: str, batch: int, steps: int, repeat
                 env_steps_per_s=round(batch * steps / best, 1))
 
 
+@cli_main
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--envs", nargs="+", default=["hopper", "walker2d", "halfcheetah", "ant"],
                    choices=envs.ENVS)
     p.add_argument("--physics", nargs="+", default=["brax", "gym"], choices=("brax", "gym"))
@@ -57,6 +58,10 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=200)
     p.add_argument("--json-out")
     a = p.parse_args(argv)
+    at_least(min(a.batch), 1, "--batch")
+    at_least(a.steps, 1, "--steps")
+    if a.json_out:
+        output_file(a.json_out, "--json-out")
     d = jax.devices()[0]
     rows = []
     for e in a.envs:
@@ -71,4 +76,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(exit_status(main()))

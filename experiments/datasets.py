@@ -7,8 +7,10 @@
     python -m experiments.datasets info --minari mujoco/hopper/medium-v0
 
 TASK is ENV-KIND, ENV in {hopper, walker2d, halfcheetah} (v2 also ant), KIND in {random,
-medium, medium-replay, medium-expert, expert}. Datasets are cached under $QGDP_DATA_DIR
-(default ~/.cache/qgdp_jax): v1 as D4RL hdf5, v2 as Minari datasets under DIR/minari
+medium, medium-replay, medium-expert, expert}, or an AntMaze task (antmaze-umaze,
+antmaze-umaze-diverse, antmaze-{medium,large}-{play,diverse}; recipe v1 only, see
+docs/antmaze.md). Datasets are cached under $QGDP_DATA_DIR (default ~/.cache/qgdp_jax): v1 and
+AntMaze as D4RL hdf5, v2 as Minari datasets under DIR/minari
 (``MINARI_DATASETS_PATH=DIR/minari`` then ``minari.load_dataset("mjx/hopper/medium-v2")``).
 A v2 build that does not reproduce the sha256 committed in assets/recipes/v2.json is refused
 (exit 2, nothing written) unless --accept-sha256-mismatch. On CPU, XLA is capped to AVX2
@@ -18,14 +20,14 @@ same on every x86 machine with AVX2. Errors print one line and exit with status 
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
 
-from experiments.common import write_json
-from qgdp_jax import d4rl_io, datasets, envs, recipes
-from qgdp_jax.data import DataError, episode_returns
+from experiments.common import (ArgumentParser, UserError, at_least, cli_main, exit_status,
+                                output_dir, output_file, read_json, write_json)
+from qgdp_jax import antmaze, d4rl_io, datasets, envs, recipes
+from qgdp_jax.data import episode_returns
 
 
 def _real_info(args) -> dict:
@@ -53,20 +55,31 @@ D4RL_COUNTS = {
     "medium-expert": ("2M", "-"),
     "medium-replay": {"halfcheetah": ("202k", "202"), "hopper": ("-", "2041"),
                       "walker2d": ("-", "1093"), "ant": ("-", "-")},
+    "antmaze": ("1M", "1000"),   # 999 episodes of 1001 steps and a 1-step one
 }
 
 
 def report(stats_json: str) -> str:
     """A markdown table of ``info`` results (a JSON list) beside D4RL's counts."""
-    with open(stats_json) as f:
-        rows = json.load(f)
+    rows = read_json(stats_json, "report")
+    try:
+        return _report_table(rows)
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
+        raise UserError(f"report {stats_json}: not a list of `info` results ({type(e).__name__}: "
+                        f"{e}); write one with `info TASK ... --json-out FILE`") from None
+
+
+def _report_table(rows) -> str:
     out = ["| task | transitions | episodes (complete) | terminals | return mean ± std "
            "(complete) | min | max | normalized | build s | D4RL transitions | D4RL episodes |",
            "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
-        env, kind = envs.parse_task(r["task"])
-        d = D4RL_COUNTS[kind]
-        d = d[env] if isinstance(d, dict) else d
+        if r["task"].startswith("antmaze-"):
+            env, kind, d = "antmaze", "antmaze", D4RL_COUNTS["antmaze"]
+        else:
+            env, kind = envs.parse_task(r["task"])
+            d = D4RL_COUNTS[kind]
+            d = d[env] if isinstance(d, dict) else d
         ns = "-" if r.get("normalized_score") is None else f"{r['normalized_score']:.1f}"
         bs = r.get("build_seconds")
         bs = "-" if bs is None else ("concat" if kind == "medium-expert" else f"{bs:.0f}")
@@ -78,9 +91,64 @@ def report(stats_json: str) -> str:
     return "\n".join(out)
 
 
+def check_task(task: str, recipe: str | None) -> None:
+    """``task`` names a generated set of ``recipe`` (EnvError / DataError, one line)."""
+    if antmaze.is_task(task):
+        datasets.task_recipe(task, recipe)   # AntMaze: recipe v1 only
+        return
+    envs.parse_task(task)
+
+
+def _validate(a) -> None:
+    """Every flag, task name, input file and output path checked before anything is built or
+    written (replay-check, record-sha256 and export too)."""
+    if a.cmd == "record-sha256":
+        rows = read_json(a.stats_json, "record-sha256")
+        a.rows = rows if isinstance(rows, list) else [rows]
+        recipe_file = a.recipe_file or recipes.recipe_path("v2")
+        read_json(recipe_file, "--recipe-file")
+        output_file(recipe_file, "--recipe-file")
+        return
+    at_least(a.seed, 0, "--seed")
+    if a.cmd == "replay-check":
+        check_task(a.task, "v2")
+        if envs.parse_task(a.task)[1] != "medium-replay":
+            raise UserError(f"replay-check: {a.task} is not a medium-replay task")
+        return
+    at_least(a.num_envs, 1, "--num-envs")
+    at_least(a.transitions, 1, "--transitions")
+    tasks = a.task if a.cmd == "info" else [a.task]
+    for t in tasks:
+        check_task(t, a.recipe)
+    if a.cmd == "export":
+        if not a.d4rl_out and not a.minari:
+            raise UserError("export needs --d4rl-out FILE or --minari")
+        if a.minari and recipes.check_recipe(a.recipe) != "v1":
+            raise UserError("--minari exports v1 sets (v2 sets are Minari datasets already)")
+        if a.minari and antmaze.is_task(a.task):
+            raise UserError(f"--minari: {a.task} is an AntMaze task; export it with --d4rl-out")
+        if a.d4rl_out:
+            output_file(a.d4rl_out, "--d4rl-out")
+        if a.minari:
+            output_dir(datasets.minari_root(a.data_dir),
+                       "--data-dir" if a.data_dir else "QGDP_DATA_DIR")
+        return
+    if a.cmd == "info":
+        sources = [x for x in (a.task, a.d4rl, a.minari) if x]
+        if not sources:
+            raise UserError("info needs TASK, --d4rl or --minari")
+        if len(sources) > 1:
+            raise UserError("info takes one of TASK..., --d4rl or --minari, not several")
+        if a.json_out:
+            output_file(a.json_out, "--json-out")
+    if a.cmd == "build" or (a.cmd == "info" and a.task and not a.no_build):
+        output_dir(datasets.data_dir(a.data_dir), "--data-dir" if a.data_dir else "QGDP_DATA_DIR")
+
+
+@cli_main
 def main(argv=None) -> int:
     recipes.pin_cpu_isa(strict=False)  # before anything starts JAX: XLA reads its flags once
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = ArgumentParser(description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="cmd", required=True)
     b = sub.add_parser("build", help="generate TASK into the cache")
     i = sub.add_parser("info", help="print JSON statistics")
@@ -88,9 +156,9 @@ def main(argv=None) -> int:
     for q in (b, i, x):
         q.add_argument("--seed", type=int, default=0)
         q.add_argument("--data-dir", default=None)
-        q.add_argument("--recipe", choices=recipes.RECIPES, default=recipes.DEFAULT_RECIPE,
+        q.add_argument("--recipe", choices=recipes.RECIPES, default=None,
                        help=f"v1: brax MJX physics, D4RL hdf5; v2: Gymnasium-v5 physics, Minari "
-                            f"(default {recipes.DEFAULT_RECIPE})")
+                            f"(default {recipes.DEFAULT_RECIPE}; AntMaze tasks: v1)")
     for q in (b, i):
         q.add_argument("--accept-sha256-mismatch", action="store_true",
                        help="v2: keep a build whose sha256 differs from the committed recipe's")
@@ -126,73 +194,50 @@ def main(argv=None) -> int:
     if a.cmd == "report":
         print(report(a.stats_json))
         return 0
+    _validate(a)
     if a.cmd == "replay-check":
-        try:
-            print(json.dumps(datasets.replay_vs_curve(a.task, a.seed, a.data_dir), indent=1))
-        except (OSError, d4rl_io.DatasetNotFoundError, DataError, envs.EnvError) as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 2
+        print(json.dumps(datasets.replay_vs_curve(a.task, a.seed, a.data_dir), indent=1))
         return 0
     if a.cmd == "record-sha256":
-        try:
-            with open(a.stats_json) as f:
-                rows = json.load(f)
-            table = recipes.record_sha256(rows if isinstance(rows, list) else [rows],
-                                          a.recipe_file)
-        except (OSError, ValueError, KeyError, DataError) as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 2
+        table = recipes.record_sha256(a.rows, a.recipe_file)
         print(f"{sum(len(v) for v in table['sha256'].values())} digests in the recipe")
         return 0
     kw = dict(recipe=a.recipe, transitions=a.transitions, num_envs=a.num_envs)
-    if a.recipe == "v2" and a.cmd != "export":
+    if a.cmd == "export":
+        ekw = dict(transitions=a.transitions, num_envs=a.num_envs)
+        if a.d4rl_out:
+            digest = datasets.export_d4rl(a.task, a.d4rl_out, a.seed, a.data_dir, a.recipe, **ekw)
+            print(f"wrote {a.d4rl_out} (sha256 {digest})")
+        if a.minari:
+            print(f"wrote {datasets.export_minari(a.task, a.seed, a.data_dir, **ekw)}")
+        return 0
+    if recipes.check_recipe(a.recipe) == "v2":
         kw["accept_mismatch"] = a.accept_sha256_mismatch
-    try:
-        if a.cmd == "export":
-            if not a.d4rl_out and not a.minari:
-                p.error("export needs --d4rl-out FILE or --minari")
-            if a.minari and a.recipe != "v1":
-                p.error("--minari exports v1 sets (v2 sets are Minari datasets already)")
-            ekw = dict(transitions=a.transitions, num_envs=a.num_envs)
-            if a.d4rl_out:
-                digest = datasets.export_d4rl(a.task, a.d4rl_out, a.seed, a.data_dir, a.recipe,
-                                              **ekw)
-                print(f"wrote {a.d4rl_out} (sha256 {digest})")
-            if a.minari:
-                print(f"wrote {datasets.export_minari(a.task, a.seed, a.data_dir, **ekw)}")
-            return 0
-        if a.cmd == "build":
-            t0 = time.time()
-            path = datasets.build(a.task, a.seed, a.data_dir, force=a.force, verbose=True, **kw)
-            if a.recipe == "v1":
-                datasets.verify(path)
-            else:
-                datasets.load_arrays(a.task, a.seed, a.data_dir, build_missing=False, **kw)
-            print(f"built {path} in {time.time() - t0:.1f}s")
+    if a.cmd == "build":
+        t0 = time.time()
+        path = datasets.build(a.task, a.seed, a.data_dir, force=a.force, verbose=True, **kw)
+        if datasets.task_recipe(a.task, a.recipe) == "v1":
+            datasets.verify(path)
         else:
-            if a.d4rl or a.minari:
-                out = _real_info(a)
-            elif len(a.task) == 1:
-                out = datasets.info(a.task[0], a.seed, a.data_dir, build_missing=not a.no_build,
-                                    **kw)
-            elif a.task:
-                out = []
-                for t in a.task:
-                    t0 = time.time()
-                    out.append(datasets.info(t, a.seed, a.data_dir, build_missing=not a.no_build,
-                                             **kw))
-                    out[-1]["info_seconds"] = round(time.time() - t0, 2)
-                    print(json.dumps(out[-1]), flush=True)
-                    if a.json_out:
-                        write_json(a.json_out, out, indent=1)
-            else:
-                p.error("info needs TASK, --d4rl or --minari")
-            print(json.dumps(out, indent=1))
-    except (d4rl_io.DatasetNotFoundError, DataError, envs.EnvError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+            datasets.load_arrays(a.task, a.seed, a.data_dir, build_missing=False, **kw)
+        print(f"built {path} in {time.time() - t0:.1f}s")
+        return 0
+    if a.d4rl or a.minari:
+        out = _real_info(a)
+    elif len(a.task) == 1:
+        out = datasets.info(a.task[0], a.seed, a.data_dir, build_missing=not a.no_build, **kw)
+    else:
+        out = []
+        for t in a.task:
+            t0 = time.time()
+            out.append(datasets.info(t, a.seed, a.data_dir, build_missing=not a.no_build, **kw))
+            out[-1]["info_seconds"] = round(time.time() - t0, 2)
+            print(json.dumps(out[-1]), flush=True)
+            if a.json_out:
+                write_json(a.json_out, out, indent=1)
+    print(json.dumps(out, indent=1))
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(exit_status(main()))

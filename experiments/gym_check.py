@@ -10,12 +10,12 @@ Run with JAX_ENABLE_X64=1 for the float64 comparison (Gymnasium runs in float64)
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 
 import numpy as np
 
+from experiments.common import ArgumentParser, UserError, at_least, cli_main, exit_status
 from qgdp_jax import datasets, gym_mjx
 
 
@@ -67,8 +67,9 @@ def compare(name: str, policy, steps: int, seed: int = 0) -> dict:
                 x64=bool(jax.config.jax_enable_x64))
 
 
+@cli_main
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("env", choices=gym_mjx.GYM_ENVS)
     p.add_argument("--steps", type=int, default=1000)
     p.add_argument("--seed", type=int, default=0)
@@ -78,13 +79,16 @@ def main(argv=None) -> int:
     p.add_argument("--snapshot", default="expert", help="expert, medium or an index")
     p.add_argument("--assets", default=None)
     a = p.parse_args(argv)
-    try:
-        beh = datasets.load_behaviour(a.env, a.assets, a.recipe)
-    except datasets.DataError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    at_least(a.steps, 1, "--steps")
+    at_least(a.seed, 0, "--seed")
+    beh = datasets.load_behaviour(a.env, a.assets, a.recipe)
+    n = len(next(iter(beh["actor"].values())))  # snapshots on the leading axis
     idx = {"expert": beh["expert_index"], "medium": beh["medium_index"]}.get(a.snapshot)
-    idx = int(a.snapshot) if idx is None else idx
+    if idx is None:
+        if not a.snapshot.lstrip("-").isdigit() or not -n <= int(a.snapshot) < n:
+            raise UserError(f"--snapshot wants expert, medium or an index below {n}, "
+                            f"got {a.snapshot!r}")
+        idx = int(a.snapshot)
     out = compare(a.env, numpy_policy(beh, idx), a.steps, a.seed)
     out.update(recipe=a.recipe, snapshot=a.snapshot, artefact_sha256=beh["sha256"])
     print(json.dumps(out))
@@ -92,4 +96,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(exit_status(main()))

@@ -41,7 +41,7 @@ from importlib import resources
 
 import numpy as np
 
-from qgdp_jax import envs, recipes
+from qgdp_jax import antmaze, antmaze_data, envs, recipes
 from qgdp_jax.data import DataError, Dataset, episode_returns, make_dataset
 from qgdp_jax.files import atomic_open, atomic_path
 from qgdp_jax.recipes import RecipeMismatchError  # noqa: F401  (re-exported for callers)
@@ -66,10 +66,30 @@ def default_num_envs() -> int:
     return 100 if jax.default_backend() == "cpu" else 1000
 
 
+def task_recipe(task: str, recipe: str | None = None) -> str:
+    """The recipe ``task`` is built by (``recipe``, or the default). AntMaze tasks have one
+    build, ``antmaze_data``'s (D4RL hdf5 in the cache, like v1), whatever the default; v2 covers
+    the locomotion envs only, so asking for it there is a DataError."""
+    if antmaze.is_task(task):
+        if recipe is not None and recipes.check_recipe(recipe) != "v1":
+            raise DataError(f"{task}: AntMaze tasks have no recipe {recipe} (v2 covers hopper, "
+                            f"walker2d, halfcheetah and ant); use recipe v1 or leave it out")
+        return "v1"
+    return recipes.check_recipe(recipe)
+
+
+def _is_antmaze(task: str, recipe: str | None) -> bool:
+    """An AntMaze task (built by ``antmaze_data``); refuses a recipe other than v1 for one."""
+    return antmaze.is_task(task) and task_recipe(task, recipe) == "v1"
+
+
 def dataset_path(task: str, seed: int = 0, root: str | None = None,
                  recipe: str | None = None) -> str:
     """v1: ``DIR/ENV-KIND-seedS.hdf5``; v2: the Minari dataset folder
-    ``DIR/minari/mjx/ENV/KIND-v2`` (seed 0) or ``.../KIND-seedS-v2``."""
+    ``DIR/minari/mjx/ENV/KIND-v2`` (seed 0) or ``.../KIND-seedS-v2``; AntMaze:
+    ``antmaze_data.dataset_path``."""
+    if _is_antmaze(task, recipe):
+        return antmaze_data.dataset_path(task, seed, root)
     env, kind = envs.parse_task(task)
     if recipes.check_recipe(recipe) == "v2":
         from qgdp_jax.minari_io import dataset_dir
@@ -269,6 +289,10 @@ def build(task: str, seed: int = 0, root: str | None = None, *, force: bool = Fa
     ``RecipeMismatchError`` and writes nothing, unless ``accept_mismatch``)."""
     import jax
 
+    if _is_antmaze(task, recipe):
+        # AntMaze: its own protocol (antmaze_data)
+        return antmaze_data.build(task, seed, root, force=force, transitions=transitions,
+                                  num_envs=num_envs, assets=assets, verbose=verbose)
     if recipes.check_recipe(recipe) == "v2":
         return _build_v2(task, seed, root, force=force, transitions=transitions,
                          num_envs=num_envs, episode_length=episode_length, assets=assets,
@@ -346,6 +370,10 @@ def load_arrays(task: str, seed: int = 0, root: str | None = None, *, build_miss
                 verbose: bool = False, recipe: str | None = None, **build_kw) -> dict:
     """Raw D4RL-schema arrays of a generated task (built on first use), sha256-checked."""
     from qgdp_jax.d4rl_io import DatasetNotFoundError, read_d4rl_hdf5
+    if _is_antmaze(task, recipe):
+        return antmaze_data.load_arrays(task, seed, root, build_missing=build_missing,
+                                        verbose=verbose, **{k: v for k, v in build_kw.items()
+                                                            if k != "episode_length"})
     if recipes.check_recipe(recipe) == "v2":
         return _load_arrays_v2(task, seed, root, build_missing=build_missing, verbose=verbose,
                                **build_kw)
@@ -385,6 +413,8 @@ def load(task: str, seed: int = 0, root: str | None = None, **kw) -> tuple[Datas
 def from_arrays(task: str, raw: dict, recipe: str | None = None) -> tuple[Dataset, np.ndarray]:
     """``(Dataset, episode_ends)`` of raw D4RL-schema arrays of ``task`` (``load_arrays``)."""
     from qgdp_jax.d4rl_io import d4rl_transitions
+    if antmaze.is_task(task):
+        return antmaze_data.from_arrays(task, raw)
     arrays, ends = d4rl_transitions(raw)
     env_name, _ = envs.parse_task(task)
     obs_dim, action_dim = obs_action_dims(env_name, recipe)
@@ -397,7 +427,10 @@ def stats(task: str, raw: dict, episode_length: int = envs.EPISODE_LENGTH,
 
     ``episodes``/``*_return`` count every episode, including the unfinished one that ends each
     parallel stream; ``complete_*`` only episodes that terminated or ran the full
-    ``episode_length``; the normalized score uses the complete ones."""
+    ``episode_length``; the normalized score uses the complete ones. AntMaze tasks:
+    ``antmaze_data.stats``."""
+    if antmaze.is_task(task):
+        return antmaze_data.stats(task, raw)
     env_name, _ = envs.parse_task(task)
     term = np.asarray(raw["terminals"], bool)
     ends = term | np.asarray(raw["timeouts"], bool)
@@ -429,7 +462,7 @@ def provenance(task: str, seed: int = 0, root: str | None = None,
     artefact sha256, generator version) and the device and seconds of its build. A CPU build and
     a GPU build of one task differ (1M sets: 100 vs 1000 streams, another recipe; medium-replay:
     the same recipe, but float rounding in the physics), so results name the file they used."""
-    if recipes.check_recipe(recipe) == "v2":
+    if task_recipe(task, recipe) == "v2":
         return _provenance_v2(task, seed, root)
     import h5py
     path = dataset_path(task, seed, root)
@@ -446,7 +479,7 @@ def provenance(task: str, seed: int = 0, root: str | None = None,
 
 
 def info(task: str, seed: int = 0, root: str | None = None, **kw) -> dict:
-    recipe = recipes.check_recipe(kw.get("recipe"))
+    recipe = task_recipe(task, kw.get("recipe"))
     out = stats(task, load_arrays(task, seed, root, **kw),
                 kw.get("episode_length", envs.EPISODE_LENGTH), recipe)
     prov = provenance(task, seed, root, recipe)  # load_arrays has checked the sha256
@@ -550,7 +583,12 @@ def _build_v2(task, seed, root, *, force, transitions, num_envs, episode_length,
 
 
 def _sidecar_v2(task, seed, root) -> dict:
-    with open(os.path.join(dataset_path(task, seed, root, "v2"), _V2_SIDECAR)) as f:
+    from qgdp_jax.d4rl_io import DatasetNotFoundError
+    folder = dataset_path(task, seed, root, "v2")
+    if not os.path.exists(os.path.join(folder, _V2_SIDECAR)):
+        raise DatasetNotFoundError(f"{task} (recipe v2, seed {seed}) not built at {folder}; run "
+                                   f"`python -m experiments.datasets build {task} --recipe v2`")
+    with open(os.path.join(folder, _V2_SIDECAR)) as f:
         return json.load(f)
 
 
@@ -645,6 +683,8 @@ def replay_vs_curve(task: str, seed: int = 0, root: str | None = None,
     beh = load_behaviour(env_name, assets, "v2")
     cpath = curve_path or artefact_path(env_name, assets, "v2").replace("_policies.npz",
                                                                          "_curve.json")
+    if not os.path.exists(cpath):
+        raise DataError(f"replay_vs_curve: no training curve at {cpath}")
     with open(cpath) as f:
         curve = json.load(f)["curve"]
     n = side["recipe"]["num_envs"]

@@ -56,26 +56,51 @@ def sinusoidal_embedding(x: jax.Array, dim: int, max_period: float = 10_000.0) -
 
 
 class MLP(nn.Module):
-    """``num_layers`` hidden Dense layers of width ``hidden_dim`` with Mish, then a linear output."""
+    """``num_layers`` hidden Dense layers of width ``hidden_dim`` with Mish (or ReLU, as the
+    IQL / TD3+BC / BC baselines use), then a linear output."""
 
     hidden_dim: int = 256
     num_layers: int = 3
     out_dim: int = 1
     recompute_mish: bool = False  # QGDPConfig.mish_backward == "recompute"
+    activation: str = "mish"  # "mish" | "relu"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        act = _activation(self.recompute_mish)
+        act = jax.nn.relu if self.activation == "relu" else _activation(self.recompute_mish)
         for _ in range(self.num_layers):
             x = act(nn.Dense(self.hidden_dim)(x))
         return nn.Dense(self.out_dim)(x)
 
 
+@jax.custom_jvp
+def _running_max(v: jax.Array) -> jax.Array:
+    """max(v_1..v_k) along the last axis, with the identity as its derivative."""
+    return jax.lax.cummax(v, axis=v.ndim - 1)
+
+
+@_running_max.defjvp
+def _running_max_jvp(primals, tangents):
+    return _running_max(primals[0]), tangents[0]
+
+
 def monotone_quantiles(raw: jax.Array) -> jax.Array:
-    """Non-crossing quantiles from a raw head (..., N): base + cumsum(softplus(gaps)), so
-    v_1 < v_2 < ... < v_N for every input and every parameter value."""
+    """Non-crossing quantiles from a raw head (..., N): base + cumsum(softplus(gaps)).
+
+    What holds in float32, for every input and parameter value: v_1 <= v_2 <= ... <= v_N
+    (non-decreasing). Strict order holds only while each gap survives rounding: softplus
+    underflows to 0 for very negative raw gaps, and a gap below half an ulp of the running sum
+    vanishes (raw [5, -17] already gives v_1 == v_2). Ties are harmless to the labels, which
+    count the quantiles a Q value strictly exceeds (eq. 12): a Q above a tied value exceeds
+    every copy of it, so the exceeded set stays {0..k-1}, as eq. 13 needs.
+
+    A cumulative sum summed in another order than left to right (as XLA may do for long ones
+    on a GPU) can come out one ulp below its predecessor, so it passes through a running max.
+    That changes no value of a sum that is already non-decreasing, and its derivative is taken
+    as the identity, so values and gradients are those of base + cumsum(softplus(gaps)).
+    """
     base, gaps = raw[..., :1], jax.nn.softplus(raw[..., 1:])
-    return jnp.concatenate([base, base + jnp.cumsum(gaps, axis=-1)], axis=-1)
+    return _running_max(jnp.concatenate([base, base + jnp.cumsum(gaps, axis=-1)], axis=-1))
 
 
 class QuantileMLP(nn.Module):
@@ -147,6 +172,61 @@ def apply_members(module: nn.Module, params, inputs: jax.Array) -> jax.Array:
     """Apply stacked params (E, ...) to per-member inputs (E, B, D) -> (E, B, out): every layer
     is one batched matmul over the E members."""
     return jax.vmap(lambda p, x: module.apply({"params": p}, x))(params, inputs)
+
+
+# ---- member-batched forward passes, written out --------------------------------------------
+# The same maths as ``MLP`` / ``EpsNet`` applied under ``jax.vmap`` over a leading member axis,
+# written with one explicit batch axis per matmul. Several seeds' packed members are folded into
+# that one axis (seed-major: seeds x members), so S seeds' critic step runs every layer as ONE
+# batched matmul over S * members, not a dot with two batch axes (a seed vmap around a member
+# vmap), which is what ``agent.make_seed_steps`` needs.
+
+def dense_members(p, x: jax.Array) -> jax.Array:
+    """flax ``Dense`` per member: x (E, B, in), p["kernel"] (E, in, out), p["bias"] (E, out)
+    -> (E, B, out), as one dot_general batched over E."""
+    y = jax.lax.dot_general(x, p["kernel"], (((x.ndim - 1,), (1,)), ((0,), (0,))))
+    return y + p["bias"][:, None, :]
+
+
+def mlp_members(params, x: jax.Array, recompute_mish: bool = False) -> jax.Array:
+    """``MLP`` per member: params of ``MLP`` stacked on a leading axis E (Dense_0 .. Dense_L),
+    x (E, B, in) -> (E, B, out)."""
+    act = _activation(recompute_mish)
+    names = sorted(params, key=lambda k: int(k.split("_")[-1]))
+    for name in names[:-1]:
+        x = act(dense_members(params[name], x))
+    return dense_members(params[names[-1]], x)
+
+
+def fold_members(tree):
+    """(S, E, ...) leaves -> (S * E, ...): seeds' members side by side on one axis (a bitcast)."""
+    return jax.tree.map(lambda x: x.reshape((x.shape[0] * x.shape[1],) + x.shape[2:]), tree)
+
+
+def unfold_members(x: jax.Array, num_seeds: int) -> jax.Array:
+    """(S * E, ...) -> (S, E, ...), the inverse of ``fold_members``."""
+    return x.reshape((num_seeds, x.shape[0] // num_seeds) + x.shape[1:])
+
+
+def eps_members(params, a_t, t, label, is_null, s, *, embed_dim: int, label_scale: float,
+                recompute_mish: bool = False) -> jax.Array:
+    """``EpsNet`` per member: params of ``EpsNet`` stacked on a leading axis E, inputs with a
+    leading axis E ((E, B, A), (E, B), (E, B), (E, B), (E, B, S)) -> (E, B, A). The 2-member
+    step/label embedding block of each member is folded into one batched matmul over E * 2."""
+    act = _activation(recompute_mish)
+    e = a_t.shape[0]
+    sin = jnp.stack([sinusoidal_embedding(t, embed_dim),
+                     sinusoidal_embedding(label * label_scale, embed_dim)], axis=1)  # (E, 2, B, e)
+    emb = fold_members(params["embed"])
+    # _EmbedMLP builds its output Dense first (Dense_0 = out, Dense_1 = in): flax numbers
+    # submodules in the order they are constructed
+    h = dense_members(emb["Dense_0"], act(dense_members(emb["Dense_1"], fold_members(sin))))
+    h = unfold_members(h, e)
+    t_emb, y_emb = h[:, 0], h[:, 1]
+    null = params["null_embedding"][:, None, :]
+    y_emb = jnp.where(is_null[..., None], null, y_emb)
+    x = jnp.concatenate([a_t, t_emb, y_emb, s], axis=-1)
+    return mlp_members(params["MLP_0"], x, recompute_mish)
 
 
 def critic_input(s: jax.Array, a: jax.Array) -> jax.Array:

@@ -148,7 +148,11 @@ def record_sha256(rows: list, path: str | None = None) -> dict:
     with open(path) as f:
         table = json.load(f)
     shas = table.setdefault("sha256", {})
+    need = ("task", "seed", "platform", "layout", "sha256")
     for r in rows:
+        if not isinstance(r, dict) or any(k not in r for k in need):
+            raise DataError(f"record_sha256: every row is a `datasets info --recipe v2` result "
+                            f"with {', '.join(need)}; got {str(r)[:60]!r}")
         if r.get("recipe") != "v2":
             raise DataError(f"{r.get('task')}: not a v2 row (recipe {r.get('recipe')!r})")
         slot = shas.setdefault(f"{r['task']}-seed{r['seed']}", {})
