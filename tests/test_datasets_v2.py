@@ -366,3 +366,22 @@ def test_policy_returns_in_gymnasium_and_the_port():
     assert r["x64"] and r["ends"][0] == r["ends"][1] == [200, False]
     assert abs(r["gymnasium_return"] - r["port_return"]) <= 1e-6 * abs(r["gymnasium_return"])
     assert r["max_obs_err"] < 1e-6 and r["gymnasium_return"] > 200.0  # it hops, not a fall
+
+
+def test_sac_checkpoint_round_trips_zero_size_arrays(tmp_path):
+    """orbax refuses zero-size arrays (MJX states hold some, e.g. pipeline_state.act): they are
+    left out of the checkpoint and put back from the restore template, leaf for leaf."""
+    _, init, _, _ = _toy_sac()
+
+    def with_empty(ts):
+        return ts._replace(env_state={"env": ts.env_state, "act": jnp.zeros((4, 0), jnp.float32)})
+
+    ts = with_empty(init(jax.random.PRNGKey(0)))
+    assert all(np.size(x) for x in jax.tree.leaves(sac._drop_empty(ts)))
+    sac.save_train_state(str(tmp_path / "full"), ts, 0, with_buffer=True)
+    back = sac.restore_train_state(str(tmp_path / "full"), with_empty(init(jax.random.PRNGKey(9))),
+                                   with_buffer=True)
+    assert back.env_state["act"].shape == (4, 0)
+    assert jax.tree.structure(back) == jax.tree.structure(ts)
+    for a, b in zip(jax.tree.leaves(ts), jax.tree.leaves(back)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

@@ -312,11 +312,24 @@ def save_train_state(directory: str, ts: TrainState, step: int, *, with_buffer: 
     into a fresh machine); ``restore_train_state`` then starts an empty buffer and fresh envs."""
     import orbax.checkpoint as ocp
     tree = ts._asdict() if with_buffer else {k: getattr(ts, k) for k in _LIGHT}
+    tree = _drop_empty(tree)
     opts = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True)
     with ocp.CheckpointManager(os.path.abspath(directory), options=opts) as mngr:
         mngr.save(int(step), args=ocp.args.StandardSave(tree))
         mngr.wait_until_finished()
     return os.path.join(os.path.abspath(directory), str(int(step)))
+
+
+def _drop_empty(tree):
+    """``tree`` with every zero-size array replaced by None: orbax refuses to save them (MJX's
+    state holds some, e.g. ``pipeline_state.act`` of an env without actuator activations)."""
+    return jax.tree.map(lambda x: None if np.size(x) == 0 else x, tree)
+
+
+def _put_back_empty(like, tree):
+    """Inverse of ``_drop_empty``: the zero-size arrays of ``like`` where ``tree`` has None."""
+    return jax.tree.map(lambda ref, x: ref if x is None else x, like, tree,
+                        is_leaf=lambda x: x is None)
 
 
 def latest_checkpoint(directory: str):
@@ -334,10 +347,13 @@ def restore_train_state(directory: str, like: TrainState, *, with_buffer: bool,
     ``refill_steps`` ahead, so the policy refills the buffer before updates resume."""
     import orbax.checkpoint as ocp
     abstract = like._asdict() if with_buffer else {k: getattr(like, k) for k in _LIGHT}
-    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), abstract)
+    like_tree = abstract
+    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype),
+                            _drop_empty(abstract))
     with ocp.CheckpointManager(os.path.abspath(directory)) as mngr:
         step = mngr.latest_step() if step is None else step
         tree = mngr.restore(step, args=ocp.args.StandardRestore(abstract))
+    tree = _put_back_empty(like_tree, tree)
     if with_buffer:
         return TrainState(**tree)
     ts = like._replace(**tree)
