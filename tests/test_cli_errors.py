@@ -7,15 +7,16 @@ import os
 import numpy as np
 import pytest
 
-from experiments import (behaviour, bench, bench_grid_eval, datasets, grid_eval, scaling, suite,
-                         toy, train)
+from experiments import (behaviour, bench, bench_grid_eval, bench_physics, datasets, grid_eval,
+                         gym_check, scaling, suite, toy, train)
 from experiments.common import output_dir, UserError
 from qgdp_jax.d4rl_io import write_d4rl_hdf5
 from qgdp_jax.files import writable_dir
 
 CLIS = {"train": train, "grid_eval": grid_eval, "datasets": datasets, "toy": toy,
         "suite": suite, "behaviour": behaviour, "bench": bench, "scaling": scaling,
-        "bench_grid_eval": bench_grid_eval}
+        "bench_grid_eval": bench_grid_eval, "gym_check": gym_check,
+        "bench_physics": bench_physics}
 
 
 def _hopper_arrays(n=20, obs_dim=11, rewards=None):
@@ -48,6 +49,10 @@ def root(tmp_path_factory):
     write_d4rl_hdf5(str(r / "not_d4rl.hdf5"), {"obs": np.zeros((4, 2))})
     (r / "bad.json").write_text("{not json")
     (r / "notlist.json").write_text('{"a": 1}')
+    (r / "recipe.json").write_text('{"sha256": {}}\n')
+    # a resumable behaviour run made with another seed
+    (r / "behrun").mkdir()
+    (r / "behrun" / "hopper_curve.json").write_text('{"physics": "gym", "seed": 7}\n')
     # a run folder whose checkpoint another config made (tiny networks, hopper's dims)
     import jax
 
@@ -134,6 +139,23 @@ CASES = [
     ("datasets", ["report", "{root}/notlist.json"], "not a list"),
     ("datasets", ["report", "{root}/none.json"], "no such file"),
     ("datasets", ["convert"], "invalid choice"),
+    # datasets: the v2 recipe's flags and subcommands
+    ("datasets", ["build", "hopper-medium", "--recipe", "v3"], "invalid choice"),
+    ("datasets", ["build", "antmaze-umaze", "--recipe", "v2"], "no recipe v2"),
+    ("datasets", ["info", "hopper-medium", "--recipe", "v2", "--no-build", "--json-out",
+                  "{root}/run"], "is a folder"),
+    ("datasets", ["export", "hopper-medium"], "export needs"),
+    ("datasets", ["export", "hopper-medium", "--recipe", "v2", "--minari"], "--minari exports"),
+    ("datasets", ["export", "hopper-medium", "--d4rl-out", "{root}/run"], "is a folder"),
+    ("datasets", ["export", "hopper-medium", "--d4rl-out", "{root}/afile/x.hdf5"], "existing file"),
+    ("datasets", ["replay-check", "hopper-medium"], "not a medium-replay task"),
+    ("datasets", ["replay-check", "hopper-medium-replay", "--data-dir", "{root}/empty"],
+     "not built"),
+    ("datasets", ["record-sha256", "{root}/bad.json"], "not a JSON file"),
+    ("datasets", ["record-sha256", "{root}/notlist.json", "--recipe-file", "{root}/afile"],
+     "--recipe-file"),
+    ("datasets", ["record-sha256", "{root}/notlist.json", "--recipe-file", "{root}/recipe.json"],
+     "every row"),
     # toy
     ("toy", ["--out", "{root}/afile/sub", "--cache-dir", ""], "is a file"),
     ("toy", ["--cache-dir", ""], "--out"),
@@ -158,6 +180,20 @@ CASES = [
     ("behaviour", BEHAVIOUR + ["--hidden", "256", "0"], "--hidden"),
     ("behaviour", BEHAVIOUR + ["--discount", "1.5"], "--discount"),
     ("behaviour", ["hopper", "--out", "{root}/empty", "--finalize"], "no such file"),
+    ("behaviour", BEHAVIOUR + ["--physics", "gym"], "needs --run-dir"),
+    ("behaviour", BEHAVIOUR + ["--physics", "mujoco"], "invalid choice"),
+    ("behaviour", BEHAVIOUR + ["--physics", "gym", "--run-dir", "{root}/afile"], "existing file"),
+    ("behaviour", BEHAVIOUR + ["--physics", "gym", "--run-dir", "{root}/behrun"],
+     "other settings"),
+    ("behaviour", BEHAVIOUR + ["--plateau-frac", "0"], "--plateau-frac"),
+    ("behaviour", BEHAVIOUR + ["--eval-every", "0"], "--eval-every"),
+    ("behaviour", ["references", "{root}/empty", "v3"], "v1 or v2"),
+    # gym_check, bench_physics
+    ("gym_check", ["hopper", "--assets", "{root}/empty"], "no behaviour artefact"),
+    ("gym_check", ["hopper", "--steps", "0"], "--steps"),
+    ("gym_check", ["hopper", "--recipe", "v3"], "invalid choice"),
+    ("bench_physics", ["--batch", "0"], "--batch"),
+    ("bench_physics", ["--json-out", "{root}/run"], "is a folder"),
     # bench
     ("bench", ["--seeds", "0"], "--seeds"),
     ("bench", ["--critic-pass", "fused"], "critic_pass"),
