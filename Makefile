@@ -11,7 +11,7 @@ SEEDS   ?= 1
 PROFILE ?= cpu
 ARGS    ?=
 
-.PHONY: install test train bench toy grid-eval datasets clean
+.PHONY: install test test-long train bench toy grid-eval datasets clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -21,8 +21,13 @@ $(VENV)/.installed: pyproject.toml
 
 install: $(VENV)/.installed
 
+# make test: the everyday suite; make test-long: the pipeline-sized tests (float64 Gymnasium
+# parity, end to end, kill -9 resume, ...). CI runs both; together they are the whole suite.
 test: install
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -m "not long"
+
+test-long: install
+	$(PY) -m pytest -q -m long
 
 train: install
 	$(PY) -m experiments.train --task $(TASK) --variant $(VARIANT) --seeds $(SEEDS) --profile $(PROFILE) $(ARGS)

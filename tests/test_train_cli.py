@@ -3,6 +3,10 @@
 import dataclasses
 import json
 import os
+import signal
+import subprocess
+import sys
+import time
 
 import jax
 import jax.numpy as jnp
@@ -29,6 +33,13 @@ def hopper_fixture(tmp_path_factory):
     return path
 
 
+# One driver config for the bandit tests below, so their runs share compiled programs (the
+# phase functions are cached per config); 35 + 25 steps in dispatches of 10 end each phase
+# with a shorter dispatch.
+BANDIT_CFG = QGDPConfig(hidden_dim=16, batch_size=32, critic_steps=35, actor_steps=25,
+                        steps_per_dispatch=10, num_quantiles=3)
+
+
 def _bandit_dataset(seed):
     """128 random transitions (obs 3, action 2), reward = sum of the action."""
     rng = np.random.default_rng(seed)
@@ -43,11 +54,26 @@ def _rows(run_dir):
         return [json.loads(line) for line in f]
 
 
-def test_interrupted_run_resumes_to_the_same_result(hopper_fixture, tmp_path):
-    base = ["--task", "hopper-medium", "--profile", "tiny", "--dataset", hopper_fixture,
-            "--no-eval", "--no-progress", "--seeds", "2"]
-    full, part = str(tmp_path / "full"), str(tmp_path / "part")
-    assert train_cli.main(base + ["--run-dir", full]) == 0
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _tiny_argv(dataset):
+    """make train's tiny profile on the hopper fixture: 4 + 4 dispatches, a checkpoint every 2."""
+    return ["--task", "hopper-medium", "--profile", "tiny", "--dataset", dataset, "--no-eval",
+            "--no-progress", "--seeds", "2"]
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(hopper_fixture, tmp_path_factory):
+    """One uninterrupted tiny run, the reference of every resume test of this module."""
+    full = str(tmp_path_factory.mktemp("uninterrupted") / "full")
+    assert train_cli.main(_tiny_argv(hopper_fixture) + ["--run-dir", full]) == 0
+    return full
+
+
+def test_interrupted_run_resumes_to_the_same_result(hopper_fixture, uninterrupted, tmp_path):
+    base = _tiny_argv(hopper_fixture)
+    full, part = uninterrupted, str(tmp_path / "part")
     # interrupted after 3 of 8 dispatches: checkpoints exist at dispatch 2 (every 2)
     assert train_cli.main(base + ["--run-dir", part, "--stop-after", "3"]) == 0
     assert checkpoint.latest_step(os.path.join(part, "checkpoints")) == 2
@@ -70,6 +96,73 @@ def test_interrupted_run_resumes_to_the_same_result(hopper_fixture, tmp_path):
     assert len(wall) == 1 and f"critic {whole['critic']:.1f} s" in wall[0]
     assert "resumed at dispatch 2" in wall[0]
     assert whole["critic"] > summary["phase_seconds"]["critic"]
+
+
+# A make train run whose checkpoint write of step WHEN stops before orbax commits it (renames its
+# temporary folder to the step's): all the step's files are written there, none committed. The
+# hook sits on orbax's internal rename (orbax-checkpoint 0.12); if orbax stops calling it, the
+# marker never appears and the test says so instead of passing.
+_KILL_CHILD = r"""
+import os, sys, time
+from orbax.checkpoint._src.path import async_path
+marker, when = sys.argv[1], sys.argv[2]
+real_rename = async_path.rename
+async def rename(src, dst, *args, **kwargs):
+    if os.path.basename(str(dst)) == when:
+        with open(marker + ".tmp", "w") as f:
+            f.write(str(src))
+        os.replace(marker + ".tmp", marker)
+        time.sleep(600)  # the kill -9 lands here
+    return await real_rename(src, dst, *args, **kwargs)
+async_path.rename = rename
+from experiments import train
+sys.exit(train.main(sys.argv[3:]))
+"""
+
+
+@pytest.mark.long
+def test_kill_9_during_a_checkpoint_write_resumes_to_the_same_result(hopper_fixture, uninterrupted,
+                                                                     tmp_path):
+    """kill -9 while the step-6 checkpoint (the first of the actor phase) is being written: the
+    half-written checkpoint is ignored, the rerun of the same command resumes from step 4 and
+    ends with the uninterrupted run's metric rows and state."""
+    part, marker = tmp_path / "part", tmp_path / "writing"
+    argv = _tiny_argv(hopper_fixture) + ["--run-dir", str(part)]
+    with open(tmp_path / "child.log", "w") as log:
+        child = subprocess.Popen([sys.executable, "-c", _KILL_CHILD, str(marker), "6"] + argv,
+                                 cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+        try:
+            deadline = time.monotonic() + 600
+            while not marker.exists():
+                assert child.poll() is None, (
+                    "the run ended before the step-6 checkpoint write (hook never called):\n"
+                    + (tmp_path / "child.log").read_text()[-3000:])
+                assert time.monotonic() < deadline, "no step-6 checkpoint write in 600 s"
+                time.sleep(0.1)
+            ck = part / "checkpoints"
+            writing = marker.read_text()
+            assert os.path.isdir(writing) and os.path.dirname(writing) == str(ck)
+            assert os.listdir(writing)  # the step's files, in orbax's temporary folder
+            os.kill(child.pid, signal.SIGKILL)
+        finally:
+            if child.poll() is None:
+                child.kill()
+            child.wait()
+    assert child.returncode == -signal.SIGKILL
+    assert not (ck / "6").exists() and os.path.isdir(writing)  # left half-written
+    assert checkpoint.latest_step(str(ck)) == 4
+    assert len(_rows(str(part))) >= 6  # rows up to the cut were recorded; the rerun drops 4-5
+    assert train_cli.main(argv) == 0  # the same command again resumes
+    a, b = _rows(uninterrupted), _rows(str(part))
+    assert [r["chunk"] for r in b] == list(range(8))
+    for ra, rb in zip(a, b):
+        assert ra["per_seed"] == rb["per_seed"]
+    assert json.load(open(part / "summary.json"))["resumed_from_dispatch"] == 4
+    sa, _, _ = checkpoint.restore(os.path.join(uninterrupted, "checkpoints"))
+    sb, _, meta = checkpoint.restore(str(ck))
+    assert meta["step"] == 8
+    for x, y in zip(jax.tree.leaves(sa), jax.tree.leaves(sb)):
+        np.testing.assert_array_equal(x, y)
 
 
 @pytest.mark.parametrize("argv, needle", [
@@ -96,8 +189,7 @@ def test_unwritable_output_dir(hopper_fixture, tmp_path, capsys):
 
 def test_nan_loss_stops_and_keeps_earlier_checkpoints(tmp_path):
     good = _bandit_dataset(0)
-    cfg = QGDPConfig(hidden_dim=16, batch_size=32, critic_steps=40, actor_steps=0,
-                     steps_per_dispatch=10, num_quantiles=3)
+    cfg = BANDIT_CFG
     kw = dict(num_seeds=1, seed=0, checkpoint_dir=str(tmp_path / "ck"), checkpoint_every=1,
               metrics_path=str(tmp_path / "m.jsonl"), progress=False)
     training.train_seeds(cfg, good, stop_after=2, **kw)
@@ -116,8 +208,7 @@ def test_a_second_run_of_the_same_config_in_one_process_compiles_nothing(tmp_pat
     """Runs share their jitted phase functions per (config, dims): another seed run of a suite
     in the same process reuses the first run's XLA programs; another config gets its own."""
     ds = _bandit_dataset(0)
-    cfg = QGDPConfig(hidden_dim=16, batch_size=32, critic_steps=20, actor_steps=20,
-                     steps_per_dispatch=10, num_quantiles=3)
+    cfg = BANDIT_CFG
     def run(seed):
         out = tmp_path / f"seed{seed}"
         return training.train_seeds(cfg, ds, num_seeds=1, seed=seed,
@@ -137,12 +228,13 @@ def test_a_second_run_of_the_same_config_in_one_process_compiles_nothing(tmp_pat
 
 
 def test_ctrl_c_checkpoints_the_last_recorded_dispatch_and_the_rerun_matches(tmp_path,
-                                                                             monkeypatch):
+                                                                             monkeypatch,
+                                                                             backend_compiles):
     """Ctrl-C (or the device script's SIGINT) between checkpoint intervals saves the newest
-    recorded dispatch, so the rerun redoes nothing and ends equal to an uninterrupted run."""
+    recorded dispatch, so the rerun redoes nothing and ends equal to an uninterrupted run; in
+    the same process, the resumed run reuses the fresh runs' compiled programs."""
     ds = _bandit_dataset(0)
-    cfg = QGDPConfig(hidden_dim=16, batch_size=32, critic_steps=40, actor_steps=30,
-                     steps_per_dispatch=10, num_quantiles=3)
+    cfg = BANDIT_CFG
 
     def kw(name):
         os.makedirs(tmp_path / name, exist_ok=True)
@@ -166,7 +258,9 @@ def test_ctrl_c_checkpoints_the_last_recorded_dispatch_and_the_rerun_matches(tmp
     ck = kw("part")["checkpoint_dir"]
     assert checkpoint.latest_step(ck) == 3  # dispatches 0-2, not the interval's 2
     assert checkpoint.read_meta(ck, 3)["extra"]["phase"] == "critic"
-    part = training.train_seeds(cfg, ds, **kw("part"))
+    with backend_compiles() as compiles:
+        part = training.train_seeds(cfg, ds, **kw("part"))
+    assert compiles == []  # the restored state is placed as a fresh one is
     assert part.resumed_from == 3
     assert [r["chunk"] for r in part.metrics_rows] == list(range(7))
     # the dispatch times of both processes add up to the run's training time
@@ -285,8 +379,7 @@ def test_driver_queues_one_dispatch_ahead_within_a_phase(tmp_path, monkeypatch):
     recorded before the actor phase's first is launched, so each phase's time holds its own
     compile."""
     ds = _bandit_dataset(2)
-    cfg = QGDPConfig(hidden_dim=16, batch_size=32, critic_steps=30, actor_steps=20,
-                     steps_per_dispatch=10, num_quantiles=3)
+    cfg = BANDIT_CFG
     events = []
     real_keys, real_append = training.chunk_keys, training._append_row
 
@@ -295,7 +388,7 @@ def test_driver_queues_one_dispatch_ahead_within_a_phase(tmp_path, monkeypatch):
         return real_keys(seed_keys, phase, chunk)
 
     def append_logged(path, row):
-        events.append(("record", row["phase"], row["phase_step"] // 10 - 1))
+        events.append(("record", row["phase"], (row["phase_step"] - 1) // 10))
         real_append(path, row)
 
     monkeypatch.setattr(training, "chunk_keys", keys_logged)
@@ -305,8 +398,9 @@ def test_driver_queues_one_dispatch_ahead_within_a_phase(tmp_path, monkeypatch):
                          progress=False)
     L, R = "launch", "record"
     assert events == [(L, "critic", 0), (L, "critic", 1), (R, "critic", 0), (L, "critic", 2),
-                      (R, "critic", 1), (R, "critic", 2),
-                      (L, "actor", 0), (L, "actor", 1), (R, "actor", 0), (R, "actor", 1)]
+                      (R, "critic", 1), (L, "critic", 3), (R, "critic", 2), (R, "critic", 3),
+                      (L, "actor", 0), (L, "actor", 1), (R, "actor", 0), (L, "actor", 2),
+                      (R, "actor", 1), (R, "actor", 2)]
 
 
 def test_override_parses_json_values_and_text(tmp_path, capsys):

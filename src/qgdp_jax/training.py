@@ -186,6 +186,11 @@ def train_seeds(cfg: QGDPConfig, dataset: Dataset, *, num_seeds: int, seed: int,
         state = fns.init(seed_keys)
     if mesh is not None:
         state = shard_leading(state, mesh)
+    else:
+        # orbax restores arrays committed to the device and jit keys its programs on that, so a
+        # fresh state is committed too: a resumed run reuses the programs of a fresh one in the
+        # same process (and vice versa) instead of compiling them again
+        state = jax.device_put(state, jax.devices()[0])
     start = done or 0
     rows = _read_rows(metrics_path, start)
     _write_rows(metrics_path, rows)
