@@ -8,7 +8,7 @@ import pytest
 from experiments import bench
 
 
-@pytest.mark.slow
+@pytest.mark.long
 def test_bench_times_vmapped_seeds(tmp_path, monkeypatch):
     import jax
 

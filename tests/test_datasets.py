@@ -29,7 +29,7 @@ def assets(tmp_path_factory):
     return str(d)
 
 
-@pytest.mark.slow
+@pytest.mark.long
 def test_build_load_verify_and_determinism(tmp_path, assets):
     root = str(tmp_path)
     path = datasets.build(f"{ENV}-random", 0, root, assets=assets, **KW)

@@ -84,7 +84,7 @@ def test_timelimit_true_terminal_beats_timeout():
     assert out[2] == (1.0, 1.0, 0.0)  # terminal on the limit step counts as terminal
 
 
-@pytest.mark.slow
+@pytest.mark.long
 def test_mjx_halfcheetah_timeout_at_limit():
     """Real MJX env: a 30-step limit gives truncation (not terminal) at steps 30 and 60.
 

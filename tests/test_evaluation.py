@@ -288,6 +288,7 @@ def hopper(tmp_path_factory):
         cli.kill()
 
 
+@pytest.mark.long
 def test_hopper_grid_one_call_equals_per_pair_loop(hopper):
     """The 2 q x 2 lambda x (2 + 2) episodes x 20 steps grid in one call equals a Python loop over
     pairs, each pair's episodes run alone on the same keys (every row of the batch set to that
@@ -307,6 +308,7 @@ def test_hopper_grid_one_call_equals_per_pair_loop(hopper):
             np.testing.assert_allclose(alone.returns[row], grid.returns[p], rtol=1e-5, atol=1e-4)
 
 
+@pytest.mark.long
 def test_hopper_cli_sharded_equals_in_process(hopper):
     h = hopper
     try:
@@ -340,6 +342,7 @@ def _cli(argv):
     return grid_eval.main(argv)
 
 
+@pytest.mark.long
 def test_cli_dim_mismatch_and_bad_grid(hopper, capsys, tmp_path):
     from qgdp_jax import checkpoint
     agent = make_agent(TINY, 17, 6)  # walker2d-sized checkpoint labelled as a hopper task

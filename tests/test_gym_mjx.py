@@ -143,7 +143,7 @@ def test_errors():
 
 # -------------------------------------------------------------------------- parity (float64)
 
-@pytest.mark.slow
+@pytest.mark.long
 @pytest.mark.parametrize("name,rollout", _cases())
 def test_obs_reward_parity_float64(parity, name, rollout):
     """MJX matches Gymnasium to OBS_TOL/REW_TOL at every step where Gymnasium is itself
@@ -161,7 +161,7 @@ def test_obs_reward_parity_float64(parity, name, rollout):
     assert rew[:horizon].max() <= REW_TOL, (name, rew[:horizon].max(), int(rew.argmax()))
 
 
-@pytest.mark.slow
+@pytest.mark.long
 @pytest.mark.parametrize("name,rollout", _cases())
 def test_termination_and_truncation_match(parity, name, rollout):
     out = parity[name][rollout]
@@ -181,7 +181,7 @@ def test_termination_and_truncation_match(parity, name, rollout):
         assert not g_term.any()
 
 
-@pytest.mark.slow
+@pytest.mark.long
 @pytest.mark.parametrize("name", gym_mjx.GYM_ENVS)
 def test_reset_noise_and_obs(parity, name):
     out = parity[name]["reset"]

@@ -87,6 +87,7 @@ def quick_run(tmp_path_factory):
     return out
 
 
+@pytest.mark.long
 def test_quick_run_schema(quick_run):
     records = json.loads((quick_run / "summary.json").read_text())
     assert isinstance(records, list) and records
@@ -118,6 +119,7 @@ def test_quick_run_schema(quick_run):
         assert (quick_run / f).stat().st_size > 0
 
 
+@pytest.mark.long
 def test_quick_run_qgdp_q_reward_rises_with_q_on_increasing(quick_run):
     """Paper's first claim in its most robust form (seen in every run so far): on 'increasing',
     asking qGDP-Q for a higher quantile gives higher-reward samples (q 0.5 -> 1.0, lambda >= 1)."""

@@ -33,9 +33,9 @@ def hopper_fixture(tmp_path_factory):
     return path
 
 
-# One driver config for the bandit tests below, so their runs share compiled programs (the
-# phase functions are cached per config); 35 + 25 steps in dispatches of 10 end each phase
-# with a shorter dispatch.
+# One driver config and seed count (2, vmapped) for the bandit tests below, so their runs share
+# compiled programs (the phase functions are cached per config); 35 + 25 steps in dispatches
+# of 10 end each phase with a shorter dispatch.
 BANDIT_CFG = QGDPConfig(hidden_dim=16, batch_size=32, critic_steps=35, actor_steps=25,
                         steps_per_dispatch=10, num_quantiles=3)
 
@@ -190,7 +190,7 @@ def test_unwritable_output_dir(hopper_fixture, tmp_path, capsys):
 def test_nan_loss_stops_and_keeps_earlier_checkpoints(tmp_path):
     good = _bandit_dataset(0)
     cfg = BANDIT_CFG
-    kw = dict(num_seeds=1, seed=0, checkpoint_dir=str(tmp_path / "ck"), checkpoint_every=1,
+    kw = dict(num_seeds=2, seed=0, checkpoint_dir=str(tmp_path / "ck"), checkpoint_every=1,
               metrics_path=str(tmp_path / "m.jsonl"), progress=False)
     training.train_seeds(cfg, good, stop_after=2, **kw)
     assert checkpoint.latest_step(kw["checkpoint_dir"]) == 2
@@ -211,7 +211,7 @@ def test_a_second_run_of_the_same_config_in_one_process_compiles_nothing(tmp_pat
     cfg = BANDIT_CFG
     def run(seed):
         out = tmp_path / f"seed{seed}"
-        return training.train_seeds(cfg, ds, num_seeds=1, seed=seed,
+        return training.train_seeds(cfg, ds, num_seeds=2, seed=seed,
                                     checkpoint_dir=str(out / "ck"), checkpoint_every=1,
                                     metrics_path=str(out / "m.jsonl"), progress=False)
 
@@ -238,7 +238,7 @@ def test_ctrl_c_checkpoints_the_last_recorded_dispatch_and_the_rerun_matches(tmp
 
     def kw(name):
         os.makedirs(tmp_path / name, exist_ok=True)
-        return dict(num_seeds=1, seed=0, checkpoint_dir=str(tmp_path / name / "ck"),
+        return dict(num_seeds=2, seed=0, checkpoint_dir=str(tmp_path / name / "ck"),
                     checkpoint_every=2, metrics_path=str(tmp_path / name / "m.jsonl"),
                     progress=False)
 
@@ -273,6 +273,7 @@ def test_ctrl_c_checkpoints_the_last_recorded_dispatch_and_the_rerun_matches(tmp
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
+@pytest.mark.long
 def test_suite_end_to_end_with_grid_eval_on_real_data_format(hopper_fixture, tmp_path):
     """D4RL-format data -> experiments.suite -> train -> checkpoint -> grid evaluation in the
     Gymnasium-v5 MJX port -> tar export and the Table 1 / Table 4 analogs."""
@@ -359,8 +360,7 @@ def test_chunked_driver_equals_make_train(tmp_path):
     """The driver's dispatches (checkpoints, progress) compute what jax.vmap(make_train) does."""
     from qgdp_jax import make_train
     ds = _bandit_dataset(1)
-    cfg = QGDPConfig(hidden_dim=16, batch_size=32, critic_steps=25, actor_steps=15,
-                     steps_per_dispatch=10, num_quantiles=3)  # full chunks and a remainder
+    cfg = BANDIT_CFG  # full chunks and a remainder
     res = training.train_seeds(cfg, ds, num_seeds=2, seed=7, checkpoint_dir=str(tmp_path / "ck"),
                                checkpoint_every=10, metrics_path=str(tmp_path / "m.jsonl"),
                                progress=False)
@@ -393,7 +393,7 @@ def test_driver_queues_one_dispatch_ahead_within_a_phase(tmp_path, monkeypatch):
 
     monkeypatch.setattr(training, "chunk_keys", keys_logged)
     monkeypatch.setattr(training, "_append_row", append_logged)
-    training.train_seeds(cfg, ds, num_seeds=1, seed=0, checkpoint_dir=str(tmp_path / "ck"),
+    training.train_seeds(cfg, ds, num_seeds=2, seed=0, checkpoint_dir=str(tmp_path / "ck"),
                          checkpoint_every=10, metrics_path=str(tmp_path / "m.jsonl"),
                          progress=False)
     L, R = "launch", "record"
