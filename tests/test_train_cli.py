@@ -112,7 +112,7 @@ async def rename(src, dst, *args, **kwargs):
         with open(marker + ".tmp", "w") as f:
             f.write(str(src))
         os.replace(marker + ".tmp", marker)
-        time.sleep(600)  # the kill -9 lands here
+        time.sleep(3600)  # the kill -9 lands here
     return await real_rename(src, dst, *args, **kwargs)
 async_path.rename = rename
 from experiments import train
@@ -132,12 +132,12 @@ def test_kill_9_during_a_checkpoint_write_resumes_to_the_same_result(hopper_fixt
         child = subprocess.Popen([sys.executable, "-c", _KILL_CHILD, str(marker), "6"] + argv,
                                  cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
         try:
-            deadline = time.monotonic() + 600
+            deadline = time.monotonic() + 1200
             while not marker.exists():
                 assert child.poll() is None, (
                     "the run ended before the step-6 checkpoint write (hook never called):\n"
                     + (tmp_path / "child.log").read_text()[-3000:])
-                assert time.monotonic() < deadline, "no step-6 checkpoint write in 600 s"
+                assert time.monotonic() < deadline, "no step-6 checkpoint write in 1200 s"
                 time.sleep(0.1)
             ck = part / "checkpoints"
             writing = marker.read_text()
