@@ -1,5 +1,6 @@
 import contextlib
 import os
+import sys
 import time
 import types
 
@@ -88,6 +89,8 @@ def pytest_runtest_protocol(item, nextitem):
     if _COMPILE_STATS:
         _per_test.append((time.perf_counter() - t0, _compiles["n"] - n0,
                           _compiles["secs"] - s0, item.nodeid))
+        sys.stderr.write("\n[compile stats] %.1f s wall %d compiles %.1f s  %s\n"
+                         % (_per_test[-1][:3] + (item.nodeid,)))  # as it ends: a cut run keeps them
 
 
 def pytest_terminal_summary(terminalreporter):
