@@ -67,8 +67,9 @@ def backend_compiles():
 
 
 # QGDP_COMPILE_STATS=1 pytest ...: per test, its wall time and the number and seconds of XLA
-# backend compiles in this process (subprocesses not counted), listed after the run. Compile
-# counts do not depend on how loaded the machine is, so they measure a test-suite change.
+# backend compiles in this process (subprocesses not counted), as each test ends and after the
+# run. Compile counts do not depend on how loaded the machine is, so they measure a test-suite
+# change.
 _COMPILE_STATS = os.environ.get("QGDP_COMPILE_STATS") == "1"
 _compiles = {"n": 0, "secs": 0.0}
 _per_test = []
