@@ -2,7 +2,6 @@ import contextlib
 import os
 import sys
 import time
-import types
 
 import jax
 import numpy as np
@@ -24,26 +23,6 @@ def tiny_dataset():
     obs = rng.normal(size=(n, s))
     act = rng.uniform(-1, 1, size=(n, a))
     return make_dataset(obs, act, act.sum(-1), obs + 0.1, (rng.uniform(size=n) < 0.05).astype(float))
-
-
-@pytest.fixture(scope="session")
-def jitted():
-    """``jitted(agent).critic_scan(state, dataset, key, num_steps)`` (also ``init``,
-    ``critic_step``, ``actor_step``, ``actor_scan``, ``label_counts``): one jit wrapper per agent
-    function for the whole suite, the dataset an argument, so tests that run one agent at the
-    same shapes share its compiled programs instead of each compiling its own closure."""
-    cache = {}
-
-    def get(agent):
-        if id(agent) not in cache:  # agents are cached per config, so they live on
-            cache[id(agent)] = (agent, types.SimpleNamespace(
-                init=jax.jit(agent.init), critic_step=jax.jit(agent.critic_step),
-                actor_step=jax.jit(agent.actor_step),
-                critic_scan=jax.jit(agent.critic_scan, static_argnums=3),
-                actor_scan=jax.jit(agent.actor_scan, static_argnums=4),
-                label_counts=jax.jit(agent.label_counts, static_argnames="chunk")))
-        return cache[id(agent)][1]
-    return get
 
 
 @pytest.fixture

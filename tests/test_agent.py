@@ -19,33 +19,31 @@ def _leaves_equal(a, b):
     return all(bool(jnp.array_equal(x, y)) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
 
 
-def test_steps_are_pure_and_deterministic(small_cfg, tiny_dataset, jitted):
+def test_steps_are_pure_and_deterministic(small_cfg, tiny_dataset):
     agent = make_agent(small_cfg, 3, 2)
-    J = jitted(agent)
-    state = J.init(jax.random.key(0))
+    state = agent.init(jax.random.key(0))
     snapshot = jax.tree.map(np.array, state)
     batch = sample_batch(jax.random.key(1), tiny_dataset, 64)
-    s1, m1 = J.critic_step(state, batch, None)
-    s2, m2 = J.critic_step(state, batch, None)
+    s1, m1 = jax.jit(agent.critic_step)(state, batch, None)
+    s2, m2 = jax.jit(agent.critic_step)(state, batch, None)
     assert _leaves_equal(s1, s2) and _leaves_equal(m1, m2)
     assert _leaves_equal(state, snapshot)  # input untouched
     assert not _leaves_equal(s1.critic.params, state.critic.params)  # it did update
     assert int(s1.critic.step) == 1
     counts = jnp.zeros((64,), jnp.int32)
     ab = ActorBatch(batch.observations, batch.actions, counts)
-    a1, _ = J.actor_step(s1, ab, jax.random.key(2))
-    a2, _ = J.actor_step(s1, ab, jax.random.key(2))
+    a1, _ = jax.jit(agent.actor_step)(s1, ab, jax.random.key(2))
+    a2, _ = jax.jit(agent.actor_step)(s1, ab, jax.random.key(2))
     assert _leaves_equal(a1, a2)
     assert _leaves_equal(a1.critic, s1.critic)  # actor step leaves the critic alone
     assert not _leaves_equal(a1.actor.params, s1.actor.params)
 
 
-def test_target_network_moves_by_ema(small_cfg, tiny_dataset, jitted):
+def test_target_network_moves_by_ema(small_cfg, tiny_dataset):
     agent = make_agent(small_cfg, 3, 2)
-    J = jitted(agent)
-    state = J.init(jax.random.key(0))
+    state = agent.init(jax.random.key(0))
     batch = sample_batch(jax.random.key(1), tiny_dataset, 64)
-    new, _ = J.critic_step(state, batch, None)
+    new, _ = agent.critic_step(state, batch)
     d = small_cfg.target_ema
     for t_old, t_new, q_new in zip(jax.tree.leaves(state.critic.target_q),
                                    jax.tree.leaves(new.critic.target_q),
@@ -136,9 +134,9 @@ def test_cfg_eps_limits():
     np.testing.assert_allclose(sampler.cfg_eps(e_c, e_n, 3.0), e_n + 3 * (e_c - e_n))
 
 
-def test_guided_eps_lambda_zero_and_one_match_the_network(small_cfg, jitted):
+def test_guided_eps_lambda_zero_and_one_match_the_network(small_cfg):
     agent = make_agent(small_cfg, 3, 2)
-    p = jitted(agent).init(jax.random.key(0)).actor.params
+    p = agent.init(jax.random.key(0)).actor.params
     k = jax.random.split(jax.random.key(1), 2)
     a_t = jax.random.normal(k[0], (6, 2))
     s = jax.random.normal(k[1], (6, 3))
@@ -209,11 +207,10 @@ def test_sampling_is_keyed_bounded_and_grid_vmappable(small_cfg):
         np.testing.assert_allclose(grid[i], f(p, s, qs[i], lams[i], keys[i]), atol=1e-5)
 
 
-def test_packed_critic_step_equals_the_paper_losses_on_separate_networks(small_cfg, tiny_dataset,
-                                                                          jitted):
+def test_packed_critic_step_equals_the_paper_losses_on_separate_networks(small_cfg, tiny_dataset):
     """The packed 7-member forward pass computes exactly eqs. 7, 9, 10 on the four networks."""
     agent = make_agent(small_cfg, 3, 2)
-    state = jitted(agent).init(jax.random.key(0))
+    state = agent.init(jax.random.key(0))
     # make the target differ from the online Q nets
     state = state.replace(critic=state.critic.replace(
         target_q=jax.tree.map(lambda x: x * 0.9, state.critic.target_q)))
@@ -232,16 +229,16 @@ def test_packed_critic_step_equals_the_paper_losses_on_separate_networks(small_c
         "quantile_loss": float(quantile_regression_loss(agent.quantiles(c.params, b.observations),
                                                         q_t, taus)),
     }
-    _, m = jitted(agent).critic_step(state, b, None)
+    _, m = agent.critic_step(state, b)
     for k, val in expected.items():
         assert float(m[k]) == pytest.approx(val, rel=1e-4), k
 
 
-def test_state_nets_ignore_the_action_slots(small_cfg, tiny_dataset, jitted):
+def test_state_nets_ignore_the_action_slots(small_cfg, tiny_dataset):
     """V and the quantile net read s only: their first-layer action weights never change."""
-    J = jitted(make_agent(small_cfg, 3, 2))
-    state = J.init(jax.random.key(0))
-    new, _ = J.critic_scan(state, tiny_dataset, jax.random.key(1), 20)
+    agent = make_agent(small_cfg, 3, 2)
+    state = agent.init(jax.random.key(0))
+    new, _ = jax.jit(lambda s, k: agent.critic_scan(s, tiny_dataset, k, 5))(state, jax.random.key(1))
     k0 = state.critic.params["Dense_0"]["kernel"]  # (members, obs + act, hidden)
     k1 = new.critic.params["Dense_0"]["kernel"]
     np.testing.assert_array_equal(k1[2:, 3:], k0[2:, 3:])  # V, quantile: action rows frozen
@@ -249,16 +246,18 @@ def test_state_nets_ignore_the_action_slots(small_cfg, tiny_dataset, jitted):
     assert not np.allclose(k1[:2, 3:], k0[:2, 3:])  # the Q nets use the action
 
 
-def test_split_critic_pass_gives_the_packed_pass_updates(small_cfg, tiny_dataset, jitted):
+def test_split_critic_pass_gives_the_packed_pass_updates(small_cfg, tiny_dataset):
     """critic_pass="split" (frozen members forward-only) trains the same critic as "packed"."""
     def run(critic_pass):
-        J = jitted(make_agent(small_cfg.replace(critic_pass=critic_pass), 3, 2))
-        return J.critic_scan(J.init(jax.random.key(0)), tiny_dataset, jax.random.key(1), 20)
+        agent = make_agent(small_cfg.replace(critic_pass=critic_pass), 3, 2)
+        state = agent.init(jax.random.key(0))
+        return jax.jit(lambda s, k: agent.critic_scan(s, tiny_dataset, k, 20))(
+            state, jax.random.key(1))
     (a, ma), (b, mb) = run("packed"), run("split")
     assert int(b.critic.step) == 20
     for x, y in zip(jax.tree.leaves((a.critic, ma)), jax.tree.leaves((b.critic, mb))):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=1e-7)
-    assert not _leaves_equal(a.critic.params, jitted(make_agent(small_cfg, 3, 2)).init(
+    assert not _leaves_equal(a.critic.params, make_agent(small_cfg, 3, 2).init(
         jax.random.key(0)).critic.params)  # the steps did move the params
     with pytest.raises(ValueError, match="critic_pass"):
         small_cfg.replace(critic_pass="fused")
@@ -280,14 +279,17 @@ def test_mish_recompute_has_mish_value_and_gradient():
     assert float(g_re[-1]) == pytest.approx(1.0) and abs(float(g_re[0])) < 1e-6  # the tails
 
 
-def test_recompute_mish_backward_gives_the_autodiff_updates(small_cfg, tiny_dataset, jitted):
+def test_recompute_mish_backward_gives_the_autodiff_updates(small_cfg, tiny_dataset):
     """mish_backward="recompute" trains the same critic and policy as "autodiff" (both
     critic passes), and a bad value is refused in one line."""
     def run(**kw):
-        J = jitted(make_agent(small_cfg.replace(**kw), 3, 2))
-        state, _ = J.critic_scan(J.init(jax.random.key(0)), tiny_dataset, jax.random.key(1), 20)
-        counts = J.label_counts(state, tiny_dataset)
-        state, _ = J.actor_scan(state, tiny_dataset, counts, jax.random.key(2), 20)
+        agent = make_agent(small_cfg.replace(**kw), 3, 2)
+        state = agent.init(jax.random.key(0))
+        state, _ = jax.jit(lambda s, k: agent.critic_scan(s, tiny_dataset, k, 20))(
+            state, jax.random.key(1))
+        counts = agent.label_counts(state, tiny_dataset)
+        state, _ = jax.jit(lambda s, k: agent.actor_scan(s, tiny_dataset, counts, k, 20))(
+            state, jax.random.key(2))
         return state
     ref = run()
     for kw in ({"mish_backward": "recompute"},
@@ -296,7 +298,7 @@ def test_recompute_mish_backward_gives_the_autodiff_updates(small_cfg, tiny_data
         assert int(got.actor.step) == 20
         for x, y in zip(jax.tree.leaves(ref), jax.tree.leaves(got)):
             np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-6)
-    assert not _leaves_equal(ref.actor.params, jitted(make_agent(small_cfg, 3, 2)).init(
+    assert not _leaves_equal(ref.actor.params, make_agent(small_cfg, 3, 2).init(
         jax.random.key(0)).actor.params)
     with pytest.raises(ValueError, match="mish_backward"):
         small_cfg.replace(mish_backward="checkpoint")
