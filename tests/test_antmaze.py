@@ -328,6 +328,7 @@ def workers(tmp_path_factory):
     return out
 
 
+@pytest.mark.long
 def test_mjx_rollout_matches_c_mujoco_against_a_wall(workers):
     r = workers["physics"]
     assert r["wall_contacts"] > 0          # the rollout does touch the wall ...
@@ -335,6 +336,7 @@ def test_mjx_rollout_matches_c_mujoco_against_a_wall(workers):
     assert max(r["qpos_err"]) < QPOS_TOL, r["qpos_err"]
 
 
+@pytest.mark.long
 def test_observation_layout_goal_reward_termination_and_time_limit(workers):
     r = workers["physics"]
     assert r["obs_shape"] == [29]
@@ -350,6 +352,7 @@ def test_observation_layout_goal_reward_termination_and_time_limit(workers):
     assert 0 <= r["reset_goal"][0] <= 0.5 and 7 <= r["reset_goal"][1] <= 8.5
 
 
+@pytest.mark.long
 def test_dataset_protocol_reduced(workers):
     r = workers["dataset"]
     obs, nobs = np.array(r["observations"]), np.array(r["next_observations"])
@@ -379,6 +382,7 @@ def test_dataset_protocol_reduced(workers):
     assert r["ds_size"] == 10 and r["ends"][5] and r["ends"][9]
 
 
+@pytest.mark.long
 def test_direction_task(workers):
     rows = workers["dataset"]["direction"]
     for k, r in enumerate(rows):

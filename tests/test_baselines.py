@@ -157,7 +157,7 @@ LEARN = {
 }
 
 
-@pytest.mark.slow
+@pytest.mark.long
 @pytest.mark.parametrize("algo", sorted(LEARN))
 def test_each_method_learns_the_best_action(algo):
     data = bandit(expert=algo == "bc")

@@ -348,7 +348,7 @@ def test_train_resumable_cut_then_resumed_to_done(tmp_path, monkeypatch, toy_phy
 
 # ----------------------------------------------------------------------------- Gymnasium
 
-@pytest.mark.slow
+@pytest.mark.long
 def test_policy_returns_in_gymnasium_and_the_port():
     """A trained snapshot (v1 hopper expert, deterministic; hopper's obs layout is the same in
     brax and Gymnasium) rolled in ``gymnasium.make("Hopper-v5")`` and in ``gym_mjx`` (float64)
