@@ -22,7 +22,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments.common import atomic_open, write_json
-from qgdp_jax import envs, sac
+from qgdp_jax import envs
+from qgdp_jax.data import behaviour_sac as sac
 
 
 def _device() -> str:

@@ -131,7 +131,7 @@ def _bench_seeds(args, ds, obs_dim, act_dim, cfg, n_seeds, record) -> None:
     """The full critic-phase and actor steps vmapped over ``n_seeds`` seeds: the very phase
     functions ``training.train_seeds`` runs (``training.phase_fns``), so the benchmark times what
     a run does. ms per vmapped step and per seed-step, into ``record``."""
-    from qgdp_jax.training import phase_fns
+    from qgdp_jax.runs.training import phase_fns
     fns = phase_fns(cfg, obs_dim, act_dim)
     seed_keys = jax.random.split(jax.random.key(0), n_seeds)
     state = fns.init(seed_keys)

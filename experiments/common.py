@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from qgdp_jax.files import atomic_open  # noqa: F401  (re-exported for the CLIs)
+from qgdp_jax.util.files import atomic_open  # noqa: F401  (re-exported for the CLIs)
 
 
 def write_text(path: str, text: str) -> None:

@@ -18,7 +18,9 @@ import sys
 import time
 
 from experiments.common import write_json
-from qgdp_jax import d4rl_io, datasets, envs
+from qgdp_jax import envs
+from qgdp_jax.data import d4rl_io
+from qgdp_jax.data import generated as datasets
 from qgdp_jax.data import DataError, episode_returns
 
 

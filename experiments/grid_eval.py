@@ -143,7 +143,7 @@ def run(args) -> dict:
     if args.steps < 1:
         raise ev.EvaluationError(f"--steps must be >= 1, got {args.steps}")
 
-    from qgdp_jax import checkpoint as ckpt
+    from qgdp_jax.runs import checkpoint as ckpt
     from qgdp_jax import envs
 
     meta = ckpt.read_meta(args.checkpoint, args.step)
@@ -422,7 +422,7 @@ def main(argv=None) -> int:
         print(f"grid_eval: error: {e}", file=sys.stderr)
         return 2
     except Exception as e:  # one-line message for the known input errors, no traceback
-        from qgdp_jax.checkpoint import CheckpointError
+        from qgdp_jax.runs.checkpoint import CheckpointError
         from qgdp_jax.config import ConfigError
         from qgdp_jax.evaluation import EvaluationError
         from qgdp_jax.envs import EnvError

@@ -30,7 +30,7 @@ def _grid(args, k, agent, params):
 
     from qgdp_jax import envs
     from qgdp_jax import evaluation as ev
-    from qgdp_jax.devices import batch_mesh
+    from qgdp_jax.util.devices import batch_mesh
 
     env = envs.make_env(args.env, episode_length=args.steps)
     evaluator = ev.make_grid_evaluator(agent, env, args.steps, mesh=batch_mesh(jax.devices()[:k]))
@@ -52,7 +52,7 @@ def _train(args, k, agent, ds):
     import jax
     import numpy as np
 
-    from qgdp_jax.devices import batch_mesh, replicate, shard_leading
+    from qgdp_jax.util.devices import batch_mesh, replicate, shard_leading
 
     mesh = batch_mesh(jax.devices()[:k])
     keys = jax.random.split(jax.random.key(1), args.seeds)

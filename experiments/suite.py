@@ -40,7 +40,7 @@ PAPER = os.path.join(os.path.dirname(__import__("qgdp_jax").__file__), "assets",
 
 
 def _tasks(spec: str) -> list[str]:
-    from qgdp_jax.report import TABLE1_TASKS
+    from qgdp_jax.runs.report import TABLE1_TASKS
     return list(TABLE1_TASKS) if spec == "table1" else [t for t in spec.split(",") if t]
 
 
@@ -108,7 +108,7 @@ def run(a) -> int:
 
 
 def report(a) -> int:
-    from qgdp_jax import report as rp
+    from qgdp_jax.runs import report as rp
     rows = [r for r in rp.collect(a.root) if a.profile in (None, r["profile"])]
     if not rows:
         print(f"error: no finished runs under {a.root}"

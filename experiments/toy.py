@@ -36,7 +36,7 @@ def main(argv=None) -> list[dict]:
     if args.cache_dir:
         jax.config.update("jax_compilation_cache_dir", args.cache_dir)
     from tqdm import tqdm
-    from qgdp_jax import toy
+    from qgdp_jax.studies import toy
 
     settings = dataclasses.replace(toy.QUICK if args.quick else toy.FULL, seed=args.seed)
     args.out.mkdir(parents=True, exist_ok=True)

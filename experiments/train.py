@@ -78,7 +78,9 @@ def _load_data(args, env_name) -> LoadedData:
     the arrays already read, so the file is read and hashed once)."""
     import numpy as np
 
-    from qgdp_jax import d4rl_io, datasets, envs
+    from qgdp_jax import envs
+    from qgdp_jax.data import d4rl_io
+    from qgdp_jax.data import generated as datasets
     from qgdp_jax.data import episode_returns
     from qgdp_jax.evaluation import eval_env_dims
 
@@ -114,7 +116,8 @@ def _device_kind() -> str:
 def run(args) -> dict:
     import dataclasses
 
-    from qgdp_jax import envs, training
+    from qgdp_jax import envs
+    from qgdp_jax.runs import training
     from qgdp_jax.config import QGDPConfig
     from qgdp_jax.data import normalize_rewards
 
@@ -213,7 +216,7 @@ def grid_without_episodes(grid: dict) -> dict:
 def _wall_time_line(s) -> str:
     """Phase times over every invocation of the run (its dispatches' own times), so a run that
     was resumed after its critic phase does not read "critic 0.0 s"; this invocation's apart."""
-    from qgdp_jax.report import whole_run_phase_seconds
+    from qgdp_jax.runs.report import whole_run_phase_seconds
     whole = whole_run_phase_seconds(s)
     this = s["phase_seconds"]
     line = ("- wall time: "  # n/a: resumed from rows that predate their dispatch times
@@ -276,12 +279,12 @@ def _write_report(run_dir, s, cfg) -> None:
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     try:
-        from qgdp_jax.checkpoint import CheckpointError
+        from qgdp_jax.runs.checkpoint import CheckpointError
         from qgdp_jax.config import ConfigError
-        from qgdp_jax.d4rl_io import DatasetNotFoundError
+        from qgdp_jax.data.d4rl_io import DatasetNotFoundError
         from qgdp_jax.data import DataError
         from qgdp_jax.envs import EnvError
-        from qgdp_jax.training import TrainingError
+        from qgdp_jax.runs.training import TrainingError
         run(args)
     except KeyboardInterrupt:
         print("interrupted: rerun the same command to resume from the newest checkpoint",

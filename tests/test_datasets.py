@@ -6,7 +6,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from qgdp_jax import datasets, envs, sac
+from qgdp_jax import envs
+from qgdp_jax.data import behaviour_sac as sac
+from qgdp_jax.data import generated as datasets
 from experiments import datasets as cli
 
 ENV = "halfcheetah"
@@ -109,7 +111,7 @@ def test_cli_errors_are_one_line(tmp_path, capsys, monkeypatch):
 
 
 def test_cli_info_json_on_d4rl_file(tmp_path, capsys):
-    from qgdp_jax import d4rl_io
+    from qgdp_jax.data import d4rl_io
     n = 10
     raw = dict(observations=np.zeros((n, 3)), actions=np.zeros((n, 2)), rewards=np.arange(n),
                next_observations=np.ones((n, 3)), terminals=np.eye(n)[4],
@@ -126,7 +128,7 @@ def test_a_failed_dataset_write_keeps_the_earlier_file_and_its_sidecars(tmp_path
     """datasets._write writes the hdf5 to a temporary path and renames it once its sha256 is
     taken: a write that fails midway (here, after the file is half written) leaves the earlier
     file, its .sha256 and .build.json as they were, and no temporary file."""
-    from qgdp_jax import d4rl_io
+    from qgdp_jax.data import d4rl_io
     path = str(tmp_path / "sub" / "hopper-random-seed0.hdf5")
     n = 6
     arrays = dict(observations=np.zeros((n, 11)), actions=np.zeros((n, 3)), rewards=np.ones(n),

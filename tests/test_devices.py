@@ -8,12 +8,12 @@ import sys
 import jax.numpy as jnp
 import numpy as np
 
-from qgdp_jax import devices
+from qgdp_jax.util import devices
 
 SCRIPT = r"""
 import jax, jax.numpy as jnp, numpy as np
 from qgdp_jax import QGDPConfig, make_agent, make_dataset
-from qgdp_jax.devices import batch_mesh, pad_leading, replicate, shard_leading
+from qgdp_jax.util.devices import batch_mesh, pad_leading, replicate, shard_leading
 assert len(jax.devices()) == 2, jax.devices()
 rng = np.random.default_rng(0)
 obs = rng.normal(size=(128, 3)); act = rng.uniform(-1, 1, (128, 2))

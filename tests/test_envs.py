@@ -90,7 +90,8 @@ def test_mjx_halfcheetah_timeout_at_limit():
 
     Uses the dataset rollout function (jit of scan over vmapped TimeLimit(make_env) steps) with
     the same arguments as tests/test_datasets.py, so one compilation serves both files."""
-    from qgdp_jax import datasets, sac
+    from qgdp_jax.data import behaviour_sac as sac
+    from qgdp_jax.data import generated as datasets
     spec = envs.env_spec("halfcheetah")
     reset, chunk = datasets._rollout_fn("halfcheetah", 30, 2, (256, 256))
     state = reset(jax.random.PRNGKey(0))

@@ -254,7 +254,8 @@ STEPS, N_SEL, N_REP = 20, 2, 2
 def hopper(tmp_path_factory):
     """Tiny untrained agent on hopper, saved as a checkpoint; the CLI is started on it at once
     (2 forced host devices) and the in-process evaluator is compiled once for the same keys."""
-    from qgdp_jax import checkpoint, envs
+    from qgdp_jax import envs
+    from qgdp_jax.runs import checkpoint
 
     tmp = tmp_path_factory.mktemp("grid")
     agent = make_agent(TINY, 11, 3)
@@ -341,7 +342,7 @@ def _cli(argv):
 
 
 def test_cli_dim_mismatch_and_bad_grid(hopper, capsys, tmp_path):
-    from qgdp_jax import checkpoint
+    from qgdp_jax.runs import checkpoint
     agent = make_agent(TINY, 17, 6)  # walker2d-sized checkpoint labelled as a hopper task
     bad = str(tmp_path / "bad")
     checkpoint.save(bad, 1, agent.init(jax.random.key(0)), TINY, obs_dim=17, action_dim=6,

@@ -36,7 +36,7 @@ import pytest
 pytest.importorskip("imageio", reason="gymnasium's MuJoCo envs need imageio (gymnasium[mujoco])")
 gym = pytest.importorskip("gymnasium")
 
-from qgdp_jax import gym_mjx  # noqa: E402
+from qgdp_jax.envs import gym_mjx  # noqa: E402
 
 N_STEPS = 120
 EPISODE = 50
@@ -64,7 +64,7 @@ _SCRIPT = r"""
 import json, sys
 import jax
 import numpy as np
-from qgdp_jax import gym_mjx
+from qgdp_jax.envs import gym_mjx
 assert jax.config.jax_enable_x64
 name, n, episode, self_eps = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4])
 rollouts = json.loads(sys.argv[5])

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from qgdp_jax import d4rl_io
+from qgdp_jax.data import d4rl_io
 from qgdp_jax.data import episode_returns
 
 

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from qgdp_jax import report
+from qgdp_jax.runs import report
 
 
 RECIPE = {"task": "hopper-medium-replay", "seed": 0, "num_envs": 128, "artefact_sha256": "f" * 64,

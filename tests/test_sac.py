@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from qgdp_jax import sac
+from qgdp_jax.data import behaviour_sac as sac
 
 
 class _S(NamedTuple):
@@ -52,7 +52,7 @@ def test_behaviour_save_round_trips_and_a_failed_save_keeps_the_earlier_artefact
     from types import SimpleNamespace
 
     from experiments import behaviour
-    from qgdp_jax.datasets import load_behaviour
+    from qgdp_jax.data.generated import load_behaviour
     cfg = SimpleNamespace(num_envs=4, warmup_steps=10, hidden=(8, 8))
     snaps = [{"w": np.full((2, 3), float(i), np.float32)} for i in range(2)]
     out = tmp_path / "new"  # a folder that does not exist yet

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from qgdp_jax import toy
+from qgdp_jax.studies import toy
 
 KEYS = {"dataset", "method", "param", "value", "guidance", "n", "mean_reward", "mean_radius",
         "frac_outside", "diversity"}

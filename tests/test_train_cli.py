@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 from experiments import train as train_cli
-from qgdp_jax import QGDPConfig, checkpoint, make_dataset, training
-from qgdp_jax.d4rl_io import write_d4rl_hdf5
+from qgdp_jax import QGDPConfig, make_dataset
+from qgdp_jax.runs import checkpoint, training
+from qgdp_jax.data.d4rl_io import write_d4rl_hdf5
 
 
 @pytest.fixture(scope="module")
@@ -185,7 +186,8 @@ def test_suite_end_to_end_with_grid_eval_on_real_data_format(hopper_fixture, tmp
     import tarfile
 
     from experiments import suite
-    from qgdp_jax import envs, report
+    from qgdp_jax import envs
+    from qgdp_jax.runs import report
     from qgdp_jax.data import episode_returns
     root, tar = str(tmp_path / "suite"), str(tmp_path / "light.tar.gz")
     argv = ["run", "--tasks", "hopper-medium", "--variants", "q", "--seeds", "2", "--profile",
@@ -218,7 +220,7 @@ def test_suite_end_to_end_with_grid_eval_on_real_data_format(hopper_fixture, tmp
     assert scores.size == 2 * grid["episodes"]
     assert f"| {first['q']:g} | {scores.mean():.1f} ± {scores.std():.1f} |" in text
     # the behaviour score is the D4RL-normalized mean return of the file's 6 episodes
-    from qgdp_jax.d4rl_io import load_d4rl
+    from qgdp_jax.data.d4rl_io import load_d4rl
     ds, ends = load_d4rl(hopper_fixture)
     want = envs.normalized_score("hopper", episode_returns(np.asarray(ds.rewards), ends).mean(),
                                  "d4rl")
@@ -344,7 +346,7 @@ def test_wall_time_line_never_passes_one_process_off_as_the_whole_run():
 def test_paper_profile_is_table5_with_the_faster_step_implementation():
     """The paper profile keeps Table 5's hyperparameters and picks the critic pass and Mish
     backward that the GPU bench found fastest (the same updates as the library defaults)."""
-    from qgdp_jax.training import get_profile
+    from qgdp_jax.runs.training import get_profile
     cfg = QGDPConfig(**get_profile("paper").config)
     assert (cfg.batch_size, cfg.critic_steps, cfg.actor_steps, cfg.learning_rate) == (
         2560, 400_000, 400_000, 3e-4)

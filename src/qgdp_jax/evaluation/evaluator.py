@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import PartitionSpec as P
 
-from qgdp_jax import devices as dev
+from qgdp_jax.util import devices as dev
 
 # The paper's full grid (§6.1's implementation paragraph: 10 q x 7 lambda) and Table 3's
 # small grid (§6.3).
@@ -306,7 +306,7 @@ def make_eval_env(env_name: str, num_steps: int, backend: str = "brax"):
     or the MJX port of Gymnasium v5 (``"gym"``, for policies trained on D4RL/Minari data).
     Cached (envs are immutable), so evaluators built on it can be reused in a process."""
     if backend == "gym":
-        from qgdp_jax import gym_mjx
+        from qgdp_jax.envs import gym_mjx
         return gym_mjx.make_gym_env(env_name, episode_length=num_steps)
     if backend != "brax":
         raise EvaluationError(f"unknown backend {backend!r}; expected one of {BACKENDS}")
@@ -317,7 +317,7 @@ def make_eval_env(env_name: str, num_steps: int, backend: str = "brax"):
 def eval_env_dims(env_name: str, backend: str = "brax") -> tuple[int, int]:
     """(obs_dim, action_dim) of ``make_eval_env(env_name, ., backend)``, without a reset."""
     if backend == "gym":
-        from qgdp_jax import gym_mjx
+        from qgdp_jax.envs import gym_mjx
         env = gym_mjx.make_gym_env(env_name)
         return int(env.observation_size), int(env.action_size)
     if backend != "brax":

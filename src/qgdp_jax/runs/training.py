@@ -21,13 +21,13 @@ from typing import Callable, NamedTuple
 import jax
 import numpy as np
 
-from qgdp_jax import checkpoint as ckpt
+from qgdp_jax.runs import checkpoint as ckpt
 from qgdp_jax.agent import AgentState, dispatch_key, make_agent
 from qgdp_jax.config import QGDPConfig
 from qgdp_jax.data import Dataset
-from qgdp_jax.devices import batch_mesh, replicate, shard_leading
+from qgdp_jax.util.devices import batch_mesh, replicate, shard_leading
 from qgdp_jax.evaluation import PAPER_GUIDANCE, PAPER_Q, SMALL_GUIDANCE, SMALL_Q
-from qgdp_jax.files import atomic_open
+from qgdp_jax.util.files import atomic_open
 
 PHASES = ("critic", "actor")
 

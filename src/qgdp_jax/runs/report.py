@@ -14,7 +14,7 @@ import os
 
 import numpy as np
 
-from qgdp_jax.files import atomic_path
+from qgdp_jax.util.files import atomic_path
 
 TABLE1_TASKS = tuple(f"{e}-{k}" for k in ("medium", "medium-replay", "medium-expert")
                      for e in ("halfcheetah", "hopper", "walker2d"))

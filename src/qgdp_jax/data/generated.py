@@ -43,7 +43,7 @@ import numpy as np
 
 from qgdp_jax import envs
 from qgdp_jax.data import DataError, Dataset, episode_returns, make_dataset
-from qgdp_jax.files import atomic_open, atomic_path
+from qgdp_jax.util.files import atomic_open, atomic_path
 
 GENERATOR_VERSION = 1
 CHUNK = 50  # env steps per jitted scan call
@@ -102,7 +102,7 @@ def load_behaviour(env_name: str, assets: str | None = None) -> dict:
 
 
 def snapshot_params(beh: dict, i: int):
-    from qgdp_jax import sac
+    from qgdp_jax.data import behaviour_sac as sac
     return sac.params_from_numpy({k: v[i] for k, v in beh["actor"].items()})
 
 
@@ -113,7 +113,7 @@ def _rollout_fn(env_name: str, episode_length: int, num_envs: int, hidden: tuple
     """jit(chunk): (params, use_policy, state, key) -> (state, transitions (CHUNK, N, ...))."""
     import jax
     import jax.numpy as jnp
-    from qgdp_jax import sac
+    from qgdp_jax.data import behaviour_sac as sac
 
     env = envs.make_env(env_name, episode_length)
     spec = envs.env_spec(env_name)
@@ -155,7 +155,7 @@ def rollout_segments(env_name: str, segments, num_envs: int, key, hidden=(256, 2
     transition of every stream flagged as a timeout (unless terminal)."""
     import jax
     import jax.numpy as jnp
-    from qgdp_jax import sac
+    from qgdp_jax.data import behaviour_sac as sac
 
     reset, chunk = _rollout_fn(env_name, episode_length, num_envs, tuple(hidden))
     spec = envs.env_spec(env_name)
@@ -259,7 +259,7 @@ _VOLATILE = ("seconds", "device")  # kept out of the hdf5 so its bytes (and sha2
 
 
 def _write(path: str, arrays: dict, attrs: dict) -> None:
-    from qgdp_jax.d4rl_io import write_d4rl_hdf5
+    from qgdp_jax.data.d4rl_io import write_d4rl_hdf5
     # the sidecars follow the file: a failed write leaves the earlier file and its sidecars
     with atomic_path(path) as tmp:
         write_d4rl_hdf5(tmp, arrays, attrs={k: v for k, v in attrs.items() if k not in _VOLATILE})
@@ -287,7 +287,7 @@ def verify(path: str) -> str:
 def load_arrays(task: str, seed: int = 0, root: str | None = None, *, build_missing: bool = True,
                 verbose: bool = False, **build_kw) -> dict:
     """Raw D4RL-schema arrays of a generated task (built on first use), sha256-checked."""
-    from qgdp_jax.d4rl_io import DatasetNotFoundError, read_d4rl_hdf5
+    from qgdp_jax.data.d4rl_io import DatasetNotFoundError, read_d4rl_hdf5
     path = dataset_path(task, seed, root)
     if not os.path.exists(path):
         if not build_missing:
@@ -323,7 +323,7 @@ def load(task: str, seed: int = 0, root: str | None = None, **kw) -> tuple[Datas
 
 def from_arrays(task: str, raw: dict) -> tuple[Dataset, np.ndarray]:
     """``(Dataset, episode_ends)`` of raw D4RL-schema arrays of ``task`` (``load_arrays``)."""
-    from qgdp_jax.d4rl_io import d4rl_transitions
+    from qgdp_jax.data.d4rl_io import d4rl_transitions
     arrays, ends = d4rl_transitions(raw)
     env_name, _ = envs.parse_task(task)
     spec = envs.env_spec(env_name)

@@ -1,0 +1,19 @@
+"""Policy evaluation: the compiled (q, lambda) grid evaluator (``evaluator``)."""
+
+from qgdp_jax.evaluation.evaluator import (BACKENDS, PAPER_GUIDANCE, PAPER_Q, SMALL_GUIDANCE,
+                                           SMALL_Q, EvaluationError, GridEvaluator, Rollout,
+                                           check_dims, env_keys, episode_keys, eval_env_dims,
+                                           finite_or_none, grid_pairs, held_out_pair,
+                                           make_env_rollout, make_eval_env, make_grid_evaluator,
+                                           make_rollout, oracle_pair, pair_stats, parse_floats,
+                                           policy_action, random_action, seed_params,
+                                           selection_keys, selection_report, stack_seed_params,
+                                           subset_mask, validate_grid)
+
+__all__ = ["BACKENDS", "PAPER_GUIDANCE", "PAPER_Q", "SMALL_GUIDANCE", "SMALL_Q",
+           "EvaluationError", "GridEvaluator", "Rollout", "check_dims", "env_keys",
+           "episode_keys", "eval_env_dims", "finite_or_none", "grid_pairs", "held_out_pair",
+           "make_env_rollout", "make_eval_env", "make_grid_evaluator", "make_rollout",
+           "oracle_pair", "pair_stats", "parse_floats", "policy_action", "random_action",
+           "seed_params", "selection_keys", "selection_report", "stack_seed_params",
+           "subset_mask", "validate_grid"]

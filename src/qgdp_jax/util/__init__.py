@@ -1,0 +1,1 @@
+"""Helpers shared by every layer: device meshes (``devices``) and atomic writes (``files``)."""
