@@ -60,7 +60,8 @@ def report(stats_json: str) -> str:
            "(complete) | min | max | normalized | build s | D4RL transitions | D4RL episodes |",
            "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
-        env, kind = envs.parse_task(r["task"])
+        spec = envs.get_task(r["task"])
+        env, kind = spec.env, spec.kind
         d = D4RL_COUNTS[kind]
         d = d[env] if isinstance(d, dict) else d
         ns = "-" if r.get("normalized_score") is None else f"{r['normalized_score']:.1f}"

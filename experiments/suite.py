@@ -60,7 +60,7 @@ def run(a) -> int:
     from qgdp_jax import envs
     tasks = _tasks(a.tasks)
     for t in tasks:
-        envs.parse_task(t)  # every name checked before anything runs
+        envs.get_task(t)  # every name checked before anything runs
     if a.seed_runs is not None and (a.seeds is not None or a.seed is not None):
         print("error: --seed-runs gives one 1-seed run per listed seed; it takes no --seeds "
               "or --seed", file=sys.stderr)

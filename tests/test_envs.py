@@ -104,3 +104,67 @@ def test_mjx_halfcheetah_timeout_at_limit():
     assert np.isfinite(np.asarray(tr["rewards"])).all()
     # the step counter restarted after the in-place reset
     np.testing.assert_array_equal(np.asarray(state.info["steps"]), [20, 20])
+
+
+# ----------------------------------------------------------------------------- task registry
+
+def test_get_task_parses_once_into_a_spec():
+    from qgdp_jax.envs import ALL_TASKS, TaskSpec, get_task
+    spec = get_task(" hopper-medium-replay-v2")
+    assert isinstance(spec, TaskSpec) and str(spec) == spec.name == "hopper-medium-replay"
+    assert (spec.env, spec.kind, spec.obs_dim, spec.action_dim) == ("hopper", "medium-replay", 11, 3)
+    assert (spec.backend, spec.reference, spec.reward_convention) == ("brax", "mjx", "locomotion")
+    assert (spec.expectile, spec.episode_length) == (0.7, 1000)
+    assert get_task(spec) is spec and ALL_TASKS["hopper-medium-replay"] is spec
+    gym = get_task(spec, "gym")
+    assert (gym.name, gym.backend, gym.reference) == ("hopper-medium-replay", "gym", "d4rl")
+    assert (get_task("ant-medium").obs_dim, get_task("ant-medium", "gym").obs_dim) == (27, 105)
+    with pytest.raises(Exception):
+        spec.obs_dim = 3  # frozen
+    # generated datasets fold a task's index in TASKS into their seed: the order is fixed
+    assert envs.TASKS.index("hopper-medium-replay") == 2 and envs.TASKS.index("walker2d-random") == 5
+    assert list(ALL_TASKS)[:len(envs.TASKS)] == list(envs.TASKS)
+
+
+def test_spec_scores_match_the_reference_table_and_errors_are_one_line():
+    from qgdp_jax.envs import get_task
+    spec = get_task("walker2d-medium")
+    assert spec.reference_scores() == envs.reference_scores("walker2d", "mjx")
+    assert spec.normalized_score(spec.reference_scores("d4rl")[1], "d4rl") == pytest.approx(100.0)
+    assert get_task("walker2d-medium", "gym").normalized_score(1.629008) == pytest.approx(0.0)
+    for call in (lambda: get_task("humanoid-medium"), lambda: get_task("hopper-medium", "pybullet"),
+                 lambda: get_task("ant-medium").reference_scores(),
+                 lambda: spec.reference_scores("gym")):
+        with pytest.raises(envs.EnvError) as e:
+            call()
+        assert "\n" not in str(e.value)
+    with pytest.raises(envs.EnvError, match="no MJX reference scores for 'ant'"):
+        get_task("ant-expert").normalized_score(1.0)
+
+
+def test_register_task_adds_a_task_and_its_backends(monkeypatch):
+    from qgdp_jax.envs import TaskSpec, registry
+    monkeypatch.setattr(registry, "ALL_TASKS", dict(registry.ALL_TASKS))
+    monkeypatch.setattr(registry, "_BY_BACKEND", dict(registry._BY_BACKEND))
+    maze = TaskSpec("antmaze-umaze", "antmaze-umaze", "umaze", 29, 8, backend="gym",
+                    reward_convention="antmaze", expectile=0.9, reference="d4rl",
+                    references=(("d4rl", 0.0, 1.0),))
+    registry.register_task(maze)
+    assert registry.get_task("antmaze-umaze-v2") is maze  # its first backend is its default
+    assert registry.get_task("antmaze-umaze", "gym") is maze
+    assert maze.normalized_score(0.5) == pytest.approx(50.0)
+    with pytest.raises(envs.EnvError, match="no 'brax' backend"):
+        registry.get_task("antmaze-umaze", "brax")
+    with pytest.raises(envs.EnvError):
+        registry.register_task(TaskSpec("x-y", "x", "y", 1, 1, backend="pybullet"))
+
+
+def test_gym_dims_in_the_registry_are_the_port_s():
+    """The registry states the Gymnasium-v5 port's dims without building it; they are the
+    built envs' own (the brax dims are checked against brax's envs in test_env_spec_cheap's
+    table and the rollout tests)."""
+    from qgdp_jax.envs import get_task, gym_mjx
+    for env in envs.ENVS:
+        g = gym_mjx.make_gym_env(env)
+        spec = get_task(f"{env}-medium", "gym")
+        assert (spec.obs_dim, spec.action_dim) == (g.observation_size, g.action_size), env

@@ -28,6 +28,8 @@ random hopper, so the flat D4RL schema is used instead.) Generation is determini
 seed, artefact and platform (same seed -> same bytes, tested on CPU); floating-point results may
 differ between CPU and GPU, so the sha256 guards the cache, it is not a cross-platform
 fingerprint.
+
+Every ``task`` argument takes a name or an ``envs.TaskSpec`` (``envs.get_task``).
 """
 
 from __future__ import annotations
@@ -66,8 +68,8 @@ def default_num_envs() -> int:
 
 
 def dataset_path(task: str, seed: int = 0, root: str | None = None) -> str:
-    env, kind = envs.parse_task(task)
-    return os.path.join(data_dir(root), f"{env}-{kind}-seed{seed}.hdf5")
+    spec = envs.get_task(task)
+    return os.path.join(data_dir(root), f"{spec.name}-seed{seed}.hdf5")
 
 
 def sha256_file(path: str) -> str:
@@ -215,8 +217,9 @@ def build(task: str, seed: int = 0, root: str | None = None, *, force: bool = Fa
     """Generate ``task`` into the cache (unless present) and return its path."""
     import jax
 
-    env_name, kind = envs.parse_task(task)
-    path = dataset_path(task, seed, root)
+    spec = envs.get_task(task)
+    env_name, kind = spec.env, spec.kind
+    path = dataset_path(spec, seed, root)
     if os.path.exists(path) and os.path.exists(path + ".sha256") and not force:
         return path
     if kind == "medium-expert":
@@ -226,7 +229,7 @@ def build(task: str, seed: int = 0, root: str | None = None, *, force: bool = Fa
                              verbose=verbose) for k in ("medium", "expert")]
         arrays = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
         beh = load_behaviour(env_name, assets)
-        _write(path, arrays, dict(task=task, seed=seed, artefact_sha256=beh["sha256"],
+        _write(path, arrays, dict(task=str(task), seed=seed, artefact_sha256=beh["sha256"],
                                   episode_length=episode_length,
                                   generator_version=GENERATOR_VERSION,
                                   seconds=round(time.time() - t0, 2),
@@ -239,7 +242,7 @@ def build(task: str, seed: int = 0, root: str | None = None, *, force: bool = Fa
     plan, n = _plan(env_name, kind, beh, transitions, num_envs)
     hidden = beh["hidden"] if beh else (256, 256)
     segments = [(None if i is None else snapshot_params(beh, i), t) for i, t in plan]
-    key = jax.random.fold_in(jax.random.PRNGKey(seed), envs.TASKS.index(f"{env_name}-{kind}"))
+    key = jax.random.fold_in(jax.random.PRNGKey(seed), envs.TASKS.index(spec.name))
     t0 = time.time()
 
     def progress(done, total):
@@ -248,7 +251,7 @@ def build(task: str, seed: int = 0, root: str | None = None, *, force: bool = Fa
                   flush=True)
 
     arrays = rollout_segments(env_name, segments, n, key, hidden, episode_length, progress)
-    _write(path, arrays, dict(task=task, seed=seed, num_envs=n,
+    _write(path, arrays, dict(task=str(task), seed=seed, num_envs=n,
                               artefact_sha256=beh["sha256"] if beh else "",
                               episode_length=episode_length, generator_version=GENERATOR_VERSION,
                               seconds=round(time.time() - t0, 2), device=str(jax.devices()[0])))
@@ -288,7 +291,8 @@ def load_arrays(task: str, seed: int = 0, root: str | None = None, *, build_miss
                 verbose: bool = False, **build_kw) -> dict:
     """Raw D4RL-schema arrays of a generated task (built on first use), sha256-checked."""
     from qgdp_jax.data.d4rl_io import DatasetNotFoundError, read_d4rl_hdf5
-    path = dataset_path(task, seed, root)
+    spec = envs.get_task(task)
+    path = dataset_path(spec, seed, root)
     if not os.path.exists(path):
         if not build_missing:
             raise DatasetNotFoundError(f"{task} (seed {seed}) not built at {path}; run "
@@ -296,7 +300,7 @@ def load_arrays(task: str, seed: int = 0, root: str | None = None, *, build_miss
         build(task, seed, root, verbose=verbose, **build_kw)
     verify(path)
     import h5py
-    env_name, kind = envs.parse_task(task)
+    env_name, kind = spec.env, spec.kind
     with h5py.File(path, "r") as f:
         stored = str(f.attrs.get("artefact_sha256", ""))
         rows = int(f["rewards"].shape[0])
@@ -325,8 +329,7 @@ def from_arrays(task: str, raw: dict) -> tuple[Dataset, np.ndarray]:
     """``(Dataset, episode_ends)`` of raw D4RL-schema arrays of ``task`` (``load_arrays``)."""
     from qgdp_jax.data.d4rl_io import d4rl_transitions
     arrays, ends = d4rl_transitions(raw)
-    env_name, _ = envs.parse_task(task)
-    spec = envs.env_spec(env_name)
+    spec = envs.get_task(task)
     return make_dataset(**arrays, obs_dim=spec.obs_dim, action_dim=spec.action_dim), ends
 
 
@@ -336,7 +339,7 @@ def stats(task: str, raw: dict, episode_length: int = envs.EPISODE_LENGTH) -> di
     ``episodes``/``*_return`` count every episode, including the unfinished one that ends each
     parallel stream; ``complete_*`` only episodes that terminated or ran the full
     ``episode_length``; the normalized score uses the complete ones."""
-    env_name, _ = envs.parse_task(task)
+    spec = envs.get_task(task)
     term = np.asarray(raw["terminals"], bool)
     ends = term | np.asarray(raw["timeouts"], bool)
     ret = episode_returns(raw["rewards"], ends)
@@ -344,7 +347,7 @@ def stats(task: str, raw: dict, episode_length: int = envs.EPISODE_LENGTH) -> di
     lengths = np.diff(np.r_[-1, last])
     complete = term[last] | (lengths >= episode_length)
     cret = ret[complete] if complete.any() else ret
-    out = dict(task=task, transitions=int(len(raw["rewards"])), episodes=int(len(ret)),
+    out = dict(task=str(task), transitions=int(len(raw["rewards"])), episodes=int(len(ret)),
                terminals=int(term.sum()),
                mean_return=float(ret.mean()), std_return=float(ret.std()),
                min_return=float(ret.min()), max_return=float(ret.max()),
@@ -352,7 +355,7 @@ def stats(task: str, raw: dict, episode_length: int = envs.EPISODE_LENGTH) -> di
                complete_episodes=int(complete.sum()), complete_mean_return=float(cret.mean()),
                complete_std_return=float(cret.std()))
     try:
-        out["normalized_score"] = float(envs.normalized_score(env_name, cret.mean()))
+        out["normalized_score"] = float(spec.normalized_score(cret.mean()))
     except envs.EnvError:
         out["normalized_score"] = None
     return out

@@ -1,9 +1,12 @@
-"""Environments: brax's MJX locomotion tasks (``brax_tasks``) and the MJX port of Gymnasium v5
-(``gym_mjx``). ``from qgdp_jax.envs import make_env, parse_task, ...`` reads ``brax_tasks``."""
+"""Environments: the task registry (``registry``: ``TaskSpec``, ``get_task``), brax's MJX
+locomotion tasks (``brax_tasks``: ``make_env``) and the MJX port of Gymnasium v5 (``gym_mjx``)."""
 
 from qgdp_jax.envs.brax_tasks import (ENVS, EPISODE_LENGTH, KINDS, TASKS, EnvError, EnvSpec,
                                       TimeLimit, env_spec, make_env, normalized_score,
                                       parse_task, reference_scores)
+from qgdp_jax.envs.registry import (ALL_TASKS, BACKENDS, REFERENCES, TaskSpec, get_task,
+                                    register_task)
 
-__all__ = ["ENVS", "EPISODE_LENGTH", "KINDS", "TASKS", "EnvError", "EnvSpec", "TimeLimit",
+__all__ = ["ALL_TASKS", "BACKENDS", "REFERENCES", "TaskSpec", "get_task", "register_task",
+           "ENVS", "EPISODE_LENGTH", "KINDS", "TASKS", "EnvError", "EnvSpec", "TimeLimit",
            "env_spec", "make_env", "normalized_score", "parse_task", "reference_scores"]

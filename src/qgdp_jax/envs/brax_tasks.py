@@ -19,17 +19,10 @@ real D4RL data only.
 from __future__ import annotations
 
 import functools
-import json
-import re
-from importlib import resources
 from typing import NamedTuple
 
-import numpy as np
-
-ENVS = ("hopper", "walker2d", "halfcheetah", "ant")
-KINDS = ("random", "medium", "medium-replay", "medium-expert", "expert")
-TASKS = tuple(f"{e}-{k}" for e in ENVS for k in KINDS)
-EPISODE_LENGTH = 1000
+from qgdp_jax.envs.registry import (ENVS, EPISODE_LENGTH, KINDS, TASKS, EnvError, check_env,
+                                    env_dims, get_task)
 
 # brax registry names (brax calls halfcheetah "halfcheetah" too).
 _BRAX_NAMES = {"hopper": "hopper", "walker2d": "walker2d", "halfcheetah": "halfcheetah",
@@ -41,42 +34,16 @@ class EnvSpec(NamedTuple):
     action_dim: int
 
 
-# Measured once from brax 0.14.2 (backend="mjx", default env kwargs); reading
-# ``env.observation_size`` runs an eager reset, so it is not done at import or in env_spec.
-_SPECS = {
-    "hopper": EnvSpec(11, 3),
-    "walker2d": EnvSpec(17, 6),
-    "halfcheetah": EnvSpec(17, 6),
-    "ant": EnvSpec(27, 8),
-}
-
-
-class EnvError(ValueError):
-    """Unknown environment or task name (one-line message)."""
-
-
-def _check_env(name: str) -> str:
-    if name not in ENVS:
-        raise EnvError(f"unknown environment {name!r}; known: {', '.join(ENVS)}")
-    return name
-
-
 def parse_task(task: str) -> tuple[str, str]:
-    """``"walker2d-medium-replay"`` -> ``("walker2d", "medium-replay")``.
-
-    A trailing D4RL version (``-v2``) is accepted and dropped. Raises ``EnvError``.
-    """
-    base = re.sub(r"-v\d+$", "", str(task).strip())
-    env, _, kind = base.partition("-")
-    if env not in ENVS or kind not in KINDS:
-        raise EnvError(f"unknown task {task!r}; expected ENV-KIND with ENV in "
-                       f"{{{','.join(ENVS)}}} and KIND in {{{','.join(KINDS)}}}")
-    return env, kind
+    """``"walker2d-medium-replay"`` -> ``("walker2d", "medium-replay")`` (``registry.get_task``'s
+    env and kind). A trailing D4RL version (``-v2``) is accepted and dropped. Raises ``EnvError``."""
+    spec = get_task(task)
+    return spec.env, spec.kind
 
 
 def env_spec(name: str) -> EnvSpec:
     """Observation and action dims of ``name`` without building the env."""
-    return _SPECS[_check_env(name)]
+    return EnvSpec(*env_dims(name, "brax"))
 
 
 class TimeLimit:
@@ -124,39 +91,20 @@ def _base_env(name: str, backend: str):
 
 def make_env(name: str, episode_length: int = EPISODE_LENGTH, backend: str = "mjx") -> TimeLimit:
     """A brax MJX locomotion env with D4RL's episode semantics (see the module docstring)."""
-    return TimeLimit(_base_env(_check_env(name), backend), episode_length)
+    return TimeLimit(_base_env(check_env(name), backend), episode_length)
 
 
 # ----------------------------------------------------------------------------- reference scores
 
-def _reference_table() -> dict:
-    path = resources.files("qgdp_jax").joinpath("assets/reference_scores.json")
-    with path.open() as f:
-        return json.load(f)
-
-
 def reference_scores(env_name: str, reference: str = "mjx") -> tuple[float, float]:
-    """(random, expert) mean episode returns used for normalization.
+    """(random, expert) mean episode returns used for normalization (``TaskSpec.reference_scores``;
+    references are per env, so any of its tasks holds them).
 
     ``reference="mjx"``: measured in these MJX envs (committed JSON). ``"d4rl"``: D4RL's
     REF_MIN_SCORE/REF_MAX_SCORE (for real D4RL data)."""
-    _check_env(env_name)
-    table = _reference_table()
-    if reference == "d4rl":
-        ref = table["d4rl"][env_name]
-        return float(ref["random"]), float(ref["expert"])
-    if reference != "mjx":
-        raise EnvError(f"unknown reference {reference!r} (mjx|d4rl)")
-    ref = table["mjx"].get(env_name)
-    if ref is None or ref.get("expert") is None or ref.get("random") is None:
-        raise EnvError(f"no MJX reference scores for {env_name!r} yet in "
-                       f"qgdp_jax/assets/reference_scores.json")
-    return float(ref["random"]), float(ref["expert"])
+    return get_task(f"{check_env(env_name)}-random").reference_scores(reference)
 
 
 def normalized_score(env_name: str, returns, reference: str = "mjx"):
     """100 * (R - random) / (expert - random); float for a scalar, ndarray otherwise."""
-    lo, hi = reference_scores(env_name, reference)
-    r = np.asarray(returns, dtype=np.float64)
-    out = 100.0 * (r - lo) / (hi - lo)
-    return float(out) if out.ndim == 0 else out
+    return get_task(f"{check_env(env_name)}-random").normalized_score(returns, reference)

@@ -35,8 +35,7 @@ from typing import Any
 
 import numpy as np
 
-GYM_ENVS = ("hopper", "walker2d", "halfcheetah", "ant")
-EPISODE_LENGTH = 1000
+from qgdp_jax.envs.registry import ENVS as GYM_ENVS, EPISODE_LENGTH
 
 # Gymnasium v5 defaults (gymnasium/envs/mujoco/*_v5.py, gymnasium 1.x).
 _DEFAULTS: dict[str, dict[str, Any]] = {

@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import PartitionSpec as P
 
+from qgdp_jax.envs.registry import BACKENDS, env_dims
 from qgdp_jax.util import devices as dev
 
 # The paper's full grid (§6.1's implementation paragraph: 10 q x 7 lambda) and Table 3's
@@ -297,9 +298,6 @@ def make_env_rollout(env, action_dim: int, num_steps: int = 1000, mesh=None,
 
 # ----------------------------------------------------------------------------- envs
 
-BACKENDS = ("brax", "gym")
-
-
 @functools.lru_cache(maxsize=4)
 def make_eval_env(env_name: str, num_steps: int, backend: str = "brax"):
     """The env a policy is scored in: brax's MJX env (``"brax"``, for datasets generated there)
@@ -315,16 +313,10 @@ def make_eval_env(env_name: str, num_steps: int, backend: str = "brax"):
 
 
 def eval_env_dims(env_name: str, backend: str = "brax") -> tuple[int, int]:
-    """(obs_dim, action_dim) of ``make_eval_env(env_name, ., backend)``, without a reset."""
-    if backend == "gym":
-        from qgdp_jax.envs import gym_mjx
-        env = gym_mjx.make_gym_env(env_name)
-        return int(env.observation_size), int(env.action_size)
-    if backend != "brax":
+    """(obs_dim, action_dim) of ``make_eval_env(env_name, ., backend)``, from the registry."""
+    if backend not in BACKENDS:
         raise EvaluationError(f"unknown backend {backend!r}; expected one of {BACKENDS}")
-    from qgdp_jax import envs
-    spec = envs.env_spec(env_name)
-    return int(spec[0]), int(spec[1])
+    return env_dims(env_name, backend)
 
 
 # ----------------------------------------------------------------------------- checkpoints
