@@ -70,7 +70,7 @@ class LoadedData(NamedTuple):
     provenance: dict
 
 
-def _load_data(args, env_name) -> LoadedData:
+def _load_data(args, spec) -> LoadedData:
     """The task's dataset, from the generator's cache or a D4RL / Minari file.
 
     The behaviour score is the normalized mean return of the dataset's episodes; for generated
@@ -82,16 +82,16 @@ def _load_data(args, env_name) -> LoadedData:
     from qgdp_jax.data import d4rl_io
     from qgdp_jax.data import generated as datasets
     from qgdp_jax.data import episode_returns
-    from qgdp_jax.evaluation import eval_env_dims
 
     if args.dataset == "generated":
-        raw = datasets.load_arrays(args.task, seed=args.data_seed)
-        ds, ends = datasets.from_arrays(args.task, raw)
+        raw = datasets.load_arrays(spec, seed=args.data_seed)
+        ds, ends = datasets.from_arrays(spec, raw)
         return LoadedData(ds, ends, f"generated MJX-D4RL dataset (seed {args.data_seed})", "brax",
-                          datasets.stats(args.task, raw)["normalized_score"],
-                          datasets.provenance(args.task, args.data_seed))
+                          datasets.stats(spec, raw)["normalized_score"],
+                          datasets.provenance(spec, args.data_seed))
     # Real (Gymnasium-MuJoCo) data: evaluated in the MJX port of Gymnasium v5, whose dims it must have.
-    obs_dim, action_dim = eval_env_dims(env_name, "gym")
+    spec = envs.get_task(spec, "gym")
+    obs_dim, action_dim = spec.obs_dim, spec.action_dim
     if args.dataset.startswith("minari:"):
         ds, ends = d4rl_io.load_minari(args.dataset[len("minari:"):], obs_dim=obs_dim,
                                        action_dim=action_dim)
@@ -101,7 +101,7 @@ def _load_data(args, env_name) -> LoadedData:
         source = f"D4RL hdf5 {args.dataset}"
     try:
         ret = episode_returns(np.asarray(ds.rewards), ends)
-        behaviour = float(envs.normalized_score(env_name, ret.mean(), "d4rl"))
+        behaviour = float(spec.normalized_score(ret.mean(), "d4rl"))
     except (envs.EnvError, ValueError):
         behaviour = None  # no reference scores for this env
     return LoadedData(ds, ends, source, "gym", behaviour, {})
@@ -121,11 +121,11 @@ def run(args) -> dict:
     from qgdp_jax.config import QGDPConfig
     from qgdp_jax.data import normalize_rewards
 
-    env_name, kind = envs.parse_task(args.task)
+    spec = envs.get_task(args.task)
     profile = training.get_profile(args.profile)
     if args.seeds < 1:
         raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
-    overrides = dict(profile.config)
+    overrides = {"expectile": spec.expectile, **profile.config}  # task tau, then the profile
     overrides.update(_parse_override(args.override, {f.name for f in dataclasses.fields(QGDPConfig)}))
     cfg = QGDPConfig(variant=args.variant, **overrides)
 
@@ -142,9 +142,8 @@ def run(args) -> dict:
                 "config": cfg.to_dict()})
 
     t0 = time.perf_counter()
-    data = _load_data(args, env_name)
-    convention = "antmaze" if env_name.startswith("antmaze") else "locomotion"
-    ds = normalize_rewards(data.dataset, convention, data.episode_ends)
+    data = _load_data(args, spec)
+    ds = normalize_rewards(data.dataset, spec.reward_convention, data.episode_ends)
     data_s = time.perf_counter() - t0
     print(f"data: {data.source}: {ds.size} transitions, obs {ds.obs_dim}, action {ds.action_dim} "
           f"({data_s:.1f} s)", flush=True)
@@ -178,17 +177,13 @@ def run(args) -> dict:
             print(f"{ph} phase done: {losses}", flush=True)
 
     if not args.no_eval:
-        from experiments import grid_eval
+        from qgdp_jax.evaluation import evaluate_checkpoint
         grid_dir = os.path.join(run_dir, "grid")
-        argv = ["--checkpoint", os.path.join(run_dir, "checkpoints"), "--task", args.task,
-                "--q", ",".join(map(str, profile.eval_q)),
-                "--guidance", ",".join(map(str, profile.eval_guidance)),
-                "--episodes", str(profile.eval_episodes), "--steps", str(profile.eval_steps),
-                "--seed", str(args.seed), "--out", grid_dir]
         t_eval = time.perf_counter()
-        rc = grid_eval.main(argv)
-        if rc:
-            raise RuntimeError(f"grid evaluation failed (exit {rc})")
+        evaluate_checkpoint(ckpt_dir, task=envs.get_task(spec, data.backend),
+                            q_axis=profile.eval_q, l_axis=profile.eval_guidance,
+                            episodes=profile.eval_episodes, steps=profile.eval_steps,
+                            seed=args.seed, out_dir=grid_dir)
         summary["eval_seconds"] = time.perf_counter() - t_eval
         with open(os.path.join(grid_dir, "grid.json")) as f:
             summary["grid"] = grid_without_episodes(json.load(f))

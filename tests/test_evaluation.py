@@ -2,6 +2,7 @@
 the MJX hopper grid in one call vs a per-pair loop, sharded over 2 forced host devices (the CLI
 in a subprocess, started at fixture time so its compile overlaps this process's)."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -16,6 +17,7 @@ from brax.envs.base import State
 
 from qgdp_jax import QGDPConfig, make_agent
 from qgdp_jax import evaluation as ev
+from qgdp_jax.envs import get_task
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = QGDPConfig(hidden_dim=16, num_layers=2)
@@ -391,10 +393,13 @@ class _CountingEvaluator:
         return run
 
 
+FAKE_TASK = dataclasses.replace(get_task("hopper-medium"), obs_dim=3, action_dim=2)
+
+
 def _patched_grid_eval(monkeypatch, num_seeds):
     """A tiny agent, ``num_seeds`` actor-params trees, and evaluate_grid patched to roll out on
-    FakeEnv through _CountingEvaluators, appended to the returned list ``made`` as they are
-    made; setting ``cut["at"] = n`` makes the next ones raise KeyboardInterrupt at call n."""
+    FakeEnv (as FAKE_TASK: hopper-medium with FakeEnv's dims) through _CountingEvaluators,
+    appended to the returned list ``made`` as they are made; setting ``cut["at"] = n`` makes the next ones raise KeyboardInterrupt at call n."""
     env = FakeEnv()
     agent = make_agent(TINY, env.obs_dim, env.action_dim)
     params = [agent.init(jax.random.key(k)).actor.params for k in range(num_seeds)]
@@ -405,9 +410,9 @@ def _patched_grid_eval(monkeypatch, num_seeds):
                                                         mesh, stacked_params), cut["at"]))
         return made[-1]
 
-    monkeypatch.setattr(ev, "make_eval_env", lambda name, steps, backend="brax": env)
-    monkeypatch.setattr(ev, "eval_env_dims", lambda name, backend="brax": (3, 2))
-    monkeypatch.setattr(ev, "make_grid_evaluator", counting)
+    from qgdp_jax.evaluation import evaluator
+    monkeypatch.setattr(evaluator, "make_eval_env", lambda name, steps, backend="brax": env)
+    monkeypatch.setattr(evaluator, "make_grid_evaluator", counting)
     return agent, params, made, cut
 
 
@@ -416,22 +421,22 @@ def test_grid_eval_cut_mid_grid_redoes_only_unfinished_seeds(tmp_path, monkeypat
     only that seed and returns what an uncut evaluation returns; the partial files go once
     grid.json is written; a saved rollout of another setup (fewer steps) or a damaged one is
     not used."""
-    from experiments import grid_eval
+    from qgdp_jax.evaluation import grid as grid_eval
 
     agent, params, made, cut = _patched_grid_eval(monkeypatch, 2)
     kw = dict(q_axis=[0.5, 1.5], l_axis=[0.3, 3.0], episodes=2, steps=12, plots=False,
               seeds_per_rollout=1)  # one rollout per seed, so a cut can fall between seeds
-    whole = grid_eval.evaluate_grid(agent, params, "hopper-medium", out_dir=str(tmp_path / "a"),
+    whole = grid_eval.evaluate_grid(agent, params, FAKE_TASK, out_dir=str(tmp_path / "a"),
                                     **kw)
     assert made[-1].calls == 2
 
     out = tmp_path / "b"
     cut["at"] = 2
     with pytest.raises(KeyboardInterrupt):
-        grid_eval.evaluate_grid(agent, params, "hopper-medium", out_dir=str(out), **kw)
+        grid_eval.evaluate_grid(agent, params, FAKE_TASK, out_dir=str(out), **kw)
     assert len(os.listdir(out / "partial")) == 1 and not (out / "grid.json").exists()
     cut["at"] = None
-    resumed = grid_eval.evaluate_grid(agent, params, "hopper-medium", out_dir=str(out), **kw)
+    resumed = grid_eval.evaluate_grid(agent, params, FAKE_TASK, out_dir=str(out), **kw)
     assert made[-1].calls == 1  # seed 0 came from the cut call's file
     assert [p["from_earlier_call"] for p in resumed["per_seed"]] == [True, False]
     assert resumed["pairs"] == whole["pairs"] and resumed["per_seed"][0]["full_grid"] == \
@@ -443,19 +448,19 @@ def test_grid_eval_cut_mid_grid_redoes_only_unfinished_seeds(tmp_path, monkeypat
     (out / "grid.json").unlink()
     cut["at"] = 2
     with pytest.raises(KeyboardInterrupt):
-        grid_eval.evaluate_grid(agent, params, "hopper-medium", out_dir=str(out), **kw)
+        grid_eval.evaluate_grid(agent, params, FAKE_TASK, out_dir=str(out), **kw)
     cut["at"] = None
-    grid_eval.evaluate_grid(agent, params, "hopper-medium", out_dir=str(out),
+    grid_eval.evaluate_grid(agent, params, FAKE_TASK, out_dir=str(out),
                             **dict(kw, steps=10))
     assert made[-1].calls == 2
     cut["at"] = 2
     with pytest.raises(KeyboardInterrupt):
-        grid_eval.evaluate_grid(agent, params, "hopper-medium", out_dir=str(out), **kw)
+        grid_eval.evaluate_grid(agent, params, FAKE_TASK, out_dir=str(out), **kw)
     (out / "grid.json").unlink()
     saved, = (out / "partial").iterdir()
     saved.write_bytes(b"not an npz")
     cut["at"] = None
-    again = grid_eval.evaluate_grid(agent, params, "hopper-medium", out_dir=str(out), **kw)
+    again = grid_eval.evaluate_grid(agent, params, FAKE_TASK, out_dir=str(out), **kw)
     assert made[-1].calls == 2 and again["pairs"] == whole["pairs"]
 
 
@@ -465,19 +470,19 @@ def test_grid_eval_reuses_the_seeds_of_an_earlier_grid_json(tmp_path, monkeypatc
     of other params or another setup, or a damaged one, is not used."""
     import json
 
-    from experiments import grid_eval
+    from qgdp_jax.evaluation import grid as grid_eval
 
     agent, params, made, _ = _patched_grid_eval(monkeypatch, 2)
     kw = dict(q_axis=[0.5, 1.5], l_axis=[0.3, 3.0], episodes=2, report_episodes=1, steps=12,
               plots=False, out_dir=str(tmp_path))
     # (set once jax has started, so it is only recorded: grid.json names the XLA flags it ran with)
     monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_deterministic_ops=true")
-    first = grid_eval.evaluate_grid(agent, params, "hopper-medium", **kw)
+    first = grid_eval.evaluate_grid(agent, params, FAKE_TASK, **kw)
     assert made[-1].calls == 1 and len(first["rollout_fingerprints"]) == 2
     assert first["xla_flags"] == "--xla_gpu_deterministic_ops=true"
     with open(tmp_path / "grid.json") as f:
         on_disk = json.load(f)
-    again = grid_eval.evaluate_grid(agent, params, "hopper-medium", **kw)
+    again = grid_eval.evaluate_grid(agent, params, FAKE_TASK, **kw)
     assert made[-1].compiles == 0 and made[-1].calls == 0
     assert [p["from_earlier_call"] for p in again["per_seed"]] == [True, True]
     def strip(g):  # all but the flags that say where each seed came from
@@ -486,31 +491,31 @@ def test_grid_eval_reuses_the_seeds_of_an_earlier_grid_json(tmp_path, monkeypatc
 
     # seed 1 trained on: only it rolls out; another episode count matches no seed
     params2 = [params[0], jax.tree.map(lambda x: x + 1e-3, params[1])]
-    mixed = grid_eval.evaluate_grid(agent, params2, "hopper-medium", **kw)
+    mixed = grid_eval.evaluate_grid(agent, params2, FAKE_TASK, **kw)
     assert made[-1].calls == 1
     assert [p["from_earlier_call"] for p in mixed["per_seed"]] == [True, False]
     assert mixed["pairs"] != first["pairs"] and mixed["per_seed"][0]["full_grid"] == \
         first["per_seed"][0]["full_grid"]
-    grid_eval.evaluate_grid(agent, params2, "hopper-medium", **dict(kw, report_episodes=2))
+    grid_eval.evaluate_grid(agent, params2, FAKE_TASK, **dict(kw, report_episodes=2))
     assert made[-1].calls == 1
     # a damaged grid.json (cut text; the right fingerprints over no pairs) is rolled out again
     for damaged in ('{"rollout_fingerprints": [', json.dumps(dict(on_disk, pairs=[{}]))):
         (tmp_path / "grid.json").write_text(damaged)
-        redone = grid_eval.evaluate_grid(agent, params, "hopper-medium", **kw)
+        redone = grid_eval.evaluate_grid(agent, params, FAKE_TASK, **kw)
         assert made[-1].calls == 1 and redone["pairs"] == first["pairs"]
 
 
 def test_grid_eval_seeds_in_one_rollout_equal_seeds_one_by_one(tmp_path, monkeypatch):
     """3 seeds rolled out in one batch (the default), two then one, or one by one give the
     same per-seed returns; the number of rollouts and compiles follows seeds_per_rollout."""
-    from experiments import grid_eval
+    from qgdp_jax.evaluation import grid as grid_eval
 
     agent, params, made, _ = _patched_grid_eval(monkeypatch, 3)
     kw = dict(q_axis=[0.5, 1.5], l_axis=[0.3, 3.0], episodes=2, steps=12, plots=False)
     res = {}
     # (seeds per rollout, rollouts, compiles): 2 + 1 compiles for both batch sizes
     for chunk, calls, compiles in ((None, 1, 1), (2, 2, 2), (1, 3, 1)):
-        res[chunk] = grid_eval.evaluate_grid(agent, params, "hopper-medium",
+        res[chunk] = grid_eval.evaluate_grid(agent, params, FAKE_TASK,
                                              out_dir=str(tmp_path / str(chunk)),
                                              seeds_per_rollout=chunk, **kw)
         assert made[-1].calls == calls and len(res[chunk]["rollout_s"]) == calls
@@ -523,5 +528,5 @@ def test_grid_eval_seeds_in_one_rollout_equal_seeds_one_by_one(tmp_path, monkeyp
         r = np.array([p["select"]["returns"] for p in res[chunk]["pairs"]])
         np.testing.assert_allclose(r, r1, rtol=1e-5, atol=1e-5)
     with pytest.raises(ev.EvaluationError, match="seeds_per_rollout"):
-        grid_eval.evaluate_grid(agent, params, "hopper-medium", out_dir=str(tmp_path / "x"),
+        grid_eval.evaluate_grid(agent, params, FAKE_TASK, out_dir=str(tmp_path / "x"),
                                 seeds_per_rollout=0, **kw)

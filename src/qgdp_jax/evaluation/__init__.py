@@ -1,4 +1,5 @@
-"""Policy evaluation: the compiled (q, lambda) grid evaluator (``evaluator``)."""
+"""Policy evaluation: the compiled (q, lambda) grid evaluator (``evaluator``) and grid
+evaluation runs that write grid.json (``grid``: ``evaluate_grid``, ``evaluate_checkpoint``)."""
 
 from qgdp_jax.evaluation.evaluator import (BACKENDS, PAPER_GUIDANCE, PAPER_Q, SMALL_GUIDANCE,
                                            SMALL_Q, EvaluationError, GridEvaluator, Rollout,
@@ -9,9 +10,11 @@ from qgdp_jax.evaluation.evaluator import (BACKENDS, PAPER_GUIDANCE, PAPER_Q, SM
                                            policy_action, random_action, seed_params,
                                            selection_keys, selection_report, stack_seed_params,
                                            subset_mask, validate_grid)
+from qgdp_jax.evaluation.grid import evaluate_checkpoint, evaluate_grid
 
 __all__ = ["BACKENDS", "PAPER_GUIDANCE", "PAPER_Q", "SMALL_GUIDANCE", "SMALL_Q",
            "EvaluationError", "GridEvaluator", "Rollout", "check_dims", "env_keys",
+           "evaluate_checkpoint", "evaluate_grid",
            "episode_keys", "eval_env_dims", "finite_or_none", "grid_pairs", "held_out_pair",
            "make_env_rollout", "make_eval_env", "make_grid_evaluator", "make_rollout",
            "oracle_pair", "pair_stats", "parse_floats", "policy_action", "random_action",

@@ -1,0 +1,367 @@
+"""Grid evaluation runs: a policy scored on a (q, lambda) grid x episodes, written to
+OUT/grid.json (+ heatmap.png, score_vs_q.png), resumable seed by seed.
+
+    result = evaluate_grid(agent, seed_params, "hopper-medium", out_dir="runs/grid_eval/x")
+    result = evaluate_checkpoint("runs/.../checkpoints", q_axis=PAPER_Q, l_axis=PAPER_GUIDANCE)
+
+Every pair is rolled out on ``episodes`` selection episodes plus ``report_episodes`` fresh
+episodes (other seeds), all in one compiled call (``evaluator.GridEvaluator``). The result
+names the oracle pair (chosen and scored on the selection episodes, as the paper reports) and
+the held-out pair (chosen on the selection episodes, scored on the fresh ones), for the full grid
+and for Table 3's small grid. ``python -m experiments.grid_eval`` is the command line.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import time
+
+from qgdp_jax.envs.registry import EnvError, TaskSpec, get_task
+from qgdp_jax.evaluation import evaluator as ev
+from qgdp_jax.util.files import atomic_open
+
+
+def _write_json(path: str, obj, indent: int = 1) -> None:
+    text = json.dumps(obj, indent=indent) + "\n"  # encoded first: a failure keeps the old file
+    with atomic_open(path) as f:
+        f.write(text)
+
+
+def scorer(spec: TaskSpec, reference: str = "auto"):
+    """(returns -> normalized scores, the references used, a note or None). ``"auto"``: the
+    spec's default references (``"mjx"`` on brax: D4RL's where no MJX ones are measured)."""
+    if reference == "auto" and spec.reference != "mjx":
+        reference = spec.reference
+    if reference in ("auto", "mjx"):
+        try:
+            spec.reference_scores("mjx")
+            return (lambda r: spec.normalized_score(r, "mjx")), "mjx", None
+        except EnvError as e:
+            if reference == "mjx":
+                raise
+            note = (f"{e}; fell back to D4RL's REF_MIN/REF_MAX scores, which are Gymnasium "
+                    "MuJoCo returns and NOT comparable with these MJX returns")
+    else:
+        note = "D4RL references requested; not comparable with MJX returns"
+    return (lambda r: spec.normalized_score(r, "d4rl")), "d4rl", note
+
+
+def _table(qs_axis, lams_axis, mean, std) -> str:
+    head = "q \\ lambda".ljust(11) + "".join(f"{l:>14g}" for l in lams_axis)
+    rows = [head]
+    for i, q in enumerate(qs_axis):
+        cells = "".join(f"{mean[i, j]:>8.1f}±{std[i, j]:<5.1f}" for j in range(len(lams_axis)))
+        rows.append(f"{q:<11g}" + cells)
+    return "\n".join(rows)
+
+
+def _plots(out_dir, qs_axis, lams_axis, mean, std, title, oracle):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, ax = plt.subplots(figsize=(1.0 + 0.8 * len(qs_axis), 1.2 + 0.6 * len(lams_axis)))
+    spread = float(np.nanmax(mean) - np.nanmin(mean)) if np.isfinite(mean).any() else 0.0
+    digits = 0 if spread >= 20 else 1
+    im = ax.imshow(mean.T, origin="lower", aspect="auto", cmap="viridis")
+    ax.set_xticks(range(len(qs_axis)), [f"{q:g}" for q in qs_axis])
+    ax.set_yticks(range(len(lams_axis)), [f"{l:g}" for l in lams_axis])
+    ax.set_xlabel("quantile label q")
+    ax.set_ylabel("guidance λ")
+    for i in range(len(qs_axis)):
+        for j in range(len(lams_axis)):
+            ax.text(i, j, f"{mean[i, j]:.{digits}f}", ha="center", va="center", fontsize=7,
+                    color="w" if mean[i, j] < np.nanmean(mean) else "k")
+    if oracle is not None:
+        i, j = oracle
+        ax.add_patch(plt.Rectangle((i - 0.5, j - 0.5), 1, 1, fill=False, ec="red", lw=2))
+    fig.colorbar(im, ax=ax, label="normalized score")
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(os.path.join(out_dir, "heatmap.png"), dpi=120)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for j, lam in enumerate(lams_axis):
+        ax.errorbar(qs_axis, mean[:, j], yerr=std[:, j], marker="o", ms=3, capsize=2,
+                    label=f"λ={lam:g}")
+    ax.set_xlabel("quantile label q")
+    ax.set_ylabel("normalized score (mean ± std over episodes)")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(os.path.join(out_dir, "score_vs_q.png"), dpi=120)
+    plt.close(fig)
+
+
+def evaluate_checkpoint(checkpoint: str, step: int | None = None, task: str | TaskSpec | None = None,
+                        q_axis=None, l_axis=None, *, episodes=10, report_episodes=None,
+                        steps=1000, seed=0, reference="auto", backend="auto", out_dir=None,
+                        plots=True, seeds_per_rollout=None) -> dict:
+    """``evaluate_grid`` of the checkpoint in ``checkpoint`` (newest ``step`` by default) on
+    ``task`` (default: the checkpoint's extra.task) and ``backend`` (``"auto"``: its
+    extra.backend, else brax). Dims and references are checked before the state is restored."""
+    from qgdp_jax.agent import make_agent
+    from qgdp_jax.runs import checkpoint as ckpt
+
+    meta = ckpt.read_meta(checkpoint, step)
+    extra = meta.get("extra") or {}
+    task = task or extra.get("task")
+    if not task:
+        raise ev.EvaluationError("the checkpoint names no task (meta extra.task); pass --task")
+    if backend == "auto":
+        backend = extra.get("backend", "brax")
+    spec = get_task(task, backend)
+    ev.check_dims(meta, spec.env, (spec.obs_dim, spec.action_dim))
+    scorer(spec, reference)  # fail early if the references are missing
+
+    state, config, meta = ckpt.restore(checkpoint, step)
+    agent = make_agent(config, meta["obs_dim"], meta["action_dim"])
+    seeds = ev.seed_params(state.actor.params, meta.get("num_seeds"))
+    return evaluate_grid(agent, seeds, spec, q_axis, l_axis, episodes=episodes,
+                         report_episodes=report_episodes, steps=steps, seed=seed,
+                         seeds_per_rollout=seeds_per_rollout, reference=reference,
+                         out_dir=out_dir, plots=plots,
+                         info={"checkpoint": os.path.abspath(checkpoint),
+                               "checkpoint_step": meta.get("step"),
+                               "num_seeds": meta.get("num_seeds")})
+
+
+def rollout_fingerprint(setup: dict, params) -> str:
+    """A hex digest of a grid rollout's inputs: ``setup`` (JSON-able: task, grid, episodes,
+    steps, seed, agent config, ...) and the actor params' dtypes, shapes and bytes."""
+    import jax
+    import numpy as np
+
+    h = hashlib.sha256(json.dumps(setup, sort_keys=True).encode())
+    for leaf in jax.tree.leaves(params):
+        a = np.asarray(leaf)
+        h.update(f"{a.dtype}{a.shape}".encode())
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()[:32]
+
+
+def _save_partial(path: str, returns, lengths, run_s: float) -> None:
+    import numpy as np
+
+    with atomic_open(path, "wb") as f:  # a cut save leaves no partial file
+        np.savez(f, returns=np.asarray(returns), lengths=np.asarray(lengths), run_s=run_s)
+
+
+def _load_partial(path: str):
+    """The saved seed's arrays, or None if there is none (or it cannot be read: redo it)."""
+    import numpy as np
+
+    if not os.path.exists(path):
+        return None
+    try:
+        with np.load(path) as z:
+            return {k: z[k] for k in ("returns", "lengths", "run_s")}
+    except Exception:  # a damaged file costs one rollout, not the evaluation
+        return None
+
+
+def _load_from_grid_json(path: str, fingerprints: list, with_report: bool):
+    """Per seed, the arrays of an earlier OUT/grid.json with that seed's rollout fingerprint
+    (a call cut after writing it, while plotting or writing train's summary), or None; and
+    that file's (compile_s, rollout_s). A missing or unreadable file gives Nones."""
+    import numpy as np
+
+    out = [None] * len(fingerprints)
+    try:
+        with open(path) as f:
+            g = json.load(f)
+        old = list(g.get("rollout_fingerprints") or [])
+        for i, fp in enumerate(fingerprints):
+            if fp in old:
+                j = old.index(fp)
+                parts = [[p["select"][k][j] + (p["report"][k][j] if with_report else [])
+                          for p in g["pairs"]] for k in ("returns", "lengths")]
+                out[i] = {"returns": np.asarray(parts[0], np.float32),
+                          "lengths": np.asarray(parts[1], np.int32),
+                          "run_s": float(g["per_seed"][j]["run_s"])}
+        return out, (float(g.get("compile_s", 0.0)), list(g.get("rollout_s", [])))
+    except (OSError, ValueError, AttributeError, KeyError, IndexError, TypeError):
+        return [None] * len(fingerprints), (0.0, [])  # roll out again
+
+
+def evaluate_grid(agent, seed_params, task: str | TaskSpec, q_axis=None, l_axis=None, *,
+                  episodes=10, report_episodes=None, steps=1000, seed=0, reference="auto",
+                  out_dir=None, plots=True, info=None, backend: str | None = None,
+                  seeds_per_rollout=None) -> dict:
+    """Score ``agent`` with each actor-params tree in ``seed_params`` (one per training seed) on
+    the (q, lambda) grid of ``task`` (a spec, or a name: ``get_task(task, backend)``): one
+    compiled rollout of seeds x pairs x (selection + report episodes) envs
+    (``seeds_per_rollout`` seeds at a time; default all). Writes OUT/grid.json (+ PNGs) to
+    ``out_dir`` (default runs/grid_eval/TASK) and returns the same dict."""
+    import jax
+    import numpy as np
+
+    spec = get_task(task, backend)
+    task, env_name, backend = spec.name, spec.env, spec.backend
+    q_axis = ev.PAPER_Q if q_axis is None else q_axis
+    l_axis = ev.PAPER_GUIDANCE if l_axis is None else l_axis
+    q_axis, l_axis = ev.validate_grid(q_axis, l_axis)
+    n_sel = int(episodes)
+    n_rep = n_sel if report_episodes is None else int(report_episodes)
+    if seeds_per_rollout is not None and int(seeds_per_rollout) < 1:
+        raise ev.EvaluationError(f"seeds_per_rollout must be >= 1, got {seeds_per_rollout}")
+    if n_sel < 1 or n_rep < 0 or steps < 1:
+        raise ev.EvaluationError(f"need episodes >= 1, report_episodes >= 0, steps >= 1; got "
+                                 f"{n_sel}, {n_rep}, {steps}")
+    ev.check_dims({"obs_dim": agent.obs_dim, "action_dim": agent.action_dim}, env_name,
+                  (spec.obs_dim, spec.action_dim))
+    score, reference, ref_note = scorer(spec, reference)
+    seeds = list(seed_params)
+    env = ev.make_eval_env(env_name, steps, backend)
+    evaluator = ev.make_grid_evaluator(agent, env, steps, stacked_params=True)
+    qs, lams = ev.grid_pairs(q_axis, l_axis)
+    n_pairs = len(qs)
+    keys = ev.selection_keys(seed, n_pairs, n_sel, n_rep)
+    n_env = n_pairs * (n_sel + n_rep)
+    print(f"[grid_eval] {task}: {len(q_axis)} q x {len(l_axis)} λ = {n_pairs} pairs x "
+          f"({n_sel} + {n_rep}) episodes x {steps} steps = {n_env} envs on "
+          f"{evaluator.num_devices} {jax.devices()[0].platform} device(s), {len(seeds)} seed(s)",
+          flush=True)
+
+    out_dir = out_dir or os.path.join("runs", "grid_eval", task)
+    os.makedirs(out_dir, exist_ok=True)
+    # Each seed's rollout is kept under OUT/partial/ until grid.json is written, so a call cut
+    # mid-grid redoes only the seeds it had not finished. The file is named
+    # by a hash of everything the rollout depends on, the params' bytes included.
+    partial_dir = os.path.join(out_dir, "partial")
+    setup = dict(task=task, backend=backend, steps=int(steps), episodes=n_sel,
+                 report_episodes=n_rep, seed=int(seed), q=q_axis.tolist(), guidance=l_axis.tolist(),
+                 config=agent.config.to_dict(), obs_dim=agent.obs_dim, action_dim=agent.action_dim,
+                 devices=evaluator.num_devices)
+
+    # Seeds not saved by an earlier call roll out together, seeds_per_rollout at a time (all by
+    # default): one batch of S x pairs x episodes envs costs about one seed's time on a GPU.
+    # Seeds in an earlier grid.json with the same fingerprints (a call cut after writing it, in
+    # the plots or train's summary) count as saved too: a resumed run does not redo them.
+    fingerprints = [rollout_fingerprint(setup, p) for p in seeds]
+    caches = [os.path.join(partial_dir, f"{fp}.npz") for fp in fingerprints]
+    grid_path = os.path.join(out_dir, "grid.json")
+    done = [_load_partial(c) for c in caches]
+    from_grid, grid_timing = _load_from_grid_json(grid_path, fingerprints, n_rep > 0)
+    for i, d in enumerate(from_grid):
+        if done[i] is None and d is not None:
+            done[i], caches[i] = d, grid_path
+    earlier = [d is not None for d in done]
+    for i in np.flatnonzero(earlier):
+        print(f"[grid_eval] seed {i}: {n_env} episodes from an earlier call ({caches[i]})",
+              flush=True)
+    todo = [i for i in range(len(seeds)) if done[i] is None]
+    chunk = int(seeds_per_rollout or len(seeds))
+    groups = [todo[j:j + chunk] for j in range(0, len(todo), chunk)]
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover
+        tqdm = lambda x, **k: x  # noqa: E731
+    compile_s, exe, exe_size, rollout_s = 0.0, None, 0, []
+    for group in tqdm(groups, desc="seed groups", disable=len(groups) <= 1):
+        stacked = ev.stack_seed_params([seeds[i] for i in group])
+        a = evaluator.prepare(stacked, qs, lams, keys)
+        if len(group) != exe_size:  # the last group may be smaller: compiled for its size
+            t0 = time.perf_counter()
+            exe, exe_size = evaluator.compile(a), len(group)
+            dt = time.perf_counter() - t0
+            compile_s += dt
+            print(f"[grid_eval] compiled for {len(group)} seed(s) in {dt:.1f} s", flush=True)
+        t1 = time.perf_counter()
+        out = exe(*a[:4])
+        jax.block_until_ready(out)
+        rollout_s.append(time.perf_counter() - t1)
+        res = evaluator.finish(out, a)
+        for k, i in enumerate(group):  # each seed's share of the rollout's time
+            done[i] = {"returns": res.returns[k], "lengths": res.lengths[k],
+                       "run_s": rollout_s[-1] / len(group)}
+            _save_partial(caches[i], res.returns[k], res.lengths[k], done[i]["run_s"])
+        print(f"[grid_eval] seed(s) {group}: {len(group)} x {n_env} episodes in "
+              f"{rollout_s[-1]:.2f} s ({len(group) * n_env * steps / rollout_s[-1]:.0f} "
+              f"env-steps/s)", flush=True)
+    if not groups and all(c == grid_path for c in caches):  # the earlier file, rewritten
+        compile_s, rollout_s = grid_timing
+    returns = np.stack([d["returns"] for d in done])  # (seeds, P, E_sel + E_rep)
+    lengths = np.stack([d["lengths"] for d in done])
+    run_s = [float(d["run_s"]) for d in done]
+    scores = np.asarray(score(returns), np.float64)
+
+    def pooled(x):  # (seeds, P, E) -> (P, seeds * E)
+        return np.concatenate(list(x), axis=1)
+
+    sel, rep = scores[:, :, :n_sel], (scores[:, :, n_sel:] if n_rep else None)
+    sel_p, rep_p = pooled(sel), (pooled(rep) if n_rep else None)
+    small = ev.subset_mask(qs, lams, ev.SMALL_Q, ev.SMALL_GUIDANCE)
+    selection = {"full_grid": ev.selection_report(qs, lams, sel_p, rep_p),
+                 "small_grid_table3": ev.selection_report(qs, lams, sel_p, rep_p, small)}
+    per_seed = []
+    for s in range(len(seeds)):
+        per_seed.append({"seed_index": s, "full_grid": ev.selection_report(
+            qs, lams, sel[s], rep[s] if n_rep else None),
+            "small_grid_table3": ev.selection_report(qs, lams, sel[s], rep[s] if n_rep else None,
+                                                     small), "run_s": run_s[s],
+                         "from_earlier_call": earlier[s]})
+
+    mean_sel, std_sel = ev.pair_stats(sel_p)
+    pairs = []
+    for p in range(n_pairs):
+        row = {"q": float(qs[p]), "guidance": float(lams[p]),
+               "select": {"mean": float(mean_sel[p]), "std": float(std_sel[p]),
+                          "scores": sel[:, p].tolist(), "returns": returns[:, p, :n_sel].tolist(),
+                          "lengths": lengths[:, p, :n_sel].tolist()}}
+        if n_rep:
+            m, s = ev.pair_stats(rep_p[p])
+            row["report"] = {"mean": float(m), "std": float(s), "scores": rep[:, p].tolist(),
+                             "returns": returns[:, p, n_sel:].tolist(),
+                             "lengths": lengths[:, p, n_sel:].tolist()}
+        pairs.append(row)
+
+    result = {
+        "task": task, "env": env_name, **(info or {}),
+        "grid": {"q": q_axis.tolist(), "guidance": l_axis.tolist(), "pair_order": "q-major"},
+        "episodes": n_sel, "report_episodes": n_rep, "steps": steps, "seed": seed,
+        "reference": reference, "reference_note": ref_note, "backend": backend,
+        "devices": [str(d) for d in jax.devices()], "batch_envs": n_env,
+        # --xla_gpu_deterministic_ops=true makes a GPU evaluation bitwise reproducible
+        # (docs/results/locomotion.md); without it the same keys give other scores
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "compile_s": compile_s, "run_s": run_s, "rollout_s": rollout_s,
+        "seeds_per_rollout": chunk, "rollout_fingerprints": fingerprints,
+        "selection": selection, "per_seed": per_seed, "pairs": pairs,
+    }
+
+    _write_json(grid_path, result, indent=1)
+    shutil.rmtree(partial_dir, ignore_errors=True)
+
+    nq, nl = len(q_axis), len(l_axis)
+    mean_g, std_g = mean_sel.reshape(nq, nl), std_sel.reshape(nq, nl)
+    print(f"\nnormalized score ({reference} references), mean ± std over {sel_p.shape[1]} "
+          f"selection episodes:")
+    print(_table(q_axis, l_axis, mean_g, std_g))
+    if ref_note:
+        print(f"note: {ref_note}")
+    for name, rep_ in selection.items():
+        if rep_ is None:
+            print(f"{name}: no pairs of the grid")
+            continue
+        o = rep_["oracle"]
+        line = (f"{name} ({rep_['num_pairs']} pairs): oracle q={o['q']:g} λ={o['guidance']:g} "
+                f"{o['mean']:.1f}±{o['std']:.1f}")
+        if "held_out" in rep_:
+            h = rep_["held_out"]
+            line += (f" | held-out q={h['q']:g} λ={h['guidance']:g} {h['mean']:.1f}±{h['std']:.1f}"
+                     f" (selected at {h['select_mean']:.1f})")
+        print(line)
+    print(f"compile {compile_s:.1f} s, run {sum(run_s):.2f} s; wrote {out_dir}/grid.json")
+
+    if plots:
+        o = selection["full_grid"]["oracle"]
+        oi = (int(np.argmin(np.abs(q_axis - o["q"]))), int(np.argmin(np.abs(l_axis - o["guidance"]))))
+        _plots(out_dir, q_axis, l_axis, mean_g, std_g,
+               f"{task} ({reference} refs), {sel_p.shape[1]} episodes/pair", oi)
+    return result
