@@ -5,8 +5,8 @@
 Snapshots are scored after training, in batched rollouts. Writes DIR/ENV_policies.npz (float16
 actor snapshots 0..medium plus the expert, stacked on a leading axis, their env steps and
 32-episode returns; medium/expert indices) and DIR/ENV_curve.json (training curve with every
-snapshot's score, wall times, reference scores over 100 episodes, medium ratio). Meant for the GPU machine; with tiny
-settings it also runs on CPU (tests/smoke).
+snapshot's score, wall times, reference scores over 100 episodes, medium ratio). Meant for a
+GPU; with tiny settings it also runs on CPU (tests/smoke).
 """
 
 from __future__ import annotations
@@ -224,7 +224,8 @@ def plot_curves(assets: str = "src/qgdp_jax/assets/behaviour",
         if d.get("medium_index") is not None and d["medium_index"] >= 0:
             m = d["medium_index"]
             ax.plot([x[m]], [c[m]["eval_return"]], "r*", ms=14, label="medium snapshot")
-        ax.set_title(f"{e}: {d.get('train_wall_s', float('nan')):.0f} s SAC on an H200")
+        ax.set_title(f"{e}: {d.get('train_wall_s', float('nan')):.0f} s SAC on "
+                     f"{d.get('device', 'an unrecorded device')}")
         ax.set_xlabel("env steps")
         ax.set_ylabel("episode return (MJX)")
         ax.grid(alpha=0.3)

@@ -9,15 +9,14 @@
 ``run`` calls ``experiments.train`` once per (task, variant) with the run folder
 ROOT/TASK/VARIANT/PROFILE-seedsN[-seedS] (the N seeds vmapped in one program, split from base
 seed S, default 0), or with ``--seed-runs`` once per (task, variant, listed seed) as a 1-seed
-run in ROOT/TASK/VARIANT/PROFILE-seedS. On an H100 a paper-profile run takes ~5 min with one
-seed, ~8 with two and ~10 with three, more than one of the device's short calls;
-``experiments/device_suite.sh`` chains a run over calls of a warm machine. ``report`` pools the
-seeds of all runs of a (task, variant). An interrupted suite resumes where it stopped and
-finished runs are skipped. ``--export`` packs the light files of every finished run (no
-checkpoints) into one tar.gz after each run, so a GPU call that is cut still returns what
-finished.
+run in ROOT/TASK/VARIANT/PROFILE-seedS (docs/results/locomotion.md gives each run's time);
+``experiments/device_suite.sh`` resumes runs over several calls of bounded wall time on one
+machine. ``report`` pools the seeds of all runs of a (task, variant). An interrupted suite
+resumes where it stopped and finished runs are skipped. ``--export`` packs the light files of
+every finished run (no checkpoints) into one tar.gz after each run, so a call that is cut still
+returns what finished.
 ``--wall-budget`` starts no new run after that many seconds. ``report`` writes the Table 1 and
-Table 4 analogs (``qgdp_jax.report``) with the paper's numbers beside them, and the Table 1
+Table 4 analogs (``qgdp_jax.runs.report``) with the paper's numbers beside them, and the Table 1
 analog as a bar chart (OUT.png beside ``--out OUT.md``, else ROOT/table1.png).
 """
 

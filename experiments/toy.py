@@ -4,7 +4,7 @@
 
 Writes DIR/summary.json (one record per dataset x method x setting), DIR/run_info.json
 (settings, stage times, final losses, dataset metrics) and DIR/figure{1,2,3}.png.
-All logic lives in ``qgdp_jax.toy``; this is only the command line.
+All logic lives in ``qgdp_jax.studies.toy``; this is only the command line.
 """
 
 from __future__ import annotations

@@ -200,9 +200,8 @@ PER_EPISODE = ("scores", "returns", "lengths")
 
 def grid_without_episodes(grid: dict) -> dict:
     """``grid.json`` without each pair's per-episode arrays (they stay in ``grid/grid.json``):
-    a 3-seed paper-profile summary is ~28 KB instead of ~437 KB. Every run's light files travel
-    to the GPU machine in the repo (64 MiB in all, wheels included), so results must not be
-    stored twice."""
+    a 3-seed paper-profile summary is ~28 KB instead of ~437 KB, and no result is stored
+    twice."""
     pairs = [{k: ({f: x for f, x in v.items() if f not in PER_EPISODE}
                   if isinstance(v, dict) else v) for k, v in p.items()} for p in grid["pairs"]]
     return dict(grid, pairs=pairs, per_episode="grid/grid.json")

@@ -1,4 +1,4 @@
-"""Parity of ``qgdp_jax.gym_mjx`` (MJX port of Gymnasium v5 locomotion) with Gymnasium itself.
+"""Parity of ``qgdp_jax.envs.gym_mjx`` (MJX port of Gymnasium v5 locomotion) with Gymnasium itself.
 
 Promise, checked here on CPU in float64: from Gymnasium's own reset state (``seed=0``) and under
 the same ``N_STEPS`` (120) uniform random float32 actions (numpy seed 0, stepping on past

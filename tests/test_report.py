@@ -1,4 +1,4 @@
-"""Pooling of runs into the Table 1 analog (qgdp_jax.report.merge_runs / table1)."""
+"""Pooling of runs into the Table 1 analog (qgdp_jax.runs.report.merge_runs / table1)."""
 import numpy as np
 import pytest
 

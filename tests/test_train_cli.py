@@ -139,7 +139,7 @@ def test_a_second_run_of_the_same_config_in_one_process_compiles_nothing(tmp_pat
 
 def test_ctrl_c_checkpoints_the_last_recorded_dispatch_and_the_rerun_matches(tmp_path,
                                                                              monkeypatch):
-    """Ctrl-C (or the device script's SIGINT) between checkpoint intervals saves the newest
+    """Ctrl-C (or experiments/device_suite.sh's SIGINT) between checkpoint intervals saves the newest
     recorded dispatch, so the rerun redoes nothing and ends equal to an uninterrupted run."""
     ds = _bandit_dataset(0)
     cfg = QGDPConfig(hidden_dim=16, batch_size=32, critic_steps=40, actor_steps=30,
@@ -356,9 +356,9 @@ def test_paper_profile_is_table5_with_the_faster_step_implementation():
 
 
 def test_resume_refuses_another_config_and_names_what_differs(tmp_path, small_cfg):
-    """A checkpoint made with another config (e.g. a paper-profile run begun before the
-    profile's critic pass changed) is refused, the message naming each differing field, and the
-    checkpoint is left as it was; the same config resumes from its step."""
+    """A checkpoint made with another config (e.g. a run begun under another profile's critic
+    pass) is refused, the message naming each differing field, and the checkpoint is left as it
+    was; the same config resumes from its step."""
     from qgdp_jax import make_agent
     agent = make_agent(small_cfg, 3, 2)
     state = jax.vmap(agent.init)(jax.random.split(jax.random.key(0), 2))

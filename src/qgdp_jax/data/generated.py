@@ -62,7 +62,7 @@ def data_dir(path: str | None = None) -> str:
 def default_num_envs() -> int:
     """Parallel envs for random/medium/expert: 1000 (x 1000 steps) on an accelerator, where a
     step of 1000 envs costs about one of 1; 100 (x 10,000 steps) on CPU, where large batches
-    ran slower per env step (hopper: ~1.9k vs 5-6k steps/s on this project's 2-core machine)."""
+    ran slower per env step (hopper: ~1.9k vs 5-6k steps/s on a 2-core CPU)."""
     import jax
     return 100 if jax.default_backend() == "cpu" else 1000
 

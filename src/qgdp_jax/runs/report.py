@@ -66,8 +66,8 @@ def whole_run_phase_seconds(summary: dict) -> dict:
     """{phase: seconds} over the whole run a ``summary.json`` describes; {} when unknown.
 
     A resumed run's own ``phase_seconds`` cover only its last process; its rows' dispatch times
-    (``dispatch_seconds``, recorded since the fourth session) cover all of them, and an older
-    resumed run has no phase times."""
+    (``dispatch_seconds``) cover all of them; a resumed run whose summary has no
+    ``dispatch_seconds`` has no phase times."""
     resumed = summary.get("resumed_from_dispatch") is not None
     return summary.get("dispatch_seconds") or ({} if resumed else summary["phase_seconds"])
 
@@ -267,9 +267,9 @@ def runtime(rows: list[dict], paper_rt: dict | None = None) -> str:
                    f"{r['eval_run_s']:.1f} + {r['eval_compile_s'] or 0:.1f} | {per_run} | "
                    f"{per_seed} |")
     if footnote:
-        out += ["", "‡ a run resumed across device calls: its dispatches' times over every call "
-                    "plus its grid evaluation (dataset builds, each call's start-up and the work "
-                    "a cut call lost are not counted)."]
+        out += ["", "‡ a resumed run: its dispatches' times over every invocation plus its grid "
+                    "evaluation (dataset builds, each invocation's start-up and the work an "
+                    "interrupted invocation did not checkpoint are not counted)."]
     if paper_rt and "qGDP" in paper_rt:
         p = paper_rt["qGDP"]
         out += ["", f"Paper (Table 4, qGDP, hardware not stated): critic {p['critic_ms']} ms x "

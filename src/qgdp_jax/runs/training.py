@@ -53,9 +53,8 @@ class Profile:
 
 PROFILES = {
     # The critic pass and Mish backward are not hyperparameters (the same updates either way);
-    # split + recompute ran the 3-seed critic step in 0.694 ms against packed + autodiff's
-    # 0.982 ms on an H200 (docs/results/bench.md). The runs before the sixth session used the
-    # library defaults (packed, autodiff); each run's config.json says which it used.
+    # split + recompute is the faster pair on a GPU (docs/results/bench.md). Each run's
+    # config.json says which it used.
     "paper": Profile("paper", dict(critic_pass="split", mish_backward="recompute"), 50,
                      PAPER_Q, PAPER_GUIDANCE, 10, 1000,
                      "Table 5: batch 2560, 4e5 critic + 4e5 actor steps; 10 q x 7 lambda grid, "
@@ -91,7 +90,7 @@ def check_resumable(checkpoint_dir: str, cfg: QGDPConfig, num_seeds: int, seed: 
         differ.append(f"seeds {meta.get('num_seeds')!r} there, {num_seeds!r} now")
     if meta["extra"].get("seed") != seed:
         differ.append(f"seed {meta['extra'].get('seed')!r} there, {seed!r} now")
-    if differ:  # e.g. a paper-profile run begun before the profile's critic_pass changed
+    if differ:  # e.g. a run begun under another profile's config
         raise TrainingError(
             f"checkpoint in {checkpoint_dir} was made with another config/seeds "
             f"({'; '.join(differ)}); use another --run-dir, delete it, or --override the "
@@ -118,8 +117,7 @@ def chunk_keys(seed_keys: jax.Array, phase: str, chunk: int) -> jax.Array:
 def short_floats(x):
     """A float32 array (or scalar) as Python floats written with the fewest digits that read
     back to the same float32: ~9 characters a value in metrics.jsonl instead of float64's ~18,
-    nothing lost (run folders travel to the GPU machine in the repo, 64 MiB in all). Other
-    dtypes: ``tolist()`` as is."""
+    nothing lost. Other dtypes: ``tolist()`` as is."""
     a = np.asarray(x)
     if a.dtype != np.float32:
         return a.tolist()
