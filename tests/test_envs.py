@@ -112,7 +112,8 @@ def test_get_task_parses_once_into_a_spec():
     from qgdp_jax.envs import ALL_TASKS, TaskSpec, get_task
     spec = get_task(" hopper-medium-replay-v2")
     assert isinstance(spec, TaskSpec) and str(spec) == spec.name == "hopper-medium-replay"
-    assert (spec.env, spec.kind, spec.obs_dim, spec.action_dim) == ("hopper", "medium-replay", 11, 3)
+    assert (spec.env, spec.kind) == ("hopper", "medium-replay")
+    assert (spec.obs_dim, spec.action_dim) == (11, 3)
     assert (spec.backend, spec.reference, spec.reward_convention) == ("brax", "mjx", "locomotion")
     assert (spec.expectile, spec.episode_length) == (0.7, 1000)
     assert get_task(spec) is spec and ALL_TASKS["hopper-medium-replay"] is spec
@@ -122,7 +123,8 @@ def test_get_task_parses_once_into_a_spec():
     with pytest.raises(Exception):
         spec.obs_dim = 3  # frozen
     # generated datasets fold a task's index in TASKS into their seed: the order is fixed
-    assert envs.TASKS.index("hopper-medium-replay") == 2 and envs.TASKS.index("walker2d-random") == 5
+    assert envs.TASKS.index("hopper-medium-replay") == 2
+    assert envs.TASKS.index("walker2d-random") == 5
     assert list(ALL_TASKS)[:len(envs.TASKS)] == list(envs.TASKS)
 
 

@@ -399,7 +399,8 @@ FAKE_TASK = dataclasses.replace(get_task("hopper-medium"), obs_dim=3, action_dim
 def _patched_grid_eval(monkeypatch, num_seeds):
     """A tiny agent, ``num_seeds`` actor-params trees, and evaluate_grid patched to roll out on
     FakeEnv (as FAKE_TASK: hopper-medium with FakeEnv's dims) through _CountingEvaluators,
-    appended to the returned list ``made`` as they are made; setting ``cut["at"] = n`` makes the next ones raise KeyboardInterrupt at call n."""
+    appended to the returned list ``made`` as they are made; setting ``cut["at"] = n`` makes
+    the next ones raise KeyboardInterrupt at call n."""
     env = FakeEnv()
     agent = make_agent(TINY, env.obs_dim, env.action_dim)
     params = [agent.init(jax.random.key(k)).actor.params for k in range(num_seeds)]

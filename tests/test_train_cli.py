@@ -139,8 +139,9 @@ def test_a_second_run_of_the_same_config_in_one_process_compiles_nothing(tmp_pat
 
 def test_ctrl_c_checkpoints_the_last_recorded_dispatch_and_the_rerun_matches(tmp_path,
                                                                              monkeypatch):
-    """Ctrl-C (or experiments/device_suite.sh's SIGINT) between checkpoint intervals saves the newest
-    recorded dispatch, so the rerun redoes nothing and ends equal to an uninterrupted run."""
+    """Ctrl-C (or experiments/device_suite.sh's SIGINT) between checkpoint intervals saves the
+    newest recorded dispatch, so the rerun redoes nothing and ends equal to an uninterrupted
+    run."""
     ds = _bandit_dataset(0)
     cfg = QGDPConfig(hidden_dim=16, batch_size=32, critic_steps=40, actor_steps=30,
                      steps_per_dispatch=10, num_quantiles=3)

@@ -35,8 +35,8 @@ class EnvSpec(NamedTuple):
 
 
 def parse_task(task: str) -> tuple[str, str]:
-    """``"walker2d-medium-replay"`` -> ``("walker2d", "medium-replay")`` (``registry.get_task``'s
-    env and kind). A trailing D4RL version (``-v2``) is accepted and dropped. Raises ``EnvError``."""
+    """``"walker2d-medium-replay"`` -> ``("walker2d", "medium-replay")``: ``get_task``'s env and
+    kind. A trailing D4RL version (``-v2``) is accepted and dropped. Raises ``EnvError``."""
     spec = get_task(task)
     return spec.env, spec.kind
 

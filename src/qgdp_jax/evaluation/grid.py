@@ -98,8 +98,8 @@ def _plots(out_dir, qs_axis, lams_axis, mean, std, title, oracle):
     plt.close(fig)
 
 
-def evaluate_checkpoint(checkpoint: str, step: int | None = None, task: str | TaskSpec | None = None,
-                        q_axis=None, l_axis=None, *, episodes=10, report_episodes=None,
+def evaluate_checkpoint(checkpoint: str, step: int | None = None,
+                        task: str | TaskSpec | None = None, q_axis=None, l_axis=None, *, episodes=10, report_episodes=None,
                         steps=1000, seed=0, reference="auto", backend="auto", out_dir=None,
                         plots=True, seeds_per_rollout=None) -> dict:
     """``evaluate_grid`` of the checkpoint in ``checkpoint`` (newest ``step`` by default) on

@@ -267,9 +267,10 @@ def runtime(rows: list[dict], paper_rt: dict | None = None) -> str:
                    f"{r['eval_run_s']:.1f} + {r['eval_compile_s'] or 0:.1f} | {per_run} | "
                    f"{per_seed} |")
     if footnote:
-        out += ["", "‡ a resumed run: its dispatches' times over every invocation plus its grid "
-                    "evaluation (dataset builds, each invocation's start-up and the work an "
-                    "interrupted invocation did not checkpoint are not counted)."]
+        out += ["", "‡ a run resumed from a checkpoint: its dispatches' times over every "
+                    "invocation plus its grid evaluation (dataset builds, each invocation's "
+                    "start-up and the work an interrupted invocation did not checkpoint are not "
+                    "counted)."]
     if paper_rt and "qGDP" in paper_rt:
         p = paper_rt["qGDP"]
         out += ["", f"Paper (Table 4, qGDP, hardware not stated): critic {p['critic_ms']} ms x "
