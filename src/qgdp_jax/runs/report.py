@@ -14,11 +14,11 @@ import os
 
 import numpy as np
 
+from qgdp_jax.config import VARIANTS
 from qgdp_jax.util.files import atomic_path
 
 TABLE1_TASKS = tuple(f"{e}-{k}" for k in ("medium", "medium-replay", "medium-expert")
                      for e in ("halfcheetah", "hopper", "walker2d"))
-VARIANTS = ("q", "geq")
 
 
 def collect(root: str) -> list[dict]:
