@@ -1,5 +1,5 @@
-"""experiments.bench runs its vmapped-seeds path (the GPU call that measures how the step cost
-grows with seeds must not be the first place it runs). Timings are not asserted: speed is
+"""experiments.bench runs its vmapped-seeds path (the benchmark of how the step cost grows with
+seeds must not be the first place it runs). Timings are not asserted: speed is
 reported by the benchmark itself, on the card it names."""
 import os
 

@@ -369,7 +369,7 @@ def test_cli_dim_mismatch_and_bad_grid(hopper, capsys, tmp_path):
 
 class _CountingEvaluator:
     """Wraps a GridEvaluator: counts the compiled rollout's calls; raises KeyboardInterrupt
-    (a cut GPU call) on call number ``interrupt_at``."""
+    (a cut call) on call number ``interrupt_at``."""
 
     def __init__(self, inner, interrupt_at=None):
         self.inner, self.interrupt_at, self.calls, self.compiles = inner, interrupt_at, 0, 0

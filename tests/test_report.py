@@ -94,7 +94,7 @@ def test_pooling_refuses_runs_on_different_data_or_profiles():
 
 
 def test_runtime_times_a_resumed_run_by_its_dispatches():
-    """A run resumed across GPU calls: its phase_seconds cover the last process only, so the
+    """A run resumed across processes: its phase_seconds cover the last process only, so the
     runtime table uses the summed dispatch times, shows their sum plus the grid evaluation as
     the total (marked ‡), and skips older resumed runs that lack them."""
     fresh = _summary("hopper-medium-replay", 0, 1, [25.0], [23.0])

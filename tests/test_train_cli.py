@@ -242,7 +242,7 @@ def test_suite_end_to_end_with_grid_eval_on_real_data_format(hopper_fixture, tmp
     assert "![Table 1 analog](t.png)" in text
     assert (tmp_path / "t.png").read_bytes()[:4] == b"\x89PNG"
     assert suite.main(["run", "--tasks", "hopper-mediocre", "--root", root]) == 2
-    # one more seed as its own 1-seed run (one GPU call each): the report pools it with the two
+    # one more seed as its own 1-seed run: the report pools it with the two
     run1 = argv[:5] + ["--seed-runs", "3"] + argv[7:]
     assert suite.main(run1) == 0
     one = json.load(open(os.path.join(root, "hopper-medium", "q", "tiny-seed3", "summary.json")))

@@ -140,7 +140,7 @@ def dataset_files(rs: list[dict], where: str) -> dict:
 
 def merge_runs(rows: list[dict]) -> list[dict]:
     """One row per (task, variant, profile): the seeds of every run of it pooled (e.g. one
-    1-seed run per GPU call, ``experiments.suite run --seed-runs 0,1,2``), mean ± std over all.
+    1-seed run per seed, ``experiments.suite run --seed-runs 0,1,2``), mean ± std over all.
 
     Runs of one group must have used the same data recipe (the generated file's attributes:
     artefact, seed, stream layout; ValueError otherwise). Files of one recipe built on different
