@@ -71,7 +71,7 @@ def _load_state(path: str, ts):
 
 
 def _save_artefact(out: str, ts, hidden, result: dict) -> None:
-    from qgdp_jax import sac
+    from qgdp_jax.data import behaviour_sac as sac
     flat = sac.params_to_numpy(sac.round_params(ts.actor))
     with atomic_open(os.path.join(out, "ant_expert.npz"), "wb") as f:
         np.savez_compressed(f, hidden=np.asarray(hidden, np.int64),
@@ -82,7 +82,8 @@ def _save_artefact(out: str, ts, hidden, result: dict) -> None:
 
 def train(a) -> dict:
     import jax
-    from qgdp_jax import antmaze, sac
+    from qgdp_jax.envs import antmaze
+    from qgdp_jax.data import behaviour_sac as sac
     from qgdp_jax.data import DataError
     state_path = os.path.join(a.out, "ant_expert_state.npz")
     if a.resume and not os.path.exists(state_path):
@@ -148,7 +149,7 @@ def controller_success(maze: str, episodes: int, noise: float, seed: int,
     """Success rate (x 100) of the controller on ``maze``'s evaluation task."""
     import jax
     import jax.numpy as jnp
-    from qgdp_jax import antmaze
+    from qgdp_jax.envs import antmaze
     task = MAZE_TASK[maze]
     expert = antmaze.load_expert(assets)
     env = antmaze.make_antmaze_env(task)

@@ -31,7 +31,7 @@ def evaluate(policy, params, task, *, knob, grid, profile, seed, out_dir, backen
     """Score one policy's per-seed ``params`` on its knob grid with qGDP's grid evaluation
     (the knob in the q slot, lambda fixed at 0): the same selection and report episodes as
     qGDP's evaluation with this seed. Returns (grid.json dict, seconds)."""
-    from experiments import grid_eval
+    from qgdp_jax.evaluation import grid as grid_eval
     t0 = time.perf_counter()
     # Gymnasium-MuJoCo returns take D4RL's references (as grid_eval does for a gym checkpoint)
     g = grid_eval.evaluate_grid(
@@ -60,7 +60,8 @@ def make_run_config(args, profile):
     """The baseline's config from the profile, the task and ``--override``; its run folder.
     Checked (config values, resumable checkpoint) before any data is read or file written."""
     from experiments import train as train_cli
-    from qgdp_jax import agents, training
+    from qgdp_jax import agents
+    from qgdp_jax.runs import training
 
     fields = {f.name for f in dataclasses.fields(agents.CONFIGS[args.algo])}
     overrides = train_cli._parse_override(args.override, fields)
@@ -77,7 +78,8 @@ def run(args, cfg, run_dir: str, profile, data, ds, data_s: float, t0: float) ->
     the run folder (config.json, metrics.jsonl, checkpoints/, grid/, summary.json, report.md).
     ``data``: train's LoadedData."""
     from experiments import train as train_cli
-    from qgdp_jax import agents, training
+    from qgdp_jax import agents
+    from qgdp_jax.runs import training
     from qgdp_jax.evaluation import seed_params
 
     os.makedirs(run_dir, exist_ok=True)
@@ -150,7 +152,8 @@ def run_shared(names, args, run_dir: str, state, qcfg, ds, data, profile) -> dic
     training; iql_awr trained (checkpointed, resumable) on the frozen critic first. Writes
     RUN/shared/NAME/{result.json, grid/grid.json, ...}; returns {name: light summary}."""
     from experiments import train as train_cli
-    from qgdp_jax import agents, training
+    from qgdp_jax import agents
+    from qgdp_jax.runs import training
     from qgdp_jax.agents import shared
     from qgdp_jax.evaluation import seed_params
 

@@ -16,8 +16,8 @@ DIR/ENV_curve.json (status 0). Snapshots are taken every ``--snapshot-every`` en
 Snapshots are scored after training, in batched rollouts. Writes DIR/ENV_policies.npz (float16
 actor snapshots 0..medium plus the expert, stacked on a leading axis, their env steps and
 32-episode returns; medium/expert indices) and DIR/ENV_curve.json (training curve with every
-snapshot's score, wall times, reference scores over 100 episodes, medium ratio). Meant for the GPU machine; with tiny
-settings it also runs on CPU (tests/smoke).
+snapshot's score, wall times, reference scores over 100 episodes, medium ratio). Meant for a
+GPU; with tiny settings it also runs on CPU (tests/smoke).
 """
 
 from __future__ import annotations
@@ -35,7 +35,9 @@ import numpy as np
 from experiments.common import (ArgumentParser, UserError, at_least, atomic_open, cli_main,
                                 exit_status, finite_positive, input_file, output_dir, read_json,
                                 write_json)
-from qgdp_jax import datasets, envs, sac
+from qgdp_jax import envs
+from qgdp_jax.data import behaviour_sac as sac
+from qgdp_jax.data import generated as datasets
 
 
 def _device() -> str:
@@ -242,7 +244,8 @@ def plot_curves(assets: str = "src/qgdp_jax/assets/behaviour",
         if d.get("medium_index") is not None and d["medium_index"] >= 0:
             m = d["medium_index"]
             ax.plot([x[m]], [c[m]["eval_return"]], "r*", ms=14, label="medium snapshot")
-        ax.set_title(f"{e}: {d.get('train_wall_s', float('nan')):.0f} s SAC on an H200")
+        ax.set_title(f"{e}: {d.get('train_wall_s', float('nan')):.0f} s SAC on "
+                     f"{d.get('device', 'an unrecorded device')}")
         ax.set_xlabel("env steps")
         ax.set_ylabel("episode return (MJX)")
         ax.grid(alpha=0.3)
@@ -495,7 +498,7 @@ def main(argv=None):
                    help="no training: add reference scores/medium choice to a cut run in --out")
     p.add_argument("--physics", choices=("brax", "gym"), default="brax",
                    help="brax: brax's MJX envs (v1 datasets); gym: Gymnasium-v5 physics "
-                        "(qgdp_jax.gym_mjx, v2 datasets; needs --run-dir)")
+                        "(qgdp_jax.envs.gym_mjx, v2 datasets; needs --run-dir)")
     p.add_argument("--run-dir", help="resumable run folder (orbax checkpoints, partial artefacts)")
     p.add_argument("--dense-until", type=int, default=600_000,
                    help="snapshot every --snapshot-every env steps up to here (medium-replay)")

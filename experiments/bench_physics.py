@@ -16,7 +16,8 @@ import jax
 
 from experiments.common import (ArgumentParser, at_least, cli_main, exit_status, output_file,
                                 write_json)
-from qgdp_jax import datasets, envs
+from qgdp_jax import envs
+from qgdp_jax.data import generated as datasets
 
 
 def steps_per_second(env_name: str, physics: str, batch: int, steps: int, repeats: int = 3):

@@ -16,7 +16,7 @@ import math
 import os
 import sys
 
-from qgdp_jax.files import atomic_open, writable_dir  # noqa: F401  (re-exported for the CLIs)
+from qgdp_jax.util.files import atomic_open, writable_dir  # noqa: F401  (re-exported for the CLIs)
 
 
 class UserError(Exception):
@@ -27,13 +27,13 @@ class UserError(Exception):
 def user_errors() -> tuple[type, ...]:
     """The exception types that mean bad input (one-line messages): ``UserError`` and the
     library's typed errors for configs, data files, task names, grids and checkpoints."""
-    from qgdp_jax.checkpoint import CheckpointError
+    from qgdp_jax.runs.checkpoint import CheckpointError
     from qgdp_jax.config import ConfigError
-    from qgdp_jax.d4rl_io import DatasetNotFoundError
+    from qgdp_jax.data.d4rl_io import DatasetNotFoundError
     from qgdp_jax.data import DataError
     from qgdp_jax.envs import EnvError
     from qgdp_jax.evaluation import EvaluationError
-    from qgdp_jax.gym_mjx import GymMJXError
+    from qgdp_jax.envs.gym_mjx import GymMJXError
     return (UserError, ConfigError, DataError, EnvError, EvaluationError, CheckpointError,
             DatasetNotFoundError, GymMJXError)
 

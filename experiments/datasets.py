@@ -26,8 +26,11 @@ import time
 
 from experiments.common import (ArgumentParser, UserError, at_least, cli_main, exit_status,
                                 output_dir, output_file, read_json, write_json)
-from qgdp_jax import antmaze, d4rl_io, datasets, envs, recipes
-from qgdp_jax.data import episode_returns
+from qgdp_jax import envs
+from qgdp_jax.envs import antmaze
+from qgdp_jax.data import recipes
+from qgdp_jax.data import d4rl_io, episode_returns
+from qgdp_jax.data import generated as datasets
 
 
 def _real_info(args) -> dict:
@@ -77,7 +80,8 @@ def _report_table(rows) -> str:
         if r["task"].startswith("antmaze-"):
             env, kind, d = "antmaze", "antmaze", D4RL_COUNTS["antmaze"]
         else:
-            env, kind = envs.parse_task(r["task"])
+            spec = envs.get_task(r["task"])
+            env, kind = spec.env, spec.kind
             d = D4RL_COUNTS[kind]
             d = d[env] if isinstance(d, dict) else d
         ns = "-" if r.get("normalized_score") is None else f"{r['normalized_score']:.1f}"

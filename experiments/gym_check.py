@@ -1,5 +1,5 @@
 """Roll a behaviour snapshot in Gymnasium itself (``gymnasium.make("<Env>-v5")``, MuJoCo C) and
-in the MJX port (``qgdp_jax.gym_mjx``) from the same start state, with the snapshot's
+in the MJX port (``qgdp_jax.envs.gym_mjx``) from the same start state, with the snapshot's
 deterministic action computed by the same numpy code from each simulator's own observation;
 prints one JSON line: both returns, episode ends, per-step max |obs difference|.
 
@@ -16,7 +16,8 @@ import sys
 import numpy as np
 
 from experiments.common import ArgumentParser, UserError, at_least, cli_main, exit_status
-from qgdp_jax import datasets, gym_mjx
+from qgdp_jax.data import generated as datasets
+from qgdp_jax.envs import gym_mjx
 
 
 def numpy_policy(beh: dict, index: int):

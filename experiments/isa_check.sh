@@ -20,7 +20,7 @@ for cap in $caps; do
   [ "$cap" = native ] || flags="--xla_cpu_max_isa=$cap"
   XLA_FLAGS="$flags" JAX_PLATFORMS=cpu python -c "
 import sys
-from qgdp_jax import datasets, recipes
+from qgdp_jax.data import generated as datasets, recipes
 task, recipe, root = sys.argv[1], sys.argv[2], sys.argv[3]
 datasets.build(task, 0, root, transitions=2000, num_envs=4, recipe=recipe)
 prov = datasets.provenance(task, 0, root, recipe)

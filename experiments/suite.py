@@ -9,15 +9,14 @@
 ``run`` calls ``experiments.train`` once per (task, variant) with the run folder
 ROOT/TASK/VARIANT/PROFILE-seedsN[-seedS] (the N seeds vmapped in one program, split from base
 seed S, default 0), or with ``--seed-runs`` once per (task, variant, listed seed) as a 1-seed
-run in ROOT/TASK/VARIANT/PROFILE-seedS. On an H100 a paper-profile run takes ~5 min with one
-seed, ~8 with two and ~10 with three, more than one of the device's short calls;
-``experiments/device_suite.sh`` chains a run over calls of a warm machine. ``report`` pools the
-seeds of all runs of a (task, variant). An interrupted suite resumes where it stopped and
-finished runs are skipped. ``--export`` packs the light files of every finished run (no
-checkpoints) into one tar.gz after each run, so a GPU call that is cut still returns what
-finished.
+run in ROOT/TASK/VARIANT/PROFILE-seedS (docs/results/locomotion.md gives each run's time);
+``experiments/device_suite.sh`` resumes runs over several calls of bounded wall time on one
+machine. ``report`` pools the seeds of all runs of a (task, variant). An interrupted suite
+resumes where it stopped and finished runs are skipped. ``--export`` packs the light files of
+every finished run (no checkpoints) into one tar.gz after each run, so a call that is cut still
+returns what finished.
 ``--wall-budget`` starts no new run after that many seconds. ``report`` writes the Table 1 and
-Table 4 analogs (``qgdp_jax.report``) with the paper's numbers beside them, and the Table 1
+Table 4 analogs (``qgdp_jax.runs.report``) with the paper's numbers beside them, and the Table 1
 analog as a bar chart (OUT.png beside ``--out OUT.md``, else ROOT/table1.png).
 ``--algos`` adds baselines (docs/baselines.md), one run per (task, baseline) in
 ROOT/TASK/ALGO/... (``qgdp``, the default, stands for the ``--variants``); ``--shared`` is
@@ -45,7 +44,7 @@ PAPER = os.path.join(os.path.dirname(__import__("qgdp_jax").__file__), "assets",
 
 
 def _tasks(spec: str) -> list[str]:
-    from qgdp_jax.report import TABLE1_TASKS
+    from qgdp_jax.runs.report import TABLE1_TASKS
     return list(TABLE1_TASKS) if spec == "table1" else [t for t in spec.split(",") if t]
 
 
@@ -76,7 +75,7 @@ def _plan(a) -> list[tuple[str, str, list[str]]]:
     if not tasks:
         raise UserError(f"--tasks wants 'table1' or a comma list of tasks, got {a.tasks!r}")
     for t in tasks:
-        envs.parse_task(t)  # every name checked before anything runs
+        envs.get_task(t)  # every name checked before anything runs
     variants = choice_list(a.variants, "--variants", VARIANTS)
     if a.seed_runs is not None and (a.seeds is not None or a.seed is not None):
         raise UserError("--seed-runs gives one 1-seed run per listed seed; it takes no --seeds "
@@ -150,7 +149,7 @@ def run(a) -> int:
 
 
 def report(a) -> int:
-    from qgdp_jax import report as rp
+    from qgdp_jax.runs import report as rp
     rows = [r for r in rp.collect(a.root) if a.profile in (None, r["profile"])]
     if not rows:
         raise UserError(f"no finished runs under {a.root}"

@@ -8,7 +8,7 @@ over the S seeds, and every seed's mean_reward and frac_outside), DIR/run_info.j
 stage times, every seed's final losses, dataset metrics), DIR/figure{1,2,3}.png (the first seed's
 samples) and DIR/figure4.png (mean reward vs q with std bands over seeds; ``--compare NAME=DIR``
 adds another run's curves, e.g. the other label unit) and DIR/tables.md (the tables, mean ± std).
-All logic lives in ``qgdp_jax.toy``; this is only the command line.
+All logic lives in ``qgdp_jax.studies.toy``; this is only the command line.
 """
 
 from __future__ import annotations
@@ -47,7 +47,7 @@ def parse_args(argv=None):
     at_least(args.seed, 0, "--seed")
     if args.seeds is not None:
         at_least(args.seeds, 1, "--seeds")
-    from qgdp_jax.toy import DATASETS
+    from qgdp_jax.studies.toy import DATASETS
     if args.datasets is not None:
         args.datasets = tuple(choice_list(args.datasets, "--datasets", DATASETS))
     args.compare_runs = {}
@@ -71,7 +71,7 @@ def main(argv=None) -> list[dict]:
     if args.cache_dir:
         jax.config.update("jax_compilation_cache_dir", args.cache_dir)
     from tqdm import tqdm
-    from qgdp_jax import toy
+    from qgdp_jax.studies import toy
 
     base = toy.QUICK if args.quick else toy.FULL
     settings = dataclasses.replace(base, seed=args.seed, label_unit=args.label_unit,

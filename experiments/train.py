@@ -89,10 +89,12 @@ def validate(args) -> Plan:
     Raises a one-line user error (``experiments.common.user_errors``)."""
     import dataclasses
 
-    from qgdp_jax import envs, training
+    from qgdp_jax import envs
     from qgdp_jax.config import VARIANTS, QGDPConfig
+    from qgdp_jax.runs import training
 
-    env_name, _ = envs.parse_task(args.task)
+    spec = envs.get_task(args.task)
+    env_name = spec.env
     if args.variant not in VARIANTS:
         raise UserError(f"--variant must be one of {', '.join(VARIANTS)}, got {args.variant!r}")
     if args.profile not in training.PROFILES:
@@ -103,7 +105,7 @@ def validate(args) -> Plan:
     at_least(args.seed, 0, "--seed")
     at_least(args.data_seed, 0, "--data-seed")
     at_least(args.stop_after, 1, "--stop-after")
-    overrides = dict(profile.config)
+    overrides = {"expectile": spec.expectile, **profile.config}  # task tau, then the profile
     overrides.update(_parse_override(args.override,
                                      {f.name for f in dataclasses.fields(QGDPConfig)}))
     cfg = QGDPConfig(variant=args.variant, **overrides)
@@ -111,7 +113,7 @@ def validate(args) -> Plan:
         if not args.dataset[len("minari:"):]:
             raise UserError("--dataset minari:ID needs a Minari dataset id after 'minari:'")
     elif args.dataset != "generated":  # a D4RL file: a path, or a name under D4RL_DATASET_DIR
-        from qgdp_jax import d4rl_io
+        from qgdp_jax.data import d4rl_io
         path = args.dataset
         if not (os.path.sep in path or path.endswith(".hdf5")):
             path = d4rl_io.d4rl_default_path(path)
@@ -143,7 +145,7 @@ class LoadedData(NamedTuple):
     provenance: dict
 
 
-def _load_data(args, env_name) -> LoadedData:
+def _load_data(args, spec) -> LoadedData:
     """The task's dataset, from the generator's cache or a D4RL / Minari file.
 
     The behaviour score is the normalized mean return of the dataset's episodes; for generated
@@ -151,31 +153,35 @@ def _load_data(args, env_name) -> LoadedData:
     the arrays already read, so the file is read and hashed once)."""
     import numpy as np
 
-    from qgdp_jax import d4rl_io, datasets, envs
+    from qgdp_jax import envs
+    from qgdp_jax.data import d4rl_io
+    from qgdp_jax.data import generated as datasets
     from qgdp_jax.data import DataError, episode_returns
-    from qgdp_jax.evaluation import eval_env_dims
+
+    spec = envs.get_task(spec)
 
     if args.dataset == "generated":
-        raw = datasets.load_arrays(args.task, seed=args.data_seed)
-        ds, ends = datasets.from_arrays(args.task, raw)
+        raw = datasets.load_arrays(spec.name, seed=args.data_seed)
+        ds, ends = datasets.from_arrays(spec.name, raw)
         return LoadedData(ds, ends, f"generated MJX-D4RL dataset (seed {args.data_seed})", "brax",
-                          datasets.stats(args.task, raw)["normalized_score"],
-                          datasets.provenance(args.task, args.data_seed))
+                          datasets.stats(spec.name, raw)["normalized_score"],
+                          datasets.provenance(spec.name, args.data_seed))
     # Real (Gymnasium-MuJoCo) data: evaluated in the MJX port of Gymnasium v5, whose dims it
     # must have. The file is read and checked first: the env is built only for a sound file.
+    spec = envs.get_task(spec, "gym")
     if args.dataset.startswith("minari:"):
         ds, ends = d4rl_io.load_minari(args.dataset[len("minari:"):])
         source = args.dataset
     else:
         ds, ends = d4rl_io.load_d4rl(args.dataset)
         source = f"D4RL hdf5 {args.dataset}"
-    obs_dim, action_dim = eval_env_dims(env_name, "gym")
+    obs_dim, action_dim = spec.obs_dim, spec.action_dim
     if (ds.obs_dim, ds.action_dim) != (obs_dim, action_dim):
         raise DataError(f"{args.dataset}: observation dim {ds.obs_dim}, action dim "
                         f"{ds.action_dim}; {args.task} needs {obs_dim}, {action_dim}")
     try:
         ret = episode_returns(np.asarray(ds.rewards), ends)
-        behaviour = float(envs.normalized_score(env_name, ret.mean(), "d4rl"))
+        behaviour = float(spec.normalized_score(ret.mean(), "d4rl"))
     except (envs.EnvError, ValueError):
         behaviour = None  # no reference scores for this env
     return LoadedData(ds, ends, source, "gym", behaviour, {})
@@ -188,7 +194,8 @@ def _device_kind() -> str:
 
 
 def run(args) -> dict:
-    from qgdp_jax import training
+    from qgdp_jax import envs
+    from qgdp_jax.runs import training
     from qgdp_jax.data import normalize_rewards
 
     from experiments import baselines
@@ -211,15 +218,15 @@ def run(args) -> dict:
     t0 = time.perf_counter()
     # the data is read (and checked: shapes, NaN/inf) before anything is written to the run
     # folder, so a bad file leaves an earlier run's config.json as it was
-    data = _load_data(args, env_name)
+    spec = envs.get_task(args.task)
+    data = _load_data(args, spec)
     os.makedirs(run_dir, exist_ok=True)
     write_json(os.path.join(run_dir, "config.json"),
                {"task": args.task, "variant": args.variant, "seeds": args.seeds,
                 "seed": args.seed, "profile": profile.name, "dataset": args.dataset,
                 "config": cfg.to_dict()})
 
-    convention = "antmaze" if env_name.startswith("antmaze") else "locomotion"
-    ds = normalize_rewards(data.dataset, convention, data.episode_ends)
+    ds = normalize_rewards(data.dataset, spec.reward_convention, data.episode_ends)
     data_s = time.perf_counter() - t0
     print(f"data: {data.source}: {ds.size} transitions, obs {ds.obs_dim}, action {ds.action_dim} "
           f"({data_s:.1f} s)", flush=True)
@@ -253,17 +260,13 @@ def run(args) -> dict:
             print(f"{ph} phase done: {losses}", flush=True)
 
     if not args.no_eval:
-        from experiments import grid_eval
+        from qgdp_jax.evaluation import evaluate_checkpoint
         grid_dir = os.path.join(run_dir, "grid")
-        argv = ["--checkpoint", os.path.join(run_dir, "checkpoints"), "--task", args.task,
-                "--q", ",".join(map(str, profile.eval_q)),
-                "--guidance", ",".join(map(str, profile.eval_guidance)),
-                "--episodes", str(profile.eval_episodes), "--steps", str(profile.eval_steps),
-                "--seed", str(args.seed), "--out", grid_dir]
         t_eval = time.perf_counter()
-        rc = grid_eval.main(argv)
-        if rc:
-            raise RuntimeError(f"grid evaluation failed (exit {rc})")
+        evaluate_checkpoint(ckpt_dir, task=envs.get_task(spec, data.backend),
+                            q_axis=profile.eval_q, l_axis=profile.eval_guidance,
+                            episodes=profile.eval_episodes, steps=profile.eval_steps,
+                            seed=args.seed, out_dir=grid_dir)
         summary["eval_seconds"] = time.perf_counter() - t_eval
         with open(os.path.join(grid_dir, "grid.json")) as f:
             summary["grid"] = grid_without_episodes(json.load(f))
@@ -278,20 +281,22 @@ def run(args) -> dict:
     return summary
 
 
-def _load_task_data(args, env_name):
+def _load_task_data(args, task):
     """(LoadedData, dataset in the task's reward convention, seconds)."""
     from qgdp_jax.data import normalize_rewards
     t0 = time.perf_counter()
-    data = _load_data(args, env_name)
-    convention = "antmaze" if env_name.startswith("antmaze") else "locomotion"
-    ds = normalize_rewards(data.dataset, convention, data.episode_ends)
+    from qgdp_jax import envs
+    data = _load_data(args, task)
+    ds = normalize_rewards(data.dataset, envs.get_task(task).reward_convention,
+                           data.episode_ends)
     return data, ds, time.perf_counter() - t0
 
 
 def _run_baseline(args) -> dict:
     from experiments import baselines
-    from qgdp_jax import envs, training
-    env_name, _ = envs.parse_task(args.task)
+    from qgdp_jax import envs
+    from qgdp_jax.runs import training
+    envs.get_task(args.task)  # the name checked before anything is read
     if args.profile not in training.PROFILES:
         raise UserError(f"--profile must be one of {', '.join(sorted(training.PROFILES))}, got "
                         f"{args.profile!r}")
@@ -300,7 +305,7 @@ def _run_baseline(args) -> dict:
     at_least(args.seed, 0, "--seed")
     cfg, run_dir = baselines.make_run_config(args, profile)  # before anything is read or written
     t0 = time.perf_counter()
-    data, ds, data_s = _load_task_data(args, env_name)
+    data, ds, data_s = _load_task_data(args, args.task)
     print(f"data: {data.source}: {ds.size} transitions, obs {ds.obs_dim}, action {ds.action_dim} "
           f"({data_s:.1f} s)", flush=True)
     return baselines.run(args, cfg, run_dir, profile, data, ds, data_s, t0)
@@ -311,9 +316,8 @@ PER_EPISODE = ("scores", "returns", "lengths")
 
 def grid_without_episodes(grid: dict) -> dict:
     """``grid.json`` without each pair's per-episode arrays (they stay in ``grid/grid.json``):
-    a 3-seed paper-profile summary is ~28 KB instead of ~437 KB. Every run's light files travel
-    to the GPU machine in the repo (64 MiB in all, wheels included), so results must not be
-    stored twice."""
+    a 3-seed paper-profile summary is ~28 KB instead of ~437 KB, and no result is stored
+    twice."""
     pairs = [{k: ({f: x for f, x in v.items() if f not in PER_EPISODE}
                   if isinstance(v, dict) else v) for k, v in p.items()} for p in grid["pairs"]]
     return dict(grid, pairs=pairs, per_episode="grid/grid.json")
@@ -322,7 +326,7 @@ def grid_without_episodes(grid: dict) -> dict:
 def _wall_time_line(s) -> str:
     """Phase times over every invocation of the run (its dispatches' own times), so a run that
     was resumed after its critic phase does not read "critic 0.0 s"; this invocation's apart."""
-    from qgdp_jax.report import whole_run_phase_seconds
+    from qgdp_jax.runs.report import whole_run_phase_seconds
     whole = whole_run_phase_seconds(s)
     this = s["phase_seconds"]
     line = ("- wall time: "  # n/a: resumed from rows that predate their dispatch times
@@ -389,7 +393,7 @@ def _write_report(run_dir, s, cfg) -> None:
 @cli_main
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
-    from qgdp_jax.training import TrainingError
+    from qgdp_jax.runs.training import TrainingError
     try:
         run(args)
     except KeyboardInterrupt:

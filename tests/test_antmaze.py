@@ -1,11 +1,11 @@
-"""AntMaze in MJX (``qgdp_jax.antmaze``, ``qgdp_jax.antmaze_data``): geometry, task semantics,
+"""AntMaze in MJX (``qgdp_jax.envs.antmaze``, ``qgdp_jax.data.antmaze_data``): geometry, task semantics,
 BFS waypoints, MJX against C MuJoCo, and the dataset protocol at a reduced size.
 
 The MJX parts compile an RK4 ant in a maze (minutes on a 2-core CPU), so they run once, in two
 subprocesses started together (``_worker`` below): "physics" (float64; one compile of reset and
 step: a rollout beside C MuJoCo on the same XML, the 29-d observation, goal reward and
 termination, the time limit) and "dataset" (float32; a 2-episode build through
-``qgdp_jax.datasets``). Everything else is numpy / C MuJoCo.
+``qgdp_jax.data.generated``). Everything else is numpy / C MuJoCo.
 """
 
 from __future__ import annotations
@@ -19,7 +19,8 @@ from collections import deque
 import numpy as np
 import pytest
 
-from qgdp_jax import antmaze, antmaze_data
+from qgdp_jax.envs import antmaze
+from qgdp_jax.data import antmaze_data
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FAST_XLA = "--xla_backend_optimization_level=1 --xla_llvm_disable_expensive_passes=true"
@@ -208,7 +209,7 @@ def _physics(out):
     import jax
     import jax.numpy as jnp
     import mujoco
-    from qgdp_jax.gym_mjx import classic_rk4_step
+    from qgdp_jax.envs.gym_mjx import classic_rk4_step
     env = antmaze.AntMazeEnv("antmaze-umaze", episode_length=PHYS_EPISODE)
     reset_to, step = jax.jit(env.reset_to), jax.jit(env.step)
     res = {}
@@ -261,7 +262,8 @@ def _physics(out):
 
 def _dataset(out, tmp):
     import jax
-    from qgdp_jax import datasets, sac
+    from qgdp_jax.data import generated as datasets
+    from qgdp_jax.data import behaviour_sac as sac
     actor = sac.Actor(antmaze.ACTION_DIM, (16,))
     params = actor.init(jax.random.PRNGKey(0), np.zeros((1, antmaze.OBS_DIM)))
     flat = sac.params_to_numpy(params)

@@ -10,7 +10,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from qgdp_jax import QGDPConfig, agents, checkpoint, make_agent, make_dataset, training
+from qgdp_jax import QGDPConfig, agents, make_agent, make_dataset
+from qgdp_jax.runs import checkpoint
+from qgdp_jax.runs import training
 from qgdp_jax.agents import bc, dql, idql, iql, shared, td3bc
 from qgdp_jax.agents.common import gaussian_log_prob, knob_mask
 from qgdp_jax.config import ConfigError
@@ -310,7 +312,7 @@ def test_suite_rejects_an_unknown_algo(capsys):
 def test_methods_table_pools_seeds_and_names_the_settings(tmp_path):
     import json
 
-    from qgdp_jax import report
+    from qgdp_jax.runs import report
 
     def grid(oracles, helds, pairs):
         return {"selection": {"full_grid": {"num_pairs": pairs}},

@@ -10,8 +10,8 @@ import pytest
 from experiments import (behaviour, bench, bench_grid_eval, bench_physics, datasets, grid_eval,
                          gym_check, scaling, suite, toy, train)
 from experiments.common import output_dir, UserError
-from qgdp_jax.d4rl_io import write_d4rl_hdf5
-from qgdp_jax.files import writable_dir
+from qgdp_jax.data.d4rl_io import write_d4rl_hdf5
+from qgdp_jax.util.files import writable_dir
 
 CLIS = {"train": train, "grid_eval": grid_eval, "datasets": datasets, "toy": toy,
         "suite": suite, "behaviour": behaviour, "bench": bench, "scaling": scaling,
@@ -56,7 +56,8 @@ def root(tmp_path_factory):
     # a run folder whose checkpoint another config made (tiny networks, hopper's dims)
     import jax
 
-    from qgdp_jax import QGDPConfig, checkpoint, make_agent
+    from qgdp_jax import QGDPConfig, make_agent
+    from qgdp_jax.runs import checkpoint
     cfg = QGDPConfig(hidden_dim=8, num_layers=1, num_quantiles=3, diffusion_steps=2)
     checkpoint.save(str(r / "ckrun" / "checkpoints"), 1,
                     make_agent(cfg, 11, 3).init(jax.random.key(0)), cfg, obs_dim=11,

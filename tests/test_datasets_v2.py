@@ -18,7 +18,11 @@ import pytest
 from brax.envs.base import State
 
 from experiments import datasets as cli
-from qgdp_jax import d4rl_io, datasets, minari_io, recipes, sac
+from qgdp_jax.data import d4rl_io
+from qgdp_jax.data import generated as datasets
+from qgdp_jax.data import minari_io
+from qgdp_jax.data import recipes
+from qgdp_jax.data import behaviour_sac as sac
 
 ENV = "hopper"
 KW = dict(transitions=200, num_envs=2, episode_length=30)
@@ -244,7 +248,7 @@ def test_content_sha256_and_isa_cap_parsing(monkeypatch):
 
 def test_pin_cpu_isa_sets_the_flag_before_jax_starts():
     code = ("import os; os.environ.pop('XLA_FLAGS', None)\n"
-            "from qgdp_jax import recipes\n"
+            "from qgdp_jax.data import recipes\n"
             "print(recipes.pin_cpu_isa(), os.environ['XLA_FLAGS'])\n"
             "import jax; jax.numpy.ones(1).block_until_ready()\n"
             "print(recipes.platform_key())\n"

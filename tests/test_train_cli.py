@@ -14,8 +14,9 @@ import numpy as np
 import pytest
 
 from experiments import train as train_cli
-from qgdp_jax import QGDPConfig, checkpoint, make_dataset, training
-from qgdp_jax.d4rl_io import write_d4rl_hdf5
+from qgdp_jax import QGDPConfig, make_dataset
+from qgdp_jax.runs import checkpoint, training
+from qgdp_jax.data.d4rl_io import write_d4rl_hdf5
 
 
 @pytest.fixture(scope="module")
@@ -230,9 +231,9 @@ def test_a_second_run_of_the_same_config_in_one_process_compiles_nothing(tmp_pat
 def test_ctrl_c_checkpoints_the_last_recorded_dispatch_and_the_rerun_matches(tmp_path,
                                                                              monkeypatch,
                                                                              backend_compiles):
-    """Ctrl-C (or the device script's SIGINT) between checkpoint intervals saves the newest
-    recorded dispatch, so the rerun redoes nothing and ends equal to an uninterrupted run; in
-    the same process, the resumed run reuses the fresh runs' compiled programs."""
+    """Ctrl-C (or experiments/device_suite.sh's SIGINT) between checkpoint intervals saves the
+    newest recorded dispatch, so the rerun redoes nothing and ends equal to an uninterrupted
+    run; in the same process, the resumed run reuses the fresh runs' compiled programs."""
     ds = _bandit_dataset(0)
     cfg = BANDIT_CFG
 
@@ -280,7 +281,8 @@ def test_suite_end_to_end_with_grid_eval_on_real_data_format(hopper_fixture, tmp
     import tarfile
 
     from experiments import suite
-    from qgdp_jax import envs, report
+    from qgdp_jax import envs
+    from qgdp_jax.runs import report
     from qgdp_jax.data import episode_returns
     root, tar = str(tmp_path / "suite"), str(tmp_path / "light.tar.gz")
     argv = ["run", "--tasks", "hopper-medium", "--variants", "q", "--seeds", "2", "--profile",
@@ -313,7 +315,7 @@ def test_suite_end_to_end_with_grid_eval_on_real_data_format(hopper_fixture, tmp
     assert scores.size == 2 * grid["episodes"]
     assert f"| {first['q']:g} | {scores.mean():.1f} ± {scores.std():.1f} |" in text
     # the behaviour score is the D4RL-normalized mean return of the file's 6 episodes
-    from qgdp_jax.d4rl_io import load_d4rl
+    from qgdp_jax.data.d4rl_io import load_d4rl
     ds, ends = load_d4rl(hopper_fixture)
     want = envs.normalized_score("hopper", episode_returns(np.asarray(ds.rewards), ends).mean(),
                                  "d4rl")
@@ -334,7 +336,7 @@ def test_suite_end_to_end_with_grid_eval_on_real_data_format(hopper_fixture, tmp
     assert "![Table 1 analog](t.png)" in text
     assert (tmp_path / "t.png").read_bytes()[:4] == b"\x89PNG"
     assert suite.main(["run", "--tasks", "hopper-mediocre", "--root", root]) == 2
-    # one more seed as its own 1-seed run (one GPU call each): the report pools it with the two
+    # one more seed as its own 1-seed run: the report pools it with the two
     run1 = argv[:5] + ["--seed-runs", "3"] + argv[7:]
     assert suite.main(run1) == 0
     one = json.load(open(os.path.join(root, "hopper-medium", "q", "tiny-seed3", "summary.json")))
@@ -438,7 +440,7 @@ def test_wall_time_line_never_passes_one_process_off_as_the_whole_run():
 def test_paper_profile_is_table5_with_the_faster_step_implementation():
     """The paper profile keeps Table 5's hyperparameters and picks the critic pass and Mish
     backward that the GPU bench found fastest (the same updates as the library defaults)."""
-    from qgdp_jax.training import get_profile
+    from qgdp_jax.runs.training import get_profile
     cfg = QGDPConfig(**get_profile("paper").config)
     assert (cfg.batch_size, cfg.critic_steps, cfg.actor_steps, cfg.learning_rate) == (
         2560, 400_000, 400_000, 3e-4)
@@ -450,9 +452,9 @@ def test_paper_profile_is_table5_with_the_faster_step_implementation():
 
 
 def test_resume_refuses_another_config_and_names_what_differs(tmp_path, small_cfg):
-    """A checkpoint made with another config (e.g. a paper-profile run begun before the
-    profile's critic pass changed) is refused, the message naming each differing field, and the
-    checkpoint is left as it was; the same config resumes from its step."""
+    """A checkpoint made with another config (e.g. a run begun under another profile's critic
+    pass) is refused, the message naming each differing field, and the checkpoint is left as it
+    was; the same config resumes from its step."""
     from qgdp_jax import make_agent
     agent = make_agent(small_cfg, 3, 2)
     state = jax.vmap(agent.init)(jax.random.split(jax.random.key(0), 2))

@@ -423,7 +423,7 @@ CRITIC_PHASE, ACTOR_PHASE = 0, 1
 
 def dispatch_key(key: jax.Array, phase: int, chunk) -> jax.Array:
     """The key of dispatch ``chunk`` of ``phase``: fold_in(fold_in(key, phase), chunk). The same
-    schedule drives ``make_train`` and the chunked driver (``qgdp_jax.training``), so the two give
+    schedule drives ``make_train`` and the chunked driver (``qgdp_jax.runs.training``), so the two give
     the same result for the same key, and a resumed run redraws exactly the keys it would have."""
     return jax.random.fold_in(jax.random.fold_in(key, phase), chunk)
 

@@ -381,7 +381,7 @@ class _AntPhysics:
         return "mjx-antmaze"
 
     def _frames(self):
-        from qgdp_jax.gym_mjx import _c_contact_frames
+        from qgdp_jax.envs.gym_mjx import _c_contact_frames
         return _c_contact_frames(self.c_contact_frames)
 
     def pipeline_init(self, qpos, qvel):
@@ -591,7 +591,7 @@ def expert_path(assets: str | None = None) -> str:
 
 def load_expert(assets: str | None = None) -> dict:
     """The goal-reaching ant: ``params`` (flax dict), ``hidden``, ``path``, ``sha256``."""
-    from qgdp_jax import sac
+    from qgdp_jax.data import behaviour_sac as sac
     from qgdp_jax.data import DataError
     path = expert_path(assets)
     if not os.path.exists(path):
@@ -611,7 +611,7 @@ def make_controller(maze: str, hidden: tuple, deterministic: bool = False):
     BFS waypoint direction fed to the goal-reaching ant (``sac.Actor``); a tanh-Gaussian sample
     (D4RL collected with its SAC's exploration policy) unless ``deterministic``."""
     import jax
-    from qgdp_jax import sac
+    from qgdp_jax.data import behaviour_sac as sac
     actor = sac.Actor(ACTION_DIM, tuple(hidden))
 
     def act(params, obs, goal, key):

@@ -22,13 +22,13 @@ from typing import Callable, NamedTuple
 import jax
 import numpy as np
 
-from qgdp_jax import checkpoint as ckpt
+from qgdp_jax.runs import checkpoint as ckpt
 from qgdp_jax.agent import AgentState, dispatch_key, make_agent, seed_scans
 from qgdp_jax.config import QGDPConfig
 from qgdp_jax.data import Dataset
-from qgdp_jax.devices import batch_mesh, replicate, shard_leading
+from qgdp_jax.util.devices import batch_mesh, replicate, shard_leading
 from qgdp_jax.evaluation import PAPER_GUIDANCE, PAPER_Q, SMALL_GUIDANCE, SMALL_Q
-from qgdp_jax.files import atomic_open
+from qgdp_jax.util.files import atomic_open
 
 PHASES = ("critic", "actor")
 
@@ -55,8 +55,7 @@ class Profile:
 PROFILES = {
     # The critic pass and Mish backward are not hyperparameters (the same updates either way);
     # split + recompute ran the 3-seed critic step in 0.694 ms against packed + autodiff's
-    # 0.982 ms on an H200 (docs/results/bench.md). The runs before the sixth session used the
-    # library defaults (packed, autodiff); each run's config.json says which it used.
+    # 0.982 ms on an H200 (docs/results/bench.md). Each run's config.json says which it used.
     # seed_batching="fold" (several seeds' networks as one member axis) trains the same seeds as
     # "vmap" to float rounding (tests/test_seed_fold.py); one seed is unaffected.
     "paper": Profile("paper", dict(critic_pass="split", mish_backward="recompute",
@@ -100,7 +99,7 @@ def check_resumable(checkpoint_dir: str, cfg, num_seeds: int, seed: int) -> int 
         differ.append(f"seeds {meta.get('num_seeds')!r} there, {num_seeds!r} now")
     if meta["extra"].get("seed") != seed:
         differ.append(f"seed {meta['extra'].get('seed')!r} there, {seed!r} now")
-    if differ:  # e.g. a paper-profile run begun before the profile's critic_pass changed
+    if differ:  # e.g. a run begun under another profile's config
         raise TrainingError(
             f"checkpoint in {checkpoint_dir} was made with another config/seeds "
             f"({'; '.join(differ)}); use another --run-dir, delete it, or --override the "
@@ -127,8 +126,7 @@ def chunk_keys(seed_keys: jax.Array, phase: str, chunk: int) -> jax.Array:
 def short_floats(x):
     """A float32 array (or scalar) as Python floats written with the fewest digits that read
     back to the same float32: ~9 characters a value in metrics.jsonl instead of float64's ~18,
-    nothing lost (run folders travel to the GPU machine in the repo, 64 MiB in all). Other
-    dtypes: ``tolist()`` as is."""
+    nothing lost. Other dtypes: ``tolist()`` as is."""
     a = np.asarray(x)
     if a.dtype != np.float32:
         return a.tolist()

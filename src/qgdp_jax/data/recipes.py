@@ -3,7 +3,7 @@ sha256 fingerprints, and the XLA CPU settings that make a CPU build reproducible
 
 * ``v1`` (``GENERATOR_VERSION`` 1): brax's MJX envs (``qgdp_jax.envs``), D4RL-schema hdf5 in
   the cache; the existing results name these files. Stays buildable and loadable.
-* ``v2``: generated and evaluated in ``qgdp_jax.gym_mjx`` (Hopper/Walker2d/HalfCheetah/Ant-v5
+* ``v2``: generated and evaluated in ``qgdp_jax.envs.gym_mjx`` (Hopper/Walker2d/HalfCheetah/Ant-v5
   observations and rewards), behaviour artefacts in ``assets/behaviour_v2/``, stored as Minari
   datasets ``mjx/ENV/KIND-v2`` under ``$QGDP_DATA_DIR/minari`` (D4RL hdf5 is an export). The
   committed ``assets/recipes/v2.json`` holds per env the D4RL sizes the sets must reach and the
@@ -162,7 +162,7 @@ def record_sha256(rows: list, path: str | None = None) -> dict:
                                       f"commits {slot[k][:16]}..., this build gave "
                                       f"{r['sha256'][:16]}...")
         slot[k] = r["sha256"]
-    from qgdp_jax.files import atomic_open
+    from qgdp_jax.util.files import atomic_open
     with atomic_open(path) as f:
         f.write(json.dumps(table, indent=1) + "\n")
     return table

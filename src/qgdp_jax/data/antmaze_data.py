@@ -21,7 +21,7 @@ episode's last row. Episode e's randomness comes from ``fold_in(key, e)`` alone,
 not depend on how many episodes run in parallel (``num_envs``: 1000 on an accelerator, all
 episodes at once; 50 on CPU), only on the platform's floating point. Files: the D4RL hdf5 schema
 (plus ``infos/goal``: the episode's navigation goal) at ``$QGDP_DATA_DIR/TASK-seedS.hdf5`` with
-``.sha256`` and ``.build.json`` sidecars, read by ``qgdp_jax.datasets`` like the locomotion
+``.sha256`` and ``.build.json`` sidecars, read by ``qgdp_jax.data.generated`` like the locomotion
 sets.
 """
 
@@ -35,7 +35,7 @@ import time
 
 import numpy as np
 
-from qgdp_jax import antmaze
+from qgdp_jax.envs import antmaze
 from qgdp_jax.data import DataError, Dataset, make_dataset
 
 GENERATOR_VERSION = 1
@@ -44,7 +44,7 @@ ACTION_NOISE = 0.2
 
 
 def dataset_path(task: str, seed: int = 0, root: str | None = None) -> str:
-    from qgdp_jax.datasets import data_dir
+    from qgdp_jax.data.generated import data_dir
     return os.path.join(data_dir(root), f"{antmaze.get_task(task).name}-seed{seed}.hdf5")
 
 
@@ -169,7 +169,7 @@ def build(task: str, seed: int = 0, root: str | None = None, *, force: bool = Fa
           verbose: bool = False, **_ignored) -> str:
     """Generate ``task`` into the cache (unless present) and return its path."""
     import jax
-    from qgdp_jax.datasets import _write
+    from qgdp_jax.data.generated import _write
     t = antmaze.get_task(task)
     path = dataset_path(t.name, seed, root)
     if os.path.exists(path) and os.path.exists(path + ".sha256") and not force:
@@ -205,8 +205,8 @@ def load_arrays(task: str, seed: int = 0, root: str | None = None, *, build_miss
     """Raw D4RL-schema arrays of a generated AntMaze task (built on first use), sha256-checked,
     with ``infos/goal``."""
     import h5py
-    from qgdp_jax.d4rl_io import DatasetNotFoundError, read_d4rl_hdf5
-    from qgdp_jax.datasets import DatasetIntegrityError, verify
+    from qgdp_jax.data.d4rl_io import DatasetNotFoundError, read_d4rl_hdf5
+    from qgdp_jax.data.generated import DatasetIntegrityError, verify
     t = antmaze.get_task(task)
     path = dataset_path(t.name, seed, root)
     if not os.path.exists(path):
@@ -237,7 +237,7 @@ def load_arrays(task: str, seed: int = 0, root: str | None = None, *, build_miss
 
 
 def from_arrays(task: str, raw: dict) -> tuple[Dataset, np.ndarray]:
-    from qgdp_jax.d4rl_io import d4rl_transitions
+    from qgdp_jax.data.d4rl_io import d4rl_transitions
     arrays, ends = d4rl_transitions({k: v for k, v in raw.items() if not k.startswith("infos/")})
     return make_dataset(**arrays, obs_dim=antmaze.OBS_DIM, action_dim=antmaze.ACTION_DIM), ends
 

@@ -28,6 +28,8 @@ random hopper, so the flat D4RL schema is used instead.) Generation is determini
 seed, artefact and platform (same seed -> same bytes, tested on CPU); floating-point results may
 differ between CPU and GPU, so the sha256 guards the cache, it is not a cross-platform
 fingerprint.
+
+Every ``task`` argument takes a name or an ``envs.TaskSpec`` (``envs.get_task``).
 """
 
 from __future__ import annotations
@@ -41,10 +43,13 @@ from importlib import resources
 
 import numpy as np
 
-from qgdp_jax import antmaze, antmaze_data, envs, recipes
+from qgdp_jax import envs
+from qgdp_jax.envs import antmaze
+from qgdp_jax.data import antmaze_data
+from qgdp_jax.data import recipes
 from qgdp_jax.data import DataError, Dataset, episode_returns, make_dataset
-from qgdp_jax.files import atomic_open, atomic_path
-from qgdp_jax.recipes import RecipeMismatchError  # noqa: F401  (re-exported for callers)
+from qgdp_jax.util.files import atomic_open, atomic_path
+from qgdp_jax.data.recipes import RecipeMismatchError  # noqa: F401  (re-exported for callers)
 
 GENERATOR_VERSION = 1  # v1; v2's is in assets/recipes/v2.json
 CHUNK = 50  # env steps per jitted scan call
@@ -61,7 +66,7 @@ def data_dir(path: str | None = None) -> str:
 def default_num_envs() -> int:
     """Parallel envs for random/medium/expert: 1000 (x 1000 steps) on an accelerator, where a
     step of 1000 envs costs about one of 1; 100 (x 10,000 steps) on CPU, where large batches
-    ran slower per env step (hopper: ~1.9k vs 5-6k steps/s on this project's 2-core machine)."""
+    ran slower per env step (hopper: ~1.9k vs 5-6k steps/s on a 2-core CPU)."""
     import jax
     return 100 if jax.default_backend() == "cpu" else 1000
 
@@ -92,7 +97,7 @@ def dataset_path(task: str, seed: int = 0, root: str | None = None,
         return antmaze_data.dataset_path(task, seed, root)
     env, kind = envs.parse_task(task)
     if recipes.check_recipe(recipe) == "v2":
-        from qgdp_jax.minari_io import dataset_dir
+        from qgdp_jax.data.minari_io import dataset_dir
         return dataset_dir(minari_id(task, seed), minari_root(root))
     return os.path.join(data_dir(root), f"{env}-{kind}-seed{seed}.hdf5")
 
@@ -152,7 +157,7 @@ def load_behaviour(env_name: str, assets: str | None = None, recipe: str | None 
 
 
 def snapshot_params(beh: dict, i: int):
-    from qgdp_jax import sac
+    from qgdp_jax.data import behaviour_sac as sac
     return sac.params_from_numpy({k: v[i] for k, v in beh["actor"].items()})
 
 
@@ -161,7 +166,7 @@ def snapshot_params(beh: dict, i: int):
 def make_physics_env(env_name: str, episode_length: int, physics: str = "brax"):
     """``physics="brax"``: ``envs.make_env`` (v1); ``"gym"``: ``gym_mjx.make_gym_env`` (v2)."""
     if physics == "gym":
-        from qgdp_jax import gym_mjx
+        from qgdp_jax.envs import gym_mjx
         return gym_mjx.make_gym_env(env_name, episode_length)
     if physics != "brax":
         raise DataError(f"unknown physics {physics!r} (brax|gym)")
@@ -174,7 +179,7 @@ def _rollout_fn(env_name: str, episode_length: int, num_envs: int, hidden: tuple
     """jit(chunk): (params, use_policy, state, key) -> (state, transitions (CHUNK, N, ...))."""
     import jax
     import jax.numpy as jnp
-    from qgdp_jax import sac
+    from qgdp_jax.data import behaviour_sac as sac
 
     env = make_physics_env(env_name, episode_length, physics)
     action_dim = obs_action_dims(env_name, "v2" if physics == "gym" else "v1")[1]
@@ -219,7 +224,7 @@ def rollout_segments(env_name: str, segments, num_envs: int, key, hidden=(256, 2
     only, so every stream ends on a termination or a 1000-step time limit)."""
     import jax
     import jax.numpy as jnp
-    from qgdp_jax import sac
+    from qgdp_jax.data import behaviour_sac as sac
 
     reset, chunk = _rollout_fn(env_name, episode_length, num_envs, tuple(hidden), physics)
     obs_dim, action_dim = obs_action_dims(env_name, "v2" if physics == "gym" else "v1")
@@ -308,7 +313,7 @@ def build(task: str, seed: int = 0, root: str | None = None, *, force: bool = Fa
                              verbose=verbose) for k in ("medium", "expert")]
         arrays = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
         beh = load_behaviour(env_name, assets)
-        _write(path, arrays, dict(task=task, seed=seed, artefact_sha256=beh["sha256"],
+        _write(path, arrays, dict(task=str(task), seed=seed, artefact_sha256=beh["sha256"],
                                   episode_length=episode_length,
                                   generator_version=GENERATOR_VERSION,
                                   seconds=round(time.time() - t0, 2),
@@ -321,7 +326,7 @@ def build(task: str, seed: int = 0, root: str | None = None, *, force: bool = Fa
     plan, n = _plan(env_name, kind, beh, transitions, num_envs)
     hidden = beh["hidden"] if beh else (256, 256)
     segments = [(None if i is None else snapshot_params(beh, i), t) for i, t in plan]
-    key = jax.random.fold_in(jax.random.PRNGKey(seed), envs.TASKS.index(f"{env_name}-{kind}"))
+    key = jax.random.fold_in(jax.random.PRNGKey(seed), envs.TASKS.index(spec.name))
     t0 = time.time()
 
     def progress(done, total):
@@ -330,7 +335,7 @@ def build(task: str, seed: int = 0, root: str | None = None, *, force: bool = Fa
                   flush=True)
 
     arrays = rollout_segments(env_name, segments, n, key, hidden, episode_length, progress)
-    _write(path, arrays, dict(task=task, seed=seed, num_envs=n,
+    _write(path, arrays, dict(task=str(task), seed=seed, num_envs=n,
                               artefact_sha256=beh["sha256"] if beh else "",
                               episode_length=episode_length, generator_version=GENERATOR_VERSION,
                               seconds=round(time.time() - t0, 2), device=str(jax.devices()[0])))
@@ -341,7 +346,7 @@ _VOLATILE = ("seconds", "device")  # kept out of the hdf5 so its bytes (and sha2
 
 
 def _write(path: str, arrays: dict, attrs: dict) -> None:
-    from qgdp_jax.d4rl_io import write_d4rl_hdf5
+    from qgdp_jax.data.d4rl_io import write_d4rl_hdf5
     # the sidecars follow the file: a failed write leaves the earlier file and its sidecars
     with atomic_path(path) as tmp:
         write_d4rl_hdf5(tmp, arrays, attrs={k: v for k, v in attrs.items() if k not in _VOLATILE})
@@ -369,7 +374,7 @@ def verify(path: str) -> str:
 def load_arrays(task: str, seed: int = 0, root: str | None = None, *, build_missing: bool = True,
                 verbose: bool = False, recipe: str | None = None, **build_kw) -> dict:
     """Raw D4RL-schema arrays of a generated task (built on first use), sha256-checked."""
-    from qgdp_jax.d4rl_io import DatasetNotFoundError, read_d4rl_hdf5
+    from qgdp_jax.data.d4rl_io import DatasetNotFoundError, read_d4rl_hdf5
     if _is_antmaze(task, recipe):
         return antmaze_data.load_arrays(task, seed, root, build_missing=build_missing,
                                         verbose=verbose, **{k: v for k, v in build_kw.items()
@@ -385,7 +390,7 @@ def load_arrays(task: str, seed: int = 0, root: str | None = None, *, build_miss
         build(task, seed, root, verbose=verbose, **build_kw)
     verify(path)
     import h5py
-    env_name, kind = envs.parse_task(task)
+    env_name, kind = spec.env, spec.kind
     with h5py.File(path, "r") as f:
         stored = str(f.attrs.get("artefact_sha256", ""))
         rows = int(f["rewards"].shape[0])
@@ -412,7 +417,7 @@ def load(task: str, seed: int = 0, root: str | None = None, **kw) -> tuple[Datas
 
 def from_arrays(task: str, raw: dict, recipe: str | None = None) -> tuple[Dataset, np.ndarray]:
     """``(Dataset, episode_ends)`` of raw D4RL-schema arrays of ``task`` (``load_arrays``)."""
-    from qgdp_jax.d4rl_io import d4rl_transitions
+    from qgdp_jax.data.d4rl_io import d4rl_transitions
     if antmaze.is_task(task):
         return antmaze_data.from_arrays(task, raw)
     arrays, ends = d4rl_transitions(raw)
@@ -439,7 +444,7 @@ def stats(task: str, raw: dict, episode_length: int = envs.EPISODE_LENGTH,
     lengths = np.diff(np.r_[-1, last])
     complete = term[last] | (lengths >= episode_length)
     cret = ret[complete] if complete.any() else ret
-    out = dict(task=task, transitions=int(len(raw["rewards"])), episodes=int(len(ret)),
+    out = dict(task=str(task), transitions=int(len(raw["rewards"])), episodes=int(len(ret)),
                terminals=int(term.sum()),
                mean_return=float(ret.mean()), std_return=float(ret.std()),
                min_return=float(ret.min()), max_return=float(ret.max()),
@@ -516,7 +521,7 @@ def _build_v2(task, seed, root, *, force, transitions, num_envs, episode_length,
     sha256 checked against the committed recipe before anything is written."""
     import jax
 
-    from qgdp_jax import minari_io
+    from qgdp_jax.data import minari_io
     table = recipes.load_recipe("v2")
     env_name, kind = envs.parse_task(task)
     folder = dataset_path(task, seed, root, "v2")
@@ -566,7 +571,7 @@ def _build_v2(task, seed, root, *, force, transitions, num_envs, episode_length,
         minari_id(task, seed), arrays, minari_root(root), env_id=table["envs"][env_name]["gym_id"],
         max_episode_steps=episode_length, ref_min_score=ref.get("random"),
         ref_max_score=ref.get("expert"), algorithm_name="qgdp_jax SAC behaviour (issue 70 v2)",
-        description=f"{task} generated in Gymnasium-v5 physics (qgdp_jax.gym_mjx), recipe v2, "
+        description=f"{task} generated in Gymnasium-v5 physics (qgdp_jax.envs.gym_mjx), recipe v2, "
                     f"seed {seed}", requirements=["qgdp_jax"])
     side = dict(recipe=dict(task=task, seed=seed, recipe="v2", num_envs=n,
                             generator_version=table["generator_version"],
@@ -583,7 +588,7 @@ def _build_v2(task, seed, root, *, force, transitions, num_envs, episode_length,
 
 
 def _sidecar_v2(task, seed, root) -> dict:
-    from qgdp_jax.d4rl_io import DatasetNotFoundError
+    from qgdp_jax.data.d4rl_io import DatasetNotFoundError
     folder = dataset_path(task, seed, root, "v2")
     if not os.path.exists(os.path.join(folder, _V2_SIDECAR)):
         raise DatasetNotFoundError(f"{task} (recipe v2, seed {seed}) not built at {folder}; run "
@@ -594,8 +599,8 @@ def _sidecar_v2(task, seed, root) -> dict:
 
 def _load_arrays_v2(task, seed, root, *, build_missing=True, verbose=False,
                     accept_mismatch=False, **build_kw) -> dict:
-    from qgdp_jax import minari_io
-    from qgdp_jax.d4rl_io import DatasetNotFoundError
+    from qgdp_jax.data import minari_io
+    from qgdp_jax.data.d4rl_io import DatasetNotFoundError
     folder = dataset_path(task, seed, root, "v2")
     if not os.path.exists(os.path.join(folder, _V2_SIDECAR)):
         if not build_missing:
@@ -645,7 +650,7 @@ def export_d4rl(task: str, out_path: str, seed: int = 0, root: str | None = None
                 recipe: str | None = None, **kw) -> str:
     """Write a generated task (either recipe) as a D4RL-schema hdf5 at ``out_path`` (readable
     by ``d4rl_io.load_d4rl`` and D4RL-style loaders); returns its sha256."""
-    from qgdp_jax.d4rl_io import write_d4rl_hdf5
+    from qgdp_jax.data.d4rl_io import write_d4rl_hdf5
     raw = load_arrays(task, seed, root, recipe=recipe, build_missing=False, **kw)
     prov = provenance(task, seed, root, recipe)
     attrs = {k: v for k, v in prov["recipe"].items() if isinstance(v, (int, float, str))}
@@ -658,7 +663,7 @@ def export_d4rl(task: str, out_path: str, seed: int = 0, root: str | None = None
 def export_minari(task: str, seed: int = 0, root: str | None = None, **kw) -> str:
     """A v1 (brax-physics) task as a Minari dataset ``mjx-v1/ENV/KIND-v1`` under the cache's
     Minari root (spaces only: no Gymnasium env reproduces brax's models)."""
-    from qgdp_jax import minari_io
+    from qgdp_jax.data import minari_io
     env_name, kind = envs.parse_task(task)
     raw = load_arrays(task, seed, root, recipe="v1", build_missing=False, **kw)
     sid = f"mjx-v1/{env_name}/{kind}{'' if seed == 0 else f'-seed{seed}'}-v1"
