@@ -326,7 +326,7 @@ def build(task: str, seed: int = 0, root: str | None = None, *, force: bool = Fa
     plan, n = _plan(env_name, kind, beh, transitions, num_envs)
     hidden = beh["hidden"] if beh else (256, 256)
     segments = [(None if i is None else snapshot_params(beh, i), t) for i, t in plan]
-    key = jax.random.fold_in(jax.random.PRNGKey(seed), envs.TASKS.index(spec.name))
+    key = jax.random.fold_in(jax.random.PRNGKey(seed), envs.TASKS.index(f"{env_name}-{kind}"))
     t0 = time.time()
 
     def progress(done, total):
@@ -390,7 +390,7 @@ def load_arrays(task: str, seed: int = 0, root: str | None = None, *, build_miss
         build(task, seed, root, verbose=verbose, **build_kw)
     verify(path)
     import h5py
-    env_name, kind = spec.env, spec.kind
+    env_name, kind = envs.parse_task(task)
     with h5py.File(path, "r") as f:
         stored = str(f.attrs.get("artefact_sha256", ""))
         rows = int(f["rewards"].shape[0])
@@ -571,7 +571,9 @@ def _build_v2(task, seed, root, *, force, transitions, num_envs, episode_length,
         minari_id(task, seed), arrays, minari_root(root), env_id=table["envs"][env_name]["gym_id"],
         max_episode_steps=episode_length, ref_min_score=ref.get("random"),
         ref_max_score=ref.get("expert"), algorithm_name="qgdp_jax SAC behaviour (issue 70 v2)",
-        description=f"{task} generated in Gymnasium-v5 physics (qgdp_jax.envs.gym_mjx), recipe v2, "
+        # the module's name when v2 was recorded (now qgdp_jax.envs.gym_mjx): the text is part
+        # of the dataset's metadata, so it stays as the recipe's sha256 has it
+        description=f"{task} generated in Gymnasium-v5 physics (qgdp_jax.gym_mjx), recipe v2, "
                     f"seed {seed}", requirements=["qgdp_jax"])
     side = dict(recipe=dict(task=task, seed=seed, recipe="v2", num_envs=n,
                             generator_version=table["generator_version"],
