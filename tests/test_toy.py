@@ -162,14 +162,13 @@ def test_quick_run_qgdp_q_reward_rises_with_q_on_increasing(quick_run):
 
 @pytest.mark.parametrize("argv, message", [
     (["--seeds", "0"], "--seeds must be >= 1"),
-    (["--datasets", "spiral"], "--datasets must name"),
+    (["--datasets", "spiral"], "--datasets wants a comma list of increasing"),
     (["--label-unit", "middle"], "invalid choice"),
     (["--compare", "nodir"], "--compare wants NAME=DIR"),
 ])
 def test_cli_rejects_bad_input(tmp_path, capsys, argv, message):
     from experiments import toy as cli
     out = tmp_path / "out"
-    with pytest.raises(SystemExit) as e:
-        cli.main(argv + ["--out", str(out)])
-    assert e.value.code == 2 and message in capsys.readouterr().err
+    assert cli.main(argv + ["--out", str(out)]) == 2
+    assert message in capsys.readouterr().err
     assert not out.exists()
