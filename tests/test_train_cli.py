@@ -445,8 +445,8 @@ def test_paper_profile_is_table5_with_the_faster_step_implementation():
     assert (cfg.num_quantiles, cfg.diffusion_steps, cfg.hidden_dim) == (11, 5, 256)
     assert (cfg.critic_pass, cfg.mish_backward) == ("split", "recompute")
     assert (QGDPConfig().critic_pass, QGDPConfig().mish_backward) == ("packed", "autodiff")
-    # several seeds folded into the member axis (tests/test_seed_fold.py: the same updates)
-    assert cfg.seed_batching == "fold" and QGDPConfig().seed_batching == "vmap"
+    # seeds vmapped: folding them gave the same GPU program and time (docs/results/bench.md)
+    assert cfg.seed_batching == "vmap" == QGDPConfig().seed_batching
 
 
 def test_resume_refuses_another_config_and_names_what_differs(tmp_path, small_cfg):

@@ -57,10 +57,9 @@ PROFILES = {
     # split + recompute ran the 3-seed critic step in 0.694 ms against packed + autodiff's
     # 0.982 ms on an H200 (docs/results/bench.md). The runs before the sixth session used the
     # library defaults (packed, autodiff); each run's config.json says which it used.
-    # seed_batching="fold" (several seeds' networks as one member axis) trains the same seeds as
-    # "vmap" to float rounding (tests/test_seed_fold.py); one seed is unaffected.
-    "paper": Profile("paper", dict(critic_pass="split", mish_backward="recompute",
-                                   seed_batching="fold"), 50,
+    # Seeds stay vmapped: seed_batching="fold" compiles to the same GPU program and time
+    # (docs/results/bench.md, H100), and vmap keeps the recorded runs' updates bit for bit.
+    "paper": Profile("paper", dict(critic_pass="split", mish_backward="recompute"), 50,
                      PAPER_Q, PAPER_GUIDANCE, 10, 1000,
                      "Table 5: batch 2560, 4e5 critic + 4e5 actor steps; 10 q x 7 lambda grid, "
                      "10 episodes of 1000 steps"),
