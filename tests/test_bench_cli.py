@@ -61,7 +61,7 @@ def test_bench_times_vmapped_seeds(tmp_path, monkeypatch, capsys):
     assert "mish_backward" in capsys.readouterr().err
 
 
-def test_bench_times_folded_seeds_with_their_floor(tmp_path):
+def test_bench_times_folded_seeds_with_their_floor(tmp_path, capsys):
     """--seed-batching fold: a record per seed count, the dots of one seed's step at 3 seeds
     (each batched over one axis), 3 seeds' FLOPs by the lowered program's count, and the
     achieved TFLOP/s; the share of peak only on a card with known peaks (none on the CPU)."""
@@ -82,8 +82,9 @@ def test_bench_times_folded_seeds_with_their_floor(tmp_path):
     assert bench.card_peaks("NVIDIA H100 80GB HBM3")["tf32_tflops"] == 494.5
     assert bench.card_peaks("NVIDIA H200")["hbm_tbps"] == 4.8
     assert bench.card_peaks("NVIDIA H100 PCIe") is None
-    with pytest.raises(Exception, match="seed_batching"):
-        bench.main(["--steps", "2", "--seed-batching", "loop", "--transitions", "64"])
+    capsys.readouterr()
+    assert bench.main(["--steps", "2", "--seed-batching", "loop", "--transitions", "64"]) == 2
+    assert "seed_batching" in capsys.readouterr().err  # one line, exit 2 (docs/cli_errors.md)
 
 
 def test_write_json_keeps_the_earlier_file_when_a_write_fails(tmp_path):
