@@ -21,7 +21,6 @@ after each maze (mazes already in it are skipped unless ``--force``). Errors: on
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
@@ -29,7 +28,8 @@ import time
 
 import numpy as np
 
-from experiments.common import atomic_open, write_json
+from experiments.common import (ArgumentParser, UserError, at_least, atomic_open, cli_main,
+                                exit_status, finite_positive, input_file, output_dir, write_json)
 
 MAZE_TASK = {"umaze": "antmaze-umaze", "medium": "antmaze-medium-play",
              "large": "antmaze-large-play"}
@@ -201,8 +201,9 @@ def evaluate(a) -> dict:
     return table
 
 
+@cli_main
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = ArgumentParser(description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="cmd", required=True)
     t = sub.add_parser("train")
     t.add_argument("--out", required=True)
@@ -233,21 +234,32 @@ def main(argv=None) -> int:
                    "committed artefact)")
     e.add_argument("--force", action="store_true")
     a = p.parse_args(argv)
-    for name in ("wall_seconds", "episodes", "num_envs", "chunk_iters"):
-        if getattr(a, name, 1) is not None and getattr(a, name, 1) <= 0:
-            print(f"error: --{name.replace('_', '-')} must be > 0", file=sys.stderr)
-            return 2
-    from qgdp_jax.data import DataError
-    try:
-        if a.cmd == "train":
-            train(a)
-        else:
-            evaluate(a)
-    except DataError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    # every flag checked before anything is built, compiled or written
+    for name in ("wall_seconds", "save_every_s", "lr"):
+        if getattr(a, name, None) is not None:
+            finite_positive(getattr(a, name), "--" + name.replace("_", "-"))
+    for name in ("ctrl_cost", "healthy_reward", "noise"):
+        v = getattr(a, name, None)
+        if v is not None and not 0.0 <= v < float("inf"):
+            raise UserError(f"--{name.replace('_', '-')} must be a finite number >= 0, got {v}")
+    for name in ("max_steps", "num_envs", "updates_per_iter", "batch_size", "buffer_size",
+                 "chunk_iters", "resample_every", "eval_episodes", "episodes"):
+        if getattr(a, name, None) is not None:
+            at_least(getattr(a, name), 1, "--" + name.replace("_", "-"))
+    at_least(a.seed, 0, "--seed")
+    if a.cmd == "train":
+        at_least(a.warmup_steps, 0, "--warmup-steps")
+        if min(a.hidden) < 1:
+            raise UserError(f"--hidden wants layer widths >= 1, got {a.hidden}")
+    elif a.assets is not None:
+        input_file(os.path.join(a.assets, "ant_expert.npz"), "--assets")
+    output_dir(a.out, "--out")
+    if a.cmd == "train":
+        train(a)
+    else:
+        evaluate(a)
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(exit_status(main()))

@@ -11,7 +11,6 @@ Synthetic data with walker2d's dims (obs 17, action 6), 1M transitions, device-r
 
 from __future__ import annotations
 
-import argparse
 import datetime
 import os
 import platform
@@ -20,11 +19,13 @@ import sys
 import jax
 import numpy as np
 
-from experiments.common import write_json
+from experiments.common import (ArgumentParser, at_least, choice_list, cli_main, exit_status,
+                                output_file, write_json)
 
 
+@cli_main
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m experiments.bench_baselines",
+    p = ArgumentParser(prog="python -m experiments.bench_baselines",
                                 description=__doc__.split("\n")[0])
     p.add_argument("--algos", default="iql,dql,idql,td3bc,bc")
     p.add_argument("--seeds", type=int, default=3, help="seeds vmapped in one step")
@@ -37,17 +38,15 @@ def main(argv=None) -> int:
 
     from experiments.bench import _timeit
     from qgdp_jax import agents, make_dataset
-    from qgdp_jax.config import ConfigError
 
-    try:
-        algos = [a for a in args.algos.split(",") if a]
-        cfgs = {a: agents.make_config(a, task="walker2d-medium", profile=args.profile)
-                for a in algos}
-        if min(args.seeds, args.steps, args.repeats, args.transitions) < 1:
-            raise ConfigError("--seeds, --steps, --repeats and --transitions must be >= 1")
-    except ConfigError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    # every flag checked before the dataset is built or anything compiled
+    for flag, v in (("--seeds", args.seeds), ("--steps", args.steps), ("--repeats", args.repeats),
+                    ("--transitions", args.transitions)):
+        at_least(v, 1, flag)
+    if args.out:
+        output_file(args.out, "--out")
+    algos = choice_list(args.algos, "--algos", agents.BASELINES)
+    cfgs = {a: agents.make_config(a, task="walker2d-medium", profile=args.profile) for a in algos}
     obs_dim, act_dim, n = 17, 6, args.transitions
     rng = np.random.default_rng(0)
     ds = make_dataset(rng.normal(size=(n, obs_dim)), rng.uniform(-1, 1, (n, act_dim)),
@@ -83,4 +82,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(exit_status(main()))

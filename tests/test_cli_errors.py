@@ -7,8 +7,8 @@ import os
 import numpy as np
 import pytest
 
-from experiments import (behaviour, bench, bench_grid_eval, bench_physics, datasets, grid_eval,
-                         gym_check, scaling, suite, toy, train)
+from experiments import (antmaze_expert, behaviour, bench, bench_baselines, bench_grid_eval,
+                         bench_physics, datasets, grid_eval, gym_check, scaling, suite, toy, train)
 from experiments.common import output_dir, UserError
 from qgdp_jax.d4rl_io import write_d4rl_hdf5
 from qgdp_jax.files import writable_dir
@@ -16,7 +16,8 @@ from qgdp_jax.files import writable_dir
 CLIS = {"train": train, "grid_eval": grid_eval, "datasets": datasets, "toy": toy,
         "suite": suite, "behaviour": behaviour, "bench": bench, "scaling": scaling,
         "bench_grid_eval": bench_grid_eval, "gym_check": gym_check,
-        "bench_physics": bench_physics}
+        "bench_physics": bench_physics, "antmaze_expert": antmaze_expert,
+        "bench_baselines": bench_baselines}
 
 
 def _hopper_arrays(n=20, obs_dim=11, rewards=None):
@@ -195,6 +196,15 @@ CASES = [
     ("bench_physics", ["--batch", "0"], "--batch"),
     ("bench_physics", ["--json-out", "{root}/run"], "is a folder"),
     # bench
+    ("antmaze_expert", ["train", "--out", "{root}/run", "--num-envs", "0"], "--num-envs"),
+    ("antmaze_expert", ["train", "--out", "{root}/run", "--lr", "nan"], "--lr"),
+    ("antmaze_expert", ["evaluate", "--out", "{root}/run", "--noise", "-1"], "--noise"),
+    ("antmaze_expert", ["evaluate", "--out", "{root}/run", "--assets", "{root}/none"], "--assets"),
+    ("antmaze_expert", ["fly", "--out", "{root}/run"], "cmd"),
+    ("bench_baselines", ["--seeds", "0"], "--seeds"),
+    ("bench_baselines", ["--algos", "iql,foo"], "--algos"),
+    ("bench_baselines", ["--profile", "nope"], "profile"),
+    ("bench_baselines", ["--out", "{root}/run"], "folder"),
     ("bench", ["--seeds", "0"], "--seeds"),
     ("bench", ["--critic-pass", "fused"], "critic_pass"),
     ("bench", ["--mish-backward", "remat"], "mish_backward"),
