@@ -84,7 +84,7 @@ def test_bench_times_folded_seeds_with_their_floor(tmp_path, capsys):
     assert bench.card_peaks("NVIDIA H100 PCIe") is None
     capsys.readouterr()
     assert bench.main(["--steps", "2", "--seed-batching", "loop", "--transitions", "64"]) == 2
-    assert "seed_batching" in capsys.readouterr().err  # bad input: one line, exit 2
+    assert "seed_batching" in capsys.readouterr().err  # one line, exit 2 (docs/cli_errors.md)
 
 
 def test_write_json_keeps_the_earlier_file_when_a_write_fails(tmp_path):
