@@ -32,11 +32,13 @@ def evaluate(policy, params, task, *, knob, grid, profile, seed, out_dir, backen
     (the knob in the q slot, lambda fixed at 0): the same selection and report episodes as
     qGDP's evaluation with this seed. Returns (grid.json dict, seconds)."""
     from qgdp_jax.evaluation import grid as grid_eval
+    from qgdp_jax.runs import training
     t0 = time.perf_counter()
     # Gymnasium-MuJoCo returns take D4RL's references (as grid_eval does for a gym checkpoint)
     g = grid_eval.evaluate_grid(
         policy, params, task, grid, (0.0,), episodes=profile.eval_episodes,
-        steps=profile.eval_steps, seed=seed, out_dir=out_dir, plots=False, backend=backend,
+        steps=training.eval_steps(profile, task), seed=seed, out_dir=out_dir, plots=False,
+        backend=backend,
         reference="d4rl" if backend == "gym" else "auto",
         info=dict(info or {}, knob=knob, num_settings=len(grid), knob_values=list(grid)))
     return g, time.perf_counter() - t0

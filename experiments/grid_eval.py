@@ -39,7 +39,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="evaluation seed")
     p.add_argument("--reference", choices=("auto", "mjx", "d4rl"), default="auto",
                    help="normalization references (auto: MJX if measured, else D4RL's)")
-    p.add_argument("--backend", choices=("auto", "brax", "gym"), default="auto",
+    p.add_argument("--backend", choices=("auto", "brax", "gym", "antmaze"), default="auto",
                    help="env: brax's MJX envs (generated datasets) or the MJX port of Gymnasium v5 "
                         "(policies trained on D4RL/Minari data); auto: the checkpoint's extra.backend")
     p.add_argument("--out", default=None, help="output directory (default runs/grid_eval/TASK)")

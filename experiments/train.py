@@ -163,12 +163,18 @@ def _load_data(args, spec) -> LoadedData:
     if args.dataset == "generated":
         raw = datasets.load_arrays(spec.name, seed=args.data_seed)
         ds, ends = datasets.from_arrays(spec.name, raw)
-        return LoadedData(ds, ends, f"generated MJX-D4RL dataset (seed {args.data_seed})", "brax",
-                          datasets.stats(spec.name, raw)["normalized_score"],
-                          datasets.provenance(spec.name, args.data_seed))
-    # Real (Gymnasium-MuJoCo) data: evaluated in the MJX port of Gymnasium v5, whose dims it
-    # must have. The file is read and checked first: the env is built only for a sound file.
-    spec = envs.get_task(spec, "gym")
+        st = datasets.stats(spec.name, raw)
+        # AntMaze: the share of the data's episodes that reach the evaluation goal (x 100),
+        # on the scale of its success-rate score
+        behaviour = (st["behaviour_success"] if spec.backend == "antmaze"
+                     else st["normalized_score"])
+        return LoadedData(ds, ends, f"generated MJX-D4RL dataset (seed {args.data_seed})",
+                          spec.backend, behaviour, datasets.provenance(spec.name, args.data_seed))
+    # Real data: locomotion is evaluated in the MJX port of Gymnasium v5 (Gymnasium-MuJoCo
+    # returns), AntMaze in its own MJX env (D4RL's ant); the file must have that env's dims. The
+    # file is read and checked first: the env is built only for a sound file.
+    if spec.backend != "antmaze":
+        spec = envs.get_task(spec, "gym")
     if args.dataset.startswith("minari:"):
         ds, ends = d4rl_io.load_minari(args.dataset[len("minari:"):])
         source = args.dataset
@@ -181,10 +187,13 @@ def _load_data(args, spec) -> LoadedData:
                         f"{ds.action_dim}; {args.task} needs {obs_dim}, {action_dim}")
     try:
         ret = episode_returns(np.asarray(ds.rewards), ends)
-        behaviour = float(spec.normalized_score(ret.mean(), "d4rl"))
+        if spec.backend == "antmaze":   # episodes that reach the goal, x 100
+            behaviour = float(100.0 * np.mean(ret > 0))
+        else:
+            behaviour = float(spec.normalized_score(ret.mean(), "d4rl"))
     except (envs.EnvError, ValueError):
         behaviour = None  # no reference scores for this env
-    return LoadedData(ds, ends, source, "gym", behaviour, {})
+    return LoadedData(ds, ends, source, spec.backend, behaviour, {})
 
 
 def _device_kind() -> str:
@@ -265,7 +274,8 @@ def run(args) -> dict:
         t_eval = time.perf_counter()
         evaluate_checkpoint(ckpt_dir, task=envs.get_task(spec, data.backend),
                             q_axis=profile.eval_q, l_axis=profile.eval_guidance,
-                            episodes=profile.eval_episodes, steps=profile.eval_steps,
+                            episodes=profile.eval_episodes,
+                            steps=training.eval_steps(profile, spec),
                             seed=args.seed, out_dir=grid_dir)
         summary["eval_seconds"] = time.perf_counter() - t_eval
         with open(os.path.join(grid_dir, "grid.json")) as f:

@@ -199,7 +199,7 @@ def test_expert_cli_bad_input_exits_2(tmp_path, capsys):
     assert antmaze_expert.main(["train", "--out", out, "--resume"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 3 and all(e.startswith("error: ") for e in err)
-    assert "no AntMaze expert" in err[1] and "--resume but no" in err[2]
+    assert "ant_expert.npz: no such file" in err[1] and "--resume but no" in err[2]
     assert os.listdir(out) == []
 
 
@@ -305,6 +305,16 @@ def _dataset(out, tmp):
                          truncation=float(st2.info["truncation"])))
         st = st2
     res["direction"] = rows
+    # qGDP end to end on the built file through the CLI (tiny profile): the AntMaze TaskSpec's
+    # settings, a grid scored in the MJX AntMaze env as 100 x success
+    from experiments import train
+    run_dir = os.path.join(tmp, "run")
+    res["train_rc"] = train.main(["--task", task, "--dataset", path, "--profile", "tiny",
+                                  "--run-dir", run_dir, "--no-progress"])
+    with open(os.path.join(run_dir, "summary.json")) as f:
+        res["summary"] = json.load(f)
+    with open(os.path.join(run_dir, "grid", "grid.json")) as f:
+        res["grid"] = json.load(f)
     with open(out, "w") as f:
         json.dump(res, f)
 
@@ -401,6 +411,26 @@ def test_direction_task(workers):
         same = np.allclose(r["next_direction"], d)
         assert same == (k % 2 == 0)     # redrawn after steps 2 and 4
     assert [r["truncation"] for r in rows] == [0, 0, 1, 1]
+
+
+@pytest.mark.long
+def test_qgdp_trains_and_is_scored_on_antmaze_through_the_cli(workers):
+    r = workers["dataset"]
+    assert r["train_rc"] == 0
+    s, g = r["summary"], r["grid"]
+    assert s["config"]["expectile"] == 0.9                # AntMaze's tau, not locomotion's 0.7
+    # the data's behaviour: 100 x the share of its episodes with a reward (reaching the goal)
+    rew, tout = np.array(r["rewards"]), np.array(r["timeouts"], bool)
+    ends = np.flatnonzero(tout)
+    starts = np.r_[0, ends[:-1] + 1]
+    hit = np.add.reduceat(rew, starts) > 0
+    assert s["behaviour_score"] == pytest.approx(100.0 * hit.mean())
+    assert g["backend"] == "antmaze" and g["reference"] == "success"
+    assert g["reference_note"] is None
+    assert g["steps"] == 20                               # the tiny profile's, under umaze's 700
+    for p in g["pairs"]:                                  # an episode scores 0 or 100
+        scores = np.array(p["select"]["scores"])
+        assert set(np.unique(scores)) <= {0.0, 100.0}, scores
 
 
 if __name__ == "__main__":   # worker processes of the ``workers`` fixture

@@ -124,6 +124,12 @@ def test_configs_validate_in_one_line_and_round_trip():
     assert agents.make_config("dql", profile="paper").batch_size == 2560
     ant = agents.make_config("iql", task="antmaze-umaze")
     assert (ant.expectile, ant.beta) == (0.9, 10.0)
+    # DQL's AntMaze eta and gradient-norm clip per task (umaze 0.5 / 2, large-play 4.5 / 10)
+    for task, eta, clip in (("antmaze-umaze", 0.5, 2.0), ("antmaze-large-play-v0", 4.5, 10.0),
+                            ("antmaze-medium-diverse", 3.0, 1.0)):
+        c = agents.make_config("dql", task=task)
+        assert (c.eta, c.max_grad_norm) == (eta, clip), task
+    assert agents.make_config("dql", task="hopper-medium").eta == 1.0
 
 
 # ----------------------------------------------------------------------------- learning

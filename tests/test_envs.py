@@ -148,17 +148,44 @@ def test_register_task_adds_a_task_and_its_backends(monkeypatch):
     from qgdp_jax.envs import TaskSpec, registry
     monkeypatch.setattr(registry, "ALL_TASKS", dict(registry.ALL_TASKS))
     monkeypatch.setattr(registry, "_BY_BACKEND", dict(registry._BY_BACKEND))
-    maze = TaskSpec("antmaze-umaze", "antmaze-umaze", "umaze", 29, 8, backend="gym",
+    maze = TaskSpec("pointmaze-umaze", "pointmaze-umaze", "umaze", 4, 2, backend="gym",
                     reward_convention="antmaze", expectile=0.9, reference="d4rl",
                     references=(("d4rl", 0.0, 1.0),))
     registry.register_task(maze)
-    assert registry.get_task("antmaze-umaze-v2") is maze  # its first backend is its default
-    assert registry.get_task("antmaze-umaze", "gym") is maze
+    assert registry.get_task("pointmaze-umaze-v2") is maze  # its first backend is its default
+    assert registry.get_task("pointmaze-umaze", "gym") is maze
     assert maze.normalized_score(0.5) == pytest.approx(50.0)
     with pytest.raises(envs.EnvError, match="no 'brax' backend"):
-        registry.get_task("antmaze-umaze", "brax")
+        registry.get_task("pointmaze-umaze", "brax")
     with pytest.raises(envs.EnvError):
         registry.register_task(TaskSpec("x-y", "x", "y", 1, 1, backend="pybullet"))
+
+
+def test_antmaze_tasks_are_registered_with_their_own_settings():
+    from qgdp_jax.envs import antmaze, get_task
+    from qgdp_jax.evaluation import grid
+    from qgdp_jax.runs import training
+    for name, t in antmaze.TASKS.items():
+        spec = get_task(name + "-v2")
+        assert (spec.name, spec.backend, spec.obs_dim, spec.action_dim) == (name, "antmaze", 29, 8)
+        assert (spec.reward_convention, spec.expectile) == ("antmaze", 0.9)
+        assert spec.episode_length == t.episode_length == (700 if t.maze == "umaze" else 1000)
+        assert spec.kind == name[len("antmaze-"):]
+    spec = get_task("antmaze-umaze")
+    # scored as 100 x success, on the task's own scale: no note, no D4RL fallback
+    score, reference, note = grid.scorer(spec)
+    assert (reference, note) == ("success", None)
+    np.testing.assert_allclose(score(np.array([0.0, 1.0, 1.0, 0.0])), [0, 100, 100, 0])
+    with pytest.raises(envs.EnvError, match="no MJX reference"):
+        grid.scorer(spec, "mjx")
+    # an evaluation episode is cut at the task's length when the profile's is longer
+    paper, tiny = training.get_profile("paper"), training.get_profile("tiny")
+    assert training.eval_steps(paper, spec) == 700
+    assert training.eval_steps(paper, "antmaze-large-play") == 1000
+    assert training.eval_steps(tiny, spec) == tiny.eval_steps == 20
+    assert training.eval_steps(paper, "hopper-medium") == 1000
+    with pytest.raises(envs.EnvError, match="unknown task"):
+        get_task("antmaze-huge")
 
 
 def test_gym_dims_in_the_registry_are_the_port_s():

@@ -52,7 +52,7 @@ for _a, _o in _TINY_NETS.items():
 
 def task_defaults(algo: str, task: str | None) -> dict:
     """Per-task settings of the published code: antmaze's expectile 0.9 / beta 10 (IQL, IDQL),
-    DQL's gradient-norm clip."""
+    DQL's gradient-norm clip (and on AntMaze its eta, ``envs.antmaze.TASKS``)."""
     if task is None:
         return {}
     out = {}
@@ -63,6 +63,10 @@ def task_defaults(algo: str, task: str | None) -> dict:
             out.update(expectile=0.9)
     if algo == "dql" and task in DQL_GRAD_NORM:
         out.update(max_grad_norm=DQL_GRAD_NORM[task])
+    if algo == "dql" and task.startswith("antmaze"):
+        from qgdp_jax.envs import antmaze
+        t = antmaze.get_task(task)
+        out.update(eta=t.dql_eta, max_grad_norm=t.dql_grad_norm)
     return out
 
 

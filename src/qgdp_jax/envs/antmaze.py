@@ -41,7 +41,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from qgdp_jax.envs import EnvError
+from qgdp_jax.envs.registry import EnvError, TaskSpec, register_task
 
 CELL = 4.0                  # maze_size_scaling
 WALL_HALF = (2.0, 2.0, 1.0)  # 0.5 * scaling, 0.5 * scaling, maze_height / 2 * scaling
@@ -621,3 +621,23 @@ def make_controller(maze: str, hidden: tuple, deterministic: bool = False):
         return sac.policy_apply(actor, params, x, None if deterministic else ka)
 
     return act
+
+
+# ----------------------------------------------------------------------------- registry
+
+SUCCESS_REFERENCE = ("success", 0.0, 1.0)   # D4RL's antmaze REF_MIN / REF_MAX: 100 x success
+
+
+def task_spec(task: str) -> TaskSpec:
+    """The ``TaskSpec`` of an AntMaze task: backend ``"antmaze"`` (this module's env), 29 / 8
+    dims, reward r - 1 and expectile 0.9 for IQL-style critics, 700 or 1000 steps, scored as
+    100 x success (a return is 1 at the goal, where the episode ends, else 0)."""
+    t = get_task(task)
+    return TaskSpec(t.name, t.name, t.name[len("antmaze-"):], OBS_DIM, ACTION_DIM,
+                    backend="antmaze", reward_convention="antmaze", expectile=EXPECTILE,
+                    episode_length=t.episode_length, reference="success",
+                    references=(SUCCESS_REFERENCE,))
+
+
+for _name in TASKS:
+    register_task(task_spec(_name))

@@ -14,7 +14,9 @@ maps the name to. ``register_task`` adds a spec (AntMaze tasks are new entries).
 Reference scores: ``"mjx"`` are random/expert returns measured in brax's MJX envs
 (``assets/reference_scores.json``; not comparable with D4RL's returns), ``"mjx_v2"`` the same
 measured in ``gym_mjx`` for the v2 datasets, ``"d4rl"`` are D4RL's
-REF_MIN_SCORE/REF_MAX_SCORE, for Gymnasium-MuJoCo returns. ``spec.reference`` is the default.
+REF_MIN_SCORE/REF_MAX_SCORE, for Gymnasium-MuJoCo returns, ``"success"`` is AntMaze's (0 and 1:
+100 x success rate). ``spec.reference`` is the default. AntMaze's six tasks register themselves
+from ``envs.antmaze`` (backend ``"antmaze"``: its MJX env with D4RL's ant).
 """
 
 from __future__ import annotations
@@ -30,8 +32,8 @@ ENVS = ("hopper", "walker2d", "halfcheetah", "ant")
 KINDS = ("random", "medium", "medium-replay", "medium-expert", "expert")
 TASKS = tuple(f"{e}-{k}" for e in ENVS for k in KINDS)  # generated data folds in the index
 EPISODE_LENGTH = 1000
-BACKENDS = ("brax", "gym")
-REFERENCES = ("mjx", "mjx_v2", "d4rl")
+BACKENDS = ("brax", "gym", "antmaze")
+REFERENCES = ("mjx", "mjx_v2", "d4rl", "success")
 
 # (obs_dim, action_dim) per backend, measured once (brax 0.14.2 backend="mjx" with default env
 # kwargs; the Gymnasium-v5 port): reading ``env.observation_size`` runs an eager reset, so it is
@@ -40,7 +42,7 @@ _DIMS = {
     "brax": {"hopper": (11, 3), "walker2d": (17, 6), "halfcheetah": (17, 6), "ant": (27, 8)},
     "gym": {"hopper": (11, 3), "walker2d": (17, 6), "halfcheetah": (17, 6), "ant": (105, 8)},
 }
-_DEFAULT_REFERENCE = {"brax": "mjx", "gym": "d4rl"}
+_DEFAULT_REFERENCE = {"brax": "mjx", "gym": "d4rl", "antmaze": "success"}
 
 
 class EnvError(ValueError):
@@ -51,12 +53,13 @@ class EnvError(ValueError):
 class TaskSpec:
     """One task on one backend.
 
-    name: canonical task name (``"hopper-medium-replay"``, no ``-v2``); env: environment name;
-    kind: dataset kind; obs_dim, action_dim: the backend env's dims; backend: ``"brax"`` or
-    ``"gym"``; reward_convention: ``data.normalize_rewards``'s (``"locomotion"`` or
+    name: canonical task name (``"hopper-medium-replay"``, no ``-v2``); env: environment name
+    (an AntMaze task's own name: its env is the maze with its goal); kind: dataset kind;
+    obs_dim, action_dim: the backend env's dims; backend: ``"brax"``, ``"gym"`` or
+    ``"antmaze"``; reward_convention: ``data.normalize_rewards``'s (``"locomotion"`` or
     ``"antmaze"``); expectile: IQL's tau (0.7 locomotion, 0.9 antmaze); episode_length: env
-    steps before a time-limit cut; reference: the default references; references:
-    ``((reference, random, expert), ...)``."""
+    steps before a time-limit cut (AntMaze: 700 umaze, 1000 the others); reference: the
+    default references; references: ``((reference, random, expert), ...)``."""
 
     name: str
     env: str
@@ -124,7 +127,9 @@ def get_task(task: str | TaskSpec, backend: str | None = None) -> TaskSpec:
     spec = ALL_TASKS.get(name)
     if spec is None:
         raise EnvError(f"unknown task {task!r}; expected ENV-KIND with ENV in "
-                       f"{{{','.join(ENVS)}}} and KIND in {{{','.join(KINDS)}}}")
+                       f"{{{','.join(ENVS)}}} and KIND in {{{','.join(KINDS)}}}, or "
+                       f"antmaze-{{umaze,umaze-diverse,medium-play,medium-diverse,large-play,"
+                       f"large-diverse}}")
     if backend is None or backend == spec.backend:
         return spec
     other = _BY_BACKEND.get((name, backend))
@@ -143,7 +148,8 @@ def check_env(name: str) -> str:
 def env_dims(name: str, backend: str = "brax") -> tuple[int, int]:
     """(obs_dim, action_dim) of a locomotion env on ``backend``, without building it."""
     if backend not in _DIMS:
-        raise EnvError(f"unknown backend {backend!r}; expected one of {BACKENDS}")
+        raise EnvError(f"no locomotion env on backend {backend!r}; expected one of "
+                       f"{tuple(_DIMS)}")
     return _DIMS[backend][check_env(name)]
 
 
@@ -168,7 +174,7 @@ def _register_locomotion() -> None:
     table = _reference_table()
     for env in ENVS:
         refs = env_references(env, table)
-        for backend in BACKENDS:
+        for backend in _DIMS:  # brax, gym (AntMaze registers its own)
             obs_dim, action_dim = _DIMS[backend][env]
             for kind in KINDS:
                 register_task(TaskSpec(f"{env}-{kind}", env, kind, obs_dim, action_dim,

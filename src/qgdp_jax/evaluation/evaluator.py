@@ -300,12 +300,17 @@ def make_env_rollout(env, action_dim: int, num_steps: int = 1000, mesh=None,
 
 @functools.lru_cache(maxsize=4)
 def make_eval_env(env_name: str, num_steps: int, backend: str = "brax"):
-    """The env a policy is scored in: brax's MJX env (``"brax"``, for datasets generated there)
-    or the MJX port of Gymnasium v5 (``"gym"``, for policies trained on D4RL/Minari data).
-    Cached (envs are immutable), so evaluators built on it can be reused in a process."""
+    """The env a policy is scored in: brax's MJX env (``"brax"``, for datasets generated there),
+    the MJX port of Gymnasium v5 (``"gym"``, for policies trained on D4RL/Minari data) or an
+    AntMaze task (``"antmaze"``, ``env_name`` the task: D4RL's evaluation env, goal redrawn
+    every episode, cut at ``num_steps``). Cached (envs are immutable), so evaluators built on
+    it can be reused in a process."""
     if backend == "gym":
         from qgdp_jax.envs import gym_mjx
         return gym_mjx.make_gym_env(env_name, episode_length=num_steps)
+    if backend == "antmaze":
+        from qgdp_jax.envs import antmaze
+        return antmaze.make_antmaze_env(env_name, episode_length=num_steps)
     if backend != "brax":
         raise EvaluationError(f"unknown backend {backend!r}; expected one of {BACKENDS}")
     from qgdp_jax import envs
@@ -316,6 +321,10 @@ def eval_env_dims(env_name: str, backend: str = "brax") -> tuple[int, int]:
     """(obs_dim, action_dim) of ``make_eval_env(env_name, ., backend)``, from the registry."""
     if backend not in BACKENDS:
         raise EvaluationError(f"unknown backend {backend!r}; expected one of {BACKENDS}")
+    if backend == "antmaze":
+        from qgdp_jax.envs import get_task
+        spec = get_task(env_name, "antmaze")
+        return spec.obs_dim, spec.action_dim
     return env_dims(env_name, backend)
 
 

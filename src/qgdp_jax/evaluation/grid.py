@@ -32,9 +32,13 @@ def _write_json(path: str, obj, indent: int = 1) -> None:
 
 def scorer(spec: TaskSpec, reference: str = "auto"):
     """(returns -> normalized scores, the references used, a note or None). ``"auto"``: the
-    spec's default references (``"mjx"`` on brax: D4RL's where no MJX ones are measured)."""
+    spec's default references (``"mjx"`` on brax: D4RL's where no MJX ones are measured;
+    ``"success"`` on AntMaze: 100 x success rate)."""
     if reference == "auto" and spec.reference != "mjx":
         reference = spec.reference
+    if reference not in ("auto", "mjx", "d4rl"):  # the task's own scale (AntMaze's success)
+        spec.reference_scores(reference)
+        return (lambda r: spec.normalized_score(r, reference)), reference, None
     if reference in ("auto", "mjx"):
         try:
             spec.reference_scores("mjx")

@@ -73,6 +73,13 @@ PROFILES = {
 }
 
 
+def eval_steps(profile: Profile, task) -> int:
+    """Env steps per evaluation episode: the profile's, at most the task's episode length
+    (AntMaze's umaze ends at 700)."""
+    from qgdp_jax.envs import get_task
+    return min(int(profile.eval_steps), int(get_task(task).episode_length))
+
+
 def get_profile(name: str) -> Profile:
     if name not in PROFILES:
         raise ValueError(f"unknown profile {name!r}; expected one of {sorted(PROFILES)}")
