@@ -28,6 +28,18 @@ import jax
 import numpy as np
 
 
+WALKER_DIMS = (17, 6)   # the synthetic data's (obs, action) dims: walker2d's
+
+
+def synthetic_dataset(n: int, obs_dim: int = WALKER_DIMS[0], act_dim: int = WALKER_DIMS[1]):
+    """``n`` device-resident random transitions (terminal with probability 0.001), seed 0."""
+    from qgdp_jax import make_dataset
+    rng = np.random.default_rng(0)
+    return make_dataset(rng.normal(size=(n, obs_dim)), rng.uniform(-1, 1, (n, act_dim)),
+                        rng.normal(size=n), rng.normal(size=(n, obs_dim)),
+                        (rng.uniform(size=n) < 0.001).astype(np.float32))
+
+
 def _timeit(fn, *args, repeats: int, static=()):
     """AOT-compile (timed apart), then time ``repeats`` runs of the compiled program; ``static``
     are the positions of the static arguments (not passed to the compiled program)."""
@@ -253,7 +265,7 @@ def main(argv=None):
     p.add_argument("--out", default=None, help="write the JSON record here")
     args = p.parse_args(argv)
 
-    from qgdp_jax import QGDPConfig, make_agent, make_dataset
+    from qgdp_jax import QGDPConfig, make_agent
     from qgdp_jax.agent import ActorBatch
     from qgdp_jax.config import VARIANTS
     from qgdp_jax.data import sample_batch
@@ -280,11 +292,8 @@ def main(argv=None):
         except ValueError as e:
             raise UserError(f"--precision {args.precision!r}: {e}") from None
 
-    obs_dim, act_dim, n = 17, 6, args.transitions
-    rng = np.random.default_rng(0)
-    ds = make_dataset(rng.normal(size=(n, obs_dim)), rng.uniform(-1, 1, (n, act_dim)),
-                      rng.normal(size=n), rng.normal(size=(n, obs_dim)),
-                      (rng.uniform(size=n) < 0.001).astype(np.float32))
+    (obs_dim, act_dim), n = WALKER_DIMS, args.transitions
+    ds = synthetic_dataset(n)
     dev = jax.devices()[0]
     record = {
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),

@@ -17,7 +17,6 @@ import platform
 import sys
 
 import jax
-import numpy as np
 
 from experiments.common import (ArgumentParser, at_least, choice_list, cli_main, exit_status,
                                 output_file, write_json)
@@ -36,8 +35,9 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=None, help="write the JSON record here")
     args = p.parse_args(argv)
 
+    from experiments import bench
     from experiments.bench import _timeit
-    from qgdp_jax import agents, make_dataset
+    from qgdp_jax import agents
 
     # every flag checked before the dataset is built or anything compiled
     for flag, v in (("--seeds", args.seeds), ("--steps", args.steps), ("--repeats", args.repeats),
@@ -47,11 +47,8 @@ def main(argv=None) -> int:
         output_file(args.out, "--out")
     algos = choice_list(args.algos, "--algos", agents.BASELINES)
     cfgs = {a: agents.make_config(a, task="walker2d-medium", profile=args.profile) for a in algos}
-    obs_dim, act_dim, n = 17, 6, args.transitions
-    rng = np.random.default_rng(0)
-    ds = make_dataset(rng.normal(size=(n, obs_dim)), rng.uniform(-1, 1, (n, act_dim)),
-                      rng.normal(size=n), rng.normal(size=(n, obs_dim)),
-                      (rng.uniform(size=n) < 0.001).astype(np.float32))
+    (obs_dim, act_dim), n = bench.WALKER_DIMS, args.transitions
+    ds = bench.synthetic_dataset(n)
     dev = jax.devices()[0]
     record = {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
               "device": getattr(dev, "device_kind", str(dev)), "platform": dev.platform,

@@ -83,6 +83,17 @@ class Plan(NamedTuple):
     ckpt_dir: str
 
 
+def _profile_and_seeds(args):
+    """The --profile's ``Profile``, once --seeds and --seed are checked (one-line UserError)."""
+    from qgdp_jax.runs import training
+    if args.profile not in training.PROFILES:
+        raise UserError(f"--profile must be one of {', '.join(sorted(training.PROFILES))}, got "
+                        f"{args.profile!r}")
+    at_least(args.seeds, 1, "--seeds")
+    at_least(args.seed, 0, "--seed")
+    return training.get_profile(args.profile)
+
+
 def validate(args) -> Plan:
     """Check every flag, the override values (QGDPConfig), the dataset's file and the run
     folder (writable; a checkpoint there of the same config and seeds), writing nothing.
@@ -97,12 +108,7 @@ def validate(args) -> Plan:
     env_name = spec.env
     if args.variant not in VARIANTS:
         raise UserError(f"--variant must be one of {', '.join(VARIANTS)}, got {args.variant!r}")
-    if args.profile not in training.PROFILES:
-        raise UserError(f"--profile must be one of {', '.join(sorted(training.PROFILES))}, got "
-                        f"{args.profile!r}")
-    profile = training.get_profile(args.profile)
-    at_least(args.seeds, 1, "--seeds")
-    at_least(args.seed, 0, "--seed")
+    profile = _profile_and_seeds(args)
     at_least(args.data_seed, 0, "--data-seed")
     at_least(args.stop_after, 1, "--stop-after")
     overrides = {"expectile": spec.expectile, **profile.config}  # task tau, then the profile
@@ -305,14 +311,8 @@ def _load_task_data(args, task):
 def _run_baseline(args) -> dict:
     from experiments import baselines
     from qgdp_jax import envs
-    from qgdp_jax.runs import training
     envs.get_task(args.task)  # the name checked before anything is read
-    if args.profile not in training.PROFILES:
-        raise UserError(f"--profile must be one of {', '.join(sorted(training.PROFILES))}, got "
-                        f"{args.profile!r}")
-    profile = training.get_profile(args.profile)
-    at_least(args.seeds, 1, "--seeds")
-    at_least(args.seed, 0, "--seed")
+    profile = _profile_and_seeds(args)
     cfg, run_dir = baselines.make_run_config(args, profile)  # before anything is read or written
     t0 = time.perf_counter()
     data, ds, data_s = _load_task_data(args, args.task)

@@ -93,6 +93,17 @@ def positive_int(name: str, value) -> None:
         raise ConfigError(f"{name} must be an integer > 0, got {value!r}")
 
 
+def check_chain(cfg) -> None:
+    """A diffusion baseline's VP chain fields (``beta_min``, ``beta_max``, ``sample_variance``);
+    ConfigError in one line."""
+    if not 0.0 < cfg.beta_min < cfg.beta_max:
+        raise ConfigError(f"need 0 < beta_min < beta_max, got {cfg.beta_min!r}, "
+                          f"{cfg.beta_max!r}")
+    if cfg.sample_variance not in ("posterior", "beta"):
+        raise ConfigError(f"sample_variance must be 'posterior' or 'beta', got "
+                          f"{cfg.sample_variance!r}")
+
+
 def in_range(name: str, value, lo: float, hi: float, closed: bool = False) -> None:
     ok = isinstance(value, (int, float)) and not isinstance(value, bool) and (
         lo <= value <= hi if closed else lo < value < hi)

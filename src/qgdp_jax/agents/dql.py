@@ -19,8 +19,8 @@ from flax import struct
 from qgdp_jax import critic as iql_losses
 from qgdp_jax import diffusion, sampler
 from qgdp_jax.agents.common import (Baseline, BaselineConfig, TrainState, adam, apply_gradients,
-                                    ema, in_range, make_scan, new_train_state, positive,
-                                    positive_int, select_tree)
+                                    check_chain, ema, in_range, make_scan, new_train_state,
+                                    positive, positive_int, select_tree)
 from qgdp_jax.networks import MLP, EpsNet, apply_ensemble, critic_input, init_ensemble
 
 NUM_Q = 2
@@ -67,12 +67,7 @@ class DQLConfig(BaselineConfig):
         positive_int("num_layers", self.num_layers)
         positive_int("embed_dim", self.embed_dim)
         positive_int("diffusion_steps", self.diffusion_steps)
-        if not 0.0 < self.beta_min < self.beta_max:
-            raise ConfigError(f"need 0 < beta_min < beta_max, got {self.beta_min!r}, "
-                              f"{self.beta_max!r}")
-        if self.sample_variance not in ("posterior", "beta"):
-            raise ConfigError(f"sample_variance must be 'posterior' or 'beta', got "
-                              f"{self.sample_variance!r}")
+        check_chain(self)
 
 
 @struct.dataclass

@@ -20,8 +20,8 @@ from flax import struct
 from qgdp_jax import diffusion, sampler
 from qgdp_jax.agents import iql
 from qgdp_jax.agents.common import (Baseline, BaselineConfig, TrainState, adam, apply_gradients,
-                                    in_range, knob_mask, make_scan, new_train_state, positive,
-                                    positive_int, relu_mlp)
+                                    check_chain, in_range, knob_mask, make_scan, new_train_state,
+                                    positive, positive_int, relu_mlp)
 from qgdp_jax.networks import EpsNet, apply_ensemble, critic_input, init_ensemble
 
 IDQL_N = (16, 64, 256)
@@ -50,19 +50,13 @@ class IDQLConfig(BaselineConfig):
 
     def validate(self) -> None:
         super().validate()
-        from qgdp_jax.config import ConfigError
         positive("learning_rate", self.learning_rate)
         in_range("target_ema", self.target_ema, 0.0, 1.0, closed=True)
         in_range("expectile", self.expectile, 0.0, 1.0)
         for name in ("critic_hidden_dim", "critic_layers", "hidden_dim", "num_layers",
                      "embed_dim", "diffusion_steps", "max_candidates"):
             positive_int(name, getattr(self, name))
-        if not 0.0 < self.beta_min < self.beta_max:
-            raise ConfigError(f"need 0 < beta_min < beta_max, got {self.beta_min!r}, "
-                              f"{self.beta_max!r}")
-        if self.sample_variance not in ("posterior", "beta"):
-            raise ConfigError(f"sample_variance must be 'posterior' or 'beta', got "
-                              f"{self.sample_variance!r}")
+        check_chain(self)
 
 
 @struct.dataclass
