@@ -33,14 +33,17 @@ def evaluate(policy, params, task, *, knob, grid, profile, seed, out_dir, backen
     qGDP's evaluation with this seed. Returns (grid.json dict, seconds)."""
     from qgdp_jax.evaluation import grid as grid_eval
     from qgdp_jax.runs import training
+    from qgdp_jax.envs import get_task
     t0 = time.perf_counter()
+    spec, steps = get_task(task, backend), training.eval_steps(profile, task)
     # Gymnasium-MuJoCo returns take D4RL's references (as grid_eval does for a gym checkpoint)
+    reference = "d4rl" if backend == "gym" else "auto"
     g = grid_eval.evaluate_grid(
-        policy, params, task, grid, (0.0,), episodes=profile.eval_episodes,
-        steps=training.eval_steps(profile, task), seed=seed, out_dir=out_dir, plots=False,
-        backend=backend,
-        reference="d4rl" if backend == "gym" else "auto",
+        policy, params, spec, grid, (0.0,), episodes=profile.eval_episodes, steps=steps,
+        seed=seed, out_dir=out_dir, plots=False, reference=reference,
         info=dict(info or {}, knob=knob, num_settings=len(grid), knob_values=list(grid)))
+    g = grid_eval.with_final(g, policy, params, spec, training.final_episodes(profile, spec),
+                             steps=steps, seed=seed, reference=reference, out_dir=out_dir)
     return g, time.perf_counter() - t0
 
 

@@ -42,6 +42,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--backend", choices=("auto", "brax", "gym", "antmaze"), default="auto",
                    help="env: brax's MJX envs (generated datasets) or the MJX port of Gymnasium v5 "
                         "(policies trained on D4RL/Minari data); auto: the checkpoint's extra.backend")
+    p.add_argument("--final-episodes", type=int, default=0,
+                   help="score the oracle and held-out pairs again on N fresh episodes per seed "
+                        "(AntMaze's protocol: 100; make train does so for AntMaze tasks)")
     p.add_argument("--out", default=None, help="output directory (default runs/grid_eval/TASK)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNGs")
     p.add_argument("--seeds-per-rollout", type=int, default=None,
@@ -68,6 +71,8 @@ def run(args) -> dict:
         raise ev.EvaluationError(f"--steps must be >= 1, got {args.steps}")
     if args.seeds_per_rollout is not None and args.seeds_per_rollout < 1:
         raise ev.EvaluationError(f"--seeds-per-rollout must be >= 1, got {args.seeds_per_rollout}")
+    if args.final_episodes < 0:
+        raise ev.EvaluationError(f"--final-episodes must be >= 0, got {args.final_episodes}")
     if args.step is not None and args.step < 0:
         raise ev.EvaluationError(f"--step must be >= 0, got {args.step}")
     if args.out:
@@ -79,7 +84,8 @@ def run(args) -> dict:
                                episodes=n_sel, report_episodes=n_rep, steps=args.steps,
                                seed=args.seed, reference=args.reference, backend=args.backend,
                                out_dir=args.out, plots=not args.no_plots,
-                               seeds_per_rollout=args.seeds_per_rollout)
+                               seeds_per_rollout=args.seeds_per_rollout,
+                               final_episodes=args.final_episodes)
 
 
 @cli_main

@@ -282,6 +282,7 @@ def run(args) -> dict:
                             q_axis=profile.eval_q, l_axis=profile.eval_guidance,
                             episodes=profile.eval_episodes,
                             steps=training.eval_steps(profile, spec),
+                            final_episodes=training.final_episodes(profile, spec),
                             seed=args.seed, out_dir=grid_dir)
         summary["eval_seconds"] = time.perf_counter() - t_eval
         with open(os.path.join(grid_dir, "grid.json")) as f:
@@ -394,6 +395,10 @@ def _write_report(run_dir, s, cfg) -> None:
                 lines.append(f"| held-out (chosen at {h['select_mean']:.1f}, scored on fresh "
                              f"episodes) | {name} | ({h['q']:g}, {h['guidance']:g}) | "
                              f"{h['mean']:.1f} ± {h['std']:.1f} |")
+        for name, f in (g.get("final") or {}).items():
+            lines.append(f"| {name.replace('_', '-')} pair again on {f['episodes']} fresh "
+                         f"episodes per seed | full | ({f['q']:g}, {f['guidance']:g}) | "
+                         f"{f['mean']:.1f} ± {f['std']:.1f} |")
         lines += ["", "![heatmap](grid/heatmap.png)", "", "![score vs q](grid/score_vs_q.png)"]
     from experiments.baselines import shared_report_lines
     lines += shared_report_lines(s.get("shared"))

@@ -315,6 +315,8 @@ def _dataset(out, tmp):
         res["summary"] = json.load(f)
     with open(os.path.join(run_dir, "grid", "grid.json")) as f:
         res["grid"] = json.load(f)
+    with open(os.path.join(run_dir, "report.md")) as f:
+        res["report"] = f.read()
     with open(out, "w") as f:
         json.dump(res, f)
 
@@ -431,6 +433,15 @@ def test_qgdp_trains_and_is_scored_on_antmaze_through_the_cli(workers):
     for p in g["pairs"]:                                  # an episode scores 0 or 100
         scores = np.array(p["select"]["scores"])
         assert set(np.unique(scores)) <= {0.0, 100.0}, scores
+    # the selected pairs again on fresh episodes (the tiny profile's 3 for AntMaze's 100)
+    sel = g["selection"]["full_grid"]
+    for name in ("oracle", "held_out"):
+        f = s["grid"]["final"][name]
+        assert (f["q"], f["guidance"], f["episodes"]) == (sel[name]["q"], sel[name]["guidance"], 3)
+        assert len(f["per_seed"]) == 1 and f["mean"] == pytest.approx(f["per_seed"][0])
+        assert 0.0 <= f["mean"] <= 100.0
+    assert g["final"] == s["grid"]["final"]               # grid.json holds it too
+    assert "fresh episodes per seed" in r["report"]
 
 
 if __name__ == "__main__":   # worker processes of the ``workers`` fixture

@@ -123,6 +123,9 @@ CASES = [
     ("grid_eval", ["--checkpoint", "{root}/run", "--reference", "best"], "invalid choice"),
     ("grid_eval", ["--checkpoint", "{root}/run", "--seeds-per-rollout", "0"],
      "--seeds-per-rollout"),
+    ("grid_eval", ["--checkpoint", "{root}/run", "--final-episodes", "-1"], "--final-episodes"),
+    ("grid_eval", ["--checkpoint", "{root}/ckrun/checkpoints", "--task", "antmaze-umaze"],
+     "has no 'brax' backend"),   # a locomotion checkpoint (brax env) named an AntMaze task
     ("grid_eval", [], "--checkpoint"),
     ("grid_eval", ["--checkpoint", "{root}/ckrun/checkpoints", "--out", "{root}/afile"],
      "existing file"),

@@ -184,6 +184,10 @@ def test_antmaze_tasks_are_registered_with_their_own_settings():
     assert training.eval_steps(paper, "antmaze-large-play") == 1000
     assert training.eval_steps(tiny, spec) == tiny.eval_steps == 20
     assert training.eval_steps(paper, "hopper-medium") == 1000
+    # the selected pairs again on 100 fresh episodes (AntMaze), none for locomotion; tiny caps
+    assert spec.final_episodes == training.final_episodes(paper, spec) == 100
+    assert training.final_episodes(tiny, spec) == 3
+    assert training.final_episodes(paper, "hopper-medium") == 0
     with pytest.raises(envs.EnvError, match="unknown task"):
         get_task("antmaze-huge")
 

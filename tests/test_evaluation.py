@@ -534,3 +534,39 @@ def test_grid_eval_seeds_in_one_rollout_equal_seeds_one_by_one(tmp_path, monkeyp
     with pytest.raises(ev.EvaluationError, match="seeds_per_rollout"):
         grid_eval.evaluate_grid(agent, params, FAKE_TASK, out_dir=str(tmp_path / "x"),
                                 seeds_per_rollout=0, **kw)
+
+
+def test_rescore_selected_scores_the_chosen_pairs_again_on_fresh_episodes(tmp_path, monkeypatch):
+    """The grid's oracle and held-out pairs rolled out again on 3 fresh episodes per seed: the
+    same numbers as a 1 x 1 grid at that pair with the offset evaluation seed, one rollout per
+    distinct pair, kept in grid.json by with_final."""
+    from qgdp_jax.evaluation import grid as grid_eval
+
+    agent, params, made, _ = _patched_grid_eval(monkeypatch, 2)
+    kw = dict(episodes=2, steps=12, plots=False)
+    g = grid_eval.evaluate_grid(agent, params, FAKE_TASK, [0.5, 1.5], [0.3, 3.0],
+                                out_dir=str(tmp_path / "grid"), **kw)
+    sel = g["selection"]["full_grid"]
+    before = len(made)
+    g2 = grid_eval.with_final(g, agent, params, FAKE_TASK, 3, steps=12, seed=0,
+                              reference="auto", out_dir=str(tmp_path / "grid"))
+    distinct = {(sel[n]["q"], sel[n]["guidance"]) for n in ("oracle", "held_out")}
+    assert len(made) - before == len(distinct)
+    with open(tmp_path / "grid" / "grid.json") as f:
+        assert json.load(f)["final"] == g2["final"]
+    for name in ("oracle", "held_out"):
+        f = g2["final"][name]
+        assert (f["q"], f["guidance"], f["episodes"]) == (sel[name]["q"], sel[name]["guidance"], 3)
+        alone = grid_eval.evaluate_grid(agent, params, FAKE_TASK, [f["q"]], [f["guidance"]],
+                                        episodes=3, report_episodes=0, steps=12, plots=False,
+                                        seed=grid_eval.FRESH_SEED_OFFSET,
+                                        out_dir=str(tmp_path / f"alone_{name}"))
+        p = alone["pairs"][0]["select"]
+        assert (f["mean"], f["std"]) == (p["mean"], p["std"])
+        np.testing.assert_allclose(f["per_seed"], np.mean(p["scores"], axis=1))
+        # fresh: not the grid's own episodes at that pair
+        i = [(q["q"], q["guidance"]) for q in g["pairs"]].index((f["q"], f["guidance"]))
+        assert np.asarray(g["pairs"][i]["select"]["returns"])[:, :2].tolist() != \
+            np.asarray(p["returns"])[:, :2].tolist()
+    assert grid_eval.with_final(g, agent, params, FAKE_TASK, 0, steps=12, seed=0,
+                                reference="auto", out_dir=str(tmp_path / "grid")) is g

@@ -626,17 +626,19 @@ def make_controller(maze: str, hidden: tuple, deterministic: bool = False):
 # ----------------------------------------------------------------------------- registry
 
 SUCCESS_REFERENCE = ("success", 0.0, 1.0)   # D4RL's antmaze REF_MIN / REF_MAX: 100 x success
+FINAL_EPISODES = 100    # the reported setting's success rate is over 100 evaluation episodes
 
 
 def task_spec(task: str) -> TaskSpec:
     """The ``TaskSpec`` of an AntMaze task: backend ``"antmaze"`` (this module's env), 29 / 8
     dims, reward r - 1 and expectile 0.9 for IQL-style critics, 700 or 1000 steps, scored as
-    100 x success (a return is 1 at the goal, where the episode ends, else 0)."""
+    100 x success (a return is 1 at the goal, where the episode ends, else 0), the selected
+    pairs scored again on 100 fresh episodes."""
     t = get_task(task)
     return TaskSpec(t.name, t.name, t.name[len("antmaze-"):], OBS_DIM, ACTION_DIM,
                     backend="antmaze", reward_convention="antmaze", expectile=EXPECTILE,
                     episode_length=t.episode_length, reference="success",
-                    references=(SUCCESS_REFERENCE,))
+                    references=(SUCCESS_REFERENCE,), final_episodes=FINAL_EPISODES)
 
 
 for _name in TASKS:

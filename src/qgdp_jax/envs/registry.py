@@ -59,7 +59,9 @@ class TaskSpec:
     ``"antmaze"``; reward_convention: ``data.normalize_rewards``'s (``"locomotion"`` or
     ``"antmaze"``); expectile: IQL's tau (0.7 locomotion, 0.9 antmaze); episode_length: env
     steps before a time-limit cut (AntMaze: 700 umaze, 1000 the others); reference: the
-    default references; references: ``((reference, random, expert), ...)``."""
+    default references; references: ``((reference, random, expert), ...)``; final_episodes:
+    fresh episodes per seed on which the selected pairs are scored again after the grid (0:
+    none; AntMaze: 100, D4RL's protocol for the reported setting)."""
 
     name: str
     env: str
@@ -72,6 +74,7 @@ class TaskSpec:
     episode_length: int = EPISODE_LENGTH
     reference: str = "mjx"
     references: tuple = ()
+    final_episodes: int = 0
 
     def __str__(self) -> str:
         return self.name

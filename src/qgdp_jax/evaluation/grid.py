@@ -105,12 +105,13 @@ def _plots(out_dir, qs_axis, lams_axis, mean, std, title, oracle):
 def evaluate_checkpoint(checkpoint: str, step: int | None = None,
                         task: str | TaskSpec | None = None, q_axis=None, l_axis=None, *, episodes=10, report_episodes=None,
                         steps=1000, seed=0, reference="auto", backend="auto", out_dir=None,
-                        plots=True, seeds_per_rollout=None) -> dict:
+                        plots=True, seeds_per_rollout=None, final_episodes=0) -> dict:
     """``evaluate_grid`` of the checkpoint in ``checkpoint`` (newest ``step`` by default) on
     ``task`` (default: the checkpoint's extra.task) and ``backend`` (``"auto"``: its
     extra.backend, else brax). Dims and references are checked before the state is restored.
     A baseline's checkpoint (meta ``algo``) is scored on its knob grid (q slot) unless axes
-    are given."""
+    are given. ``final_episodes`` > 0: the oracle and held-out pairs are scored again on that
+    many fresh episodes per seed (``rescore_selected``), kept as ``"final"`` in grid.json."""
     from qgdp_jax.agent import make_agent
     from qgdp_jax.runs import checkpoint as ckpt
 
@@ -140,13 +141,67 @@ def evaluate_checkpoint(checkpoint: str, step: int | None = None,
     else:
         agent = make_agent(config, meta["obs_dim"], meta["action_dim"])
         seeds = ev.seed_params(state.actor.params, meta.get("num_seeds"))
-    return evaluate_grid(agent, seeds, spec, q_axis, l_axis, episodes=episodes,
-                         report_episodes=report_episodes, steps=steps, seed=seed,
-                         seeds_per_rollout=seeds_per_rollout, reference=reference,
-                         out_dir=out_dir, plots=plots,
-                         info={"checkpoint": os.path.abspath(checkpoint),
-                               "checkpoint_step": meta.get("step"),
-                               "num_seeds": meta.get("num_seeds"), **info})
+    out_dir = out_dir or os.path.join("runs", "grid_eval", spec.name)
+    g = evaluate_grid(agent, seeds, spec, q_axis, l_axis, episodes=episodes,
+                      report_episodes=report_episodes, steps=steps, seed=seed,
+                      seeds_per_rollout=seeds_per_rollout, reference=reference,
+                      out_dir=out_dir, plots=plots,
+                      info={"checkpoint": os.path.abspath(checkpoint),
+                            "checkpoint_step": meta.get("step"),
+                            "num_seeds": meta.get("num_seeds"), **info})
+    return with_final(g, agent, seeds, spec, final_episodes, steps=steps, seed=seed,
+                      reference=reference, out_dir=out_dir)
+
+
+def with_final(grid: dict, agent, seed_params, spec: TaskSpec, final_episodes: int, *, steps,
+               seed, reference, out_dir) -> dict:
+    """``grid`` with ``"final"`` (``rescore_selected`` on ``final_episodes`` episodes) added and
+    OUT/grid.json rewritten with it; ``grid`` as it is for ``final_episodes`` 0."""
+    if not final_episodes:
+        return grid
+    final = rescore_selected(agent, seed_params, spec, grid, episodes=int(final_episodes),
+                             steps=steps, seed=seed, reference=reference,
+                             out_dir=os.path.join(out_dir, "final"))
+    grid = dict(grid, final=final)
+    _write_json(os.path.join(out_dir, "grid.json"), grid, indent=1)
+    for name, r in final.items():
+        print(f"final {name} q={r['q']:g} λ={r['guidance']:g}: {r['mean']:.1f}±{r['std']:.1f} "
+              f"over {len(r['per_seed'])} seed(s) x {r['episodes']} fresh episodes", flush=True)
+    return grid
+
+
+FRESH_SEED_OFFSET = 1_000_003   # evaluation seed of the re-scored pairs: no grid episode again
+
+
+def rescore_selected(agent, seed_params, task: str | TaskSpec, grid: dict, *, episodes: int,
+                     steps=1000, seed=0, reference="auto", out_dir=None, backend=None) -> dict:
+    """The full grid's oracle and held-out pairs of ``grid`` (an ``evaluate_grid`` result)
+    scored again on ``episodes`` fresh episodes per seed (AntMaze's protocol scores the reported
+    setting on 100): ``evaluate_grid`` on a 1 x 1 grid per pair, evaluation seed
+    ``seed + FRESH_SEED_OFFSET``, written under ``out_dir/{oracle,held_out}/``. Returns
+    ``{name: {q, guidance, episodes, mean, std, per_seed}}`` (mean, std over seeds x episodes,
+    per_seed: each seed's mean); a held-out pair equal to the oracle's is rolled out once."""
+    import numpy as np
+
+    sel = grid["selection"]["full_grid"]
+    out_dir = out_dir or os.path.join("runs", "grid_eval", get_task(task, backend).name, "final")
+    out, seen = {}, {}
+    for name in ("oracle", "held_out"):
+        pair = sel.get(name)
+        if pair is None:
+            continue
+        key = (pair["q"], pair["guidance"])
+        if key not in seen:
+            g = evaluate_grid(agent, seed_params, task, [pair["q"]], [pair["guidance"]],
+                              episodes=episodes, report_episodes=0, steps=steps,
+                              seed=seed + FRESH_SEED_OFFSET, reference=reference,
+                              out_dir=os.path.join(out_dir, name), plots=False, backend=backend)
+            p = g["pairs"][0]["select"]
+            seen[key] = {"q": pair["q"], "guidance": pair["guidance"], "episodes": int(episodes),
+                         "mean": p["mean"], "std": p["std"],
+                         "per_seed": [float(np.mean(x)) for x in p["scores"]]}
+        out[name] = seen[key]
+    return out
 
 
 def rollout_fingerprint(setup: dict, params) -> str:

@@ -49,6 +49,7 @@ class Profile:
     eval_episodes: int
     eval_steps: int
     description: str
+    final_episodes: int | None = None  # cap on the task's re-scoring episodes (None: the task's)
 
 
 
@@ -69,7 +70,8 @@ PROFILES = {
                    "(7 q x 2 lambda), 2 episodes of 1000 steps"),
     "tiny": Profile("tiny", dict(batch_size=64, critic_steps=40, actor_steps=40,
                                  steps_per_dispatch=10, hidden_dim=32), 2,
-                    (0.5, 1.0), (0.3, 1.0), 2, 20, "smoke test: seconds on CPU"),
+                    (0.5, 1.0), (0.3, 1.0), 2, 20, "smoke test: seconds on CPU",
+                    final_episodes=3),
 }
 
 
@@ -78,6 +80,14 @@ def eval_steps(profile: Profile, task) -> int:
     (AntMaze's umaze ends at 700)."""
     from qgdp_jax.envs import get_task
     return min(int(profile.eval_steps), int(get_task(task).episode_length))
+
+
+def final_episodes(profile: Profile, task) -> int:
+    """Fresh episodes per seed for the selected pairs after the grid: the task's (AntMaze 100,
+    locomotion 0), at most the profile's cap."""
+    from qgdp_jax.envs import get_task
+    n = int(get_task(task).final_episodes)
+    return n if profile.final_episodes is None else min(n, int(profile.final_episodes))
 
 
 def get_profile(name: str) -> Profile:
