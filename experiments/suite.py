@@ -44,8 +44,9 @@ PAPER = os.path.join(os.path.dirname(__import__("qgdp_jax").__file__), "assets",
 
 
 def _tasks(spec: str) -> list[str]:
-    from qgdp_jax.runs.report import TABLE1_TASKS
-    return list(TABLE1_TASKS) if spec == "table1" else [t for t in spec.split(",") if t]
+    from qgdp_jax.runs.report import ANTMAZE_TASKS, TABLE1_TASKS
+    named = {"table1": TABLE1_TASKS, "antmaze": ANTMAZE_TASKS}
+    return list(named[spec]) if spec in named else [t for t in spec.split(",") if t]
 
 
 def _export(root: str, path: str) -> None:
@@ -164,13 +165,26 @@ def report(a) -> int:
     if a.out:
         output_file(a.out, "--out")
         output_file(png, "--out")
+    ant_rows = [r for r in rows if r["task"].startswith("antmaze-")]
+    loc_rows = [r for r in rows if not r["task"].startswith("antmaze-")]
+    ant_png = os.path.splitext(png)[0] + "_antmaze.png"
+    if ant_rows and a.out:
+        output_file(ant_png, "--out")
+    t1 = paper.get("table1_diffusion_methods")
     try:
-        text = ("## Table 1 analog (normalized score, oracle / held-out pair per seed, mean ± std "
-                "over seeds; seeds in brackets)\n\n"
-                + rp.table1(rows, paper.get("table1_diffusion_methods"))
-                + f"\n\n![Table 1 analog]({os.path.basename(png)})"
-                + "\n\n## Table 4 analog (runtime)\n\n"
-                + rp.runtime(rows, paper.get("table4_runtime")) + "\n")
+        text = ""
+        if loc_rows:
+            text += ("## Table 1 analog (normalized score, oracle / held-out pair per seed, "
+                     "mean ± std over seeds; seeds in brackets)\n\n" + rp.table1(loc_rows, t1)
+                     + f"\n\n![Table 1 analog]({os.path.basename(png)})\n\n")
+        if ant_rows:
+            text += ("## Table 1 analog, AntMaze (100 x success rate; the oracle pair per seed, "
+                     "then the pooled oracle and held-out pairs on 100 fresh episodes per seed; "
+                     "mean ± std over seeds, seeds in brackets)\n\n"
+                     + rp.table1(ant_rows, t1, rp.ANTMAZE_TASKS, rp.ANTMAZE_COLUMNS)
+                     + f"\n\n![Table 1 analog, AntMaze]({os.path.basename(ant_png)})\n\n")
+        text += ("## Table 4 analog (runtime)\n\n"
+                 + rp.runtime(rows, paper.get("table4_runtime")) + "\n")
         methods = [m for m in rp.method_rows(a.root) if a.profile in (None, m["profile"])]
         if any(not m["method"].startswith("qgdp-") for m in methods):
             text += ("\n## Baselines beside qGDP (same data, evaluation seeds and episodes; "
@@ -179,7 +193,10 @@ def report(a) -> int:
     except ValueError as e:  # mixed profiles or datasets in one table
         raise UserError(str(e)) from None
     write_json(os.path.join(a.root, "rows.json"), rows, indent=1)
-    rp.plot_table1(rows, png, paper.get("table1_diffusion_methods"))
+    if loc_rows:
+        rp.plot_table1(loc_rows, png, t1)
+    if ant_rows:
+        rp.plot_table1(ant_rows, ant_png, t1, tasks=rp.ANTMAZE_TASKS)
     if a.out:
         write_text(a.out, text)
     print(text)
@@ -191,7 +208,8 @@ def main(argv=None) -> int:
     p = ArgumentParser(prog="python -m experiments.suite", description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("run")
-    r.add_argument("--tasks", default="table1", help="'table1' (the 9 tasks) or a comma list")
+    r.add_argument("--tasks", default="table1", help="'table1' (the 9 locomotion tasks), 'antmaze' (the 6 "
+                   "AntMaze tasks) or a comma list")
     r.add_argument("--variants", default="q,geq")
     r.add_argument("--algos", default="qgdp",
                    help="qgdp (its --variants) and/or baselines: bc, iql, td3bc, dql, idql")

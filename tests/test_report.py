@@ -173,3 +173,47 @@ def test_table1_figure_draws_the_pooled_scores(tmp_path):
     line = next(l for l in report.table1(rows, paper, tasks).splitlines()
                 if l.startswith("| hopper-medium-replay |"))
     assert "| 28.0 ± 3.0 (2) | 21.5 ± 1.5 |" in line and "| 40.0 (1) | 35.0 |" in line
+
+
+def _antmaze_summary(seed, oracles, finals, variant="q"):
+    s = _summary("antmaze-umaze", seed, len(oracles), oracles, oracles, variant=variant, beh=12.0,
+                 recipe={"task": "antmaze-umaze", "seed": 0, "generator_version": 1})
+    s["grid"]["final"] = {"oracle": {"q": 0.9, "guidance": 1.0, "episodes": 100,
+                                     "per_seed": list(finals[0])},
+                          "held_out": {"q": 0.9, "guidance": 1.0, "episodes": 100,
+                                       "per_seed": list(finals[1])}}
+    s["grid"]["selection"] = {"full_grid": {"num_pairs": 70}}
+    return s
+
+
+def test_antmaze_table_adds_the_fresh_episode_scores_and_the_papers_v0_rows(tmp_path):
+    import json
+    from experiments import suite
+    rows = [report.run_row(_antmaze_summary(0, [90.0, 80.0], ([85.0, 75.0], [70.0, 60.0])), "a"),
+            report.run_row(_antmaze_summary(0, [50.0], ([40.0], [30.0]), "geq"), "b")]
+    paper = {"columns": ["qGDP-Q", "qGDP-GeQ"], "antmaze-umaze-v0": [99.4, 98.6],
+             "antmaze-v0 total": [452.7, 443.6]}
+    text = report.table1(rows, paper, report.ANTMAZE_TASKS, report.ANTMAZE_COLUMNS)
+    lines = text.splitlines()
+    assert "qGDP-Q oracle, 100 fresh episodes | qGDP-Q held-out, 100 fresh episodes" in lines[0]
+    assert lines[0].count("|") == lines[1].count("|")
+    row = next(l for l in lines if l.startswith("| antmaze-umaze |"))
+    assert row == ("| antmaze-umaze | 12.0 | 85.0 ± 5.0 (2) | 80.0 ± 5.0 | 65.0 ± 5.0 | "
+                   "50.0 (1) | 40.0 | 30.0 | 99.4 | 98.6 |")
+    assert next(l for l in lines if l.startswith("| antmaze-umaze-diverse |")).count("not run") == 6
+    assert lines[-1] == "| total (oracle) | | – | | | – | | | 452.7 | 443.6 |"
+    # suite report: AntMaze runs get their own table and figure, no locomotion table
+    for name, s in (("q", _antmaze_summary(0, [90.0], ([85.0], [70.0]))),
+                    ("geq", _antmaze_summary(0, [50.0], ([40.0], [30.0]), "geq"))):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "summary.json").write_text(json.dumps(s))
+    pfile = tmp_path / "paper.json"
+    pfile.write_text(json.dumps({"table1_diffusion_methods": paper}))
+    out = tmp_path / "t.md"
+    assert suite.main(["report", "--root", str(tmp_path), "--out", str(out),
+                       "--paper", str(pfile)]) == 0
+    md = out.read_text()
+    assert "## Table 1 analog, AntMaze" in md and "## Table 1 analog (" not in md
+    assert "| antmaze-umaze | 12.0 | 90.0 (1) | 85.0 | 70.0 | 50.0 (1) | 40.0 | 30.0 |" in md
+    assert (tmp_path / "t_antmaze.png").read_bytes()[:4] == b"\x89PNG"
+    assert not (tmp_path / "t.png").exists()

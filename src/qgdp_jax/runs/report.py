@@ -19,6 +19,14 @@ from qgdp_jax.util.files import atomic_path
 
 TABLE1_TASKS = tuple(f"{e}-{k}" for k in ("medium", "medium-replay", "medium-expert")
                      for e in ("halfcheetah", "hopper", "walker2d"))
+ANTMAZE_TASKS = tuple(f"antmaze-{m}" for m in ("umaze", "umaze-diverse", "medium-play",
+                                               "medium-diverse", "large-play", "large-diverse"))
+# Table 1's columns per variant, (header, score key): locomotion as the paper's Table 1 and 3;
+# AntMaze adds the selected pairs again on 100 fresh episodes per seed (grid.json's "final")
+LOCOMOTION_COLUMNS = (("oracle", "oracle"), ("held-out", "held_out"),
+                      ("small grid", "small_oracle"))
+ANTMAZE_COLUMNS = (("oracle", "oracle"), ("oracle, 100 fresh episodes", "final_oracle"),
+                   ("held-out, 100 fresh episodes", "final_held_out"))
 
 
 def collect(root: str) -> list[dict]:
@@ -52,6 +60,17 @@ def _seed_values(per_seed: list, grid: str, which: str) -> list[float]:
             if p.get(grid) and p[grid].get(which) is not None]
 
 
+def seed_scores(grid: dict) -> dict:
+    """{score key: one value per seed}: the ``SCORES`` selections and, where the grid has a
+    ``final`` re-scoring, ``final_oracle`` / ``final_held_out`` (each seed's mean at that pair
+    on the fresh episodes; empty lists otherwise)."""
+    out = {k: _seed_values(grid["per_seed"], *src) for k, src in SCORES.items()}
+    for name in ("oracle", "held_out"):
+        out[f"final_{name}"] = list(((grid.get("final") or {}).get(name) or {})
+                                    .get("per_seed", []))
+    return out
+
+
 def _stats(vals: list[float]) -> tuple[float, float, int] | None:
     if not vals:
         return None
@@ -79,11 +98,11 @@ def run_row(summary: dict, run_dir: str = "") -> dict:
     cfg = summary.get("config", {})
     resumed = summary.get("resumed_from_dispatch") is not None
     phase_s = whole_run_phase_seconds(summary)
+    scores = seed_scores(g)
     return dict(
         task=summary["task"], variant=summary["variant"], profile=summary["profile"],
         seeds=summary["seeds"], seed=summary.get("seed"), run_dir=run_dir,
-        **{k: _seed_stats(per, *src) for k, src in SCORES.items()},
-        seed_scores={k: _seed_values(per, *src) for k, src in SCORES.items()},
+        **{k: _stats(v) for k, v in scores.items()}, seed_scores=scores,
         dataset_sha256=summary.get("dataset_sha256"),
         dataset_recipe=summary.get("dataset_recipe"),
         oracle_pairs=[(p["full_grid"]["oracle"]["q"], p["full_grid"]["oracle"]["guidance"])
@@ -159,7 +178,8 @@ def merge_runs(rows: list[dict]) -> list[dict]:
         if len(set(seed_ids)) < len(seed_ids):
             raise ValueError(f"runs of {where} repeat a seed: {seed_ids}")
         behs = [b for b in files.values() if b is not None]
-        pooled = {k: [v for r in rs for v in r["seed_scores"][k]] for k in SCORES}
+        pooled = {k: [v for r in rs for v in r["seed_scores"].get(k, [])]
+                  for k in rs[0]["seed_scores"]}
         out.append(dict(rs[0], seeds=sum(r["seeds"] for r in rs), runs=len(rs),
                         files=len(files), run_dir=",".join(r["run_dir"] for r in rs),
                         behaviour_score=float(np.mean(behs)) if behs else None,
@@ -191,22 +211,30 @@ def _paper_pair(paper: dict | None, key: str) -> tuple[float, float] | None:
     return vals[cols.index("qGDP-Q")], vals[cols.index("qGDP-GeQ")]
 
 
+def _paper_key(task: str) -> str:
+    """The paper's Table 1 row of ``task``: D4RL v0 for AntMaze, v2 for locomotion."""
+    return f"{task}-v0" if task.startswith("antmaze-") else f"{task}-v2"
+
+
 def table1(rows: list[dict], paper: dict | None = None,
-           tasks: tuple = TABLE1_TASKS) -> str:
-    """Markdown: per task, behaviour score, qGDP-Q / -GeQ oracle and held-out (mean ± std over
-    seeds, seeds in brackets), the Table 3 small-grid oracle, and the paper's Table 1 numbers.
-    Runs of one (task, variant) are pooled first (``merge_runs``); one profile per table. The
-    behaviour column is the mean over the distinct files a task's runs (both variants) trained
-    on (``dataset_files``), marked † when there are several; other recipes are refused."""
+           tasks: tuple = TABLE1_TASKS, columns: tuple = LOCOMOTION_COLUMNS) -> str:
+    """Markdown: per task, behaviour score, per qGDP variant the ``columns`` (default: oracle,
+    held-out and the Table 3 small-grid oracle; mean ± std over seeds, seeds in brackets after
+    the first), and the paper's Table 1 numbers; ``tasks=ANTMAZE_TASKS,
+    columns=ANTMAZE_COLUMNS`` for AntMaze. Runs of one (task, variant) are pooled first
+    (``merge_runs``); one profile per table. The behaviour column is the mean over the distinct
+    files a task's runs (both variants) trained on (``dataset_files``), marked † when there are
+    several; other recipes are refused."""
     merged = merge_runs(rows)
     profiles = {r["profile"] for r in merged}
     if len(profiles) > 1:
         raise ValueError(f"runs of several profiles ({', '.join(sorted(profiles))}) in one table")
     by = {(r["task"], r["variant"]): r for r in merged}
-    head = ("| task | behaviour | qGDP-Q oracle | qGDP-Q held-out | qGDP-Q small grid | "
-            "qGDP-GeQ oracle | qGDP-GeQ held-out | qGDP-GeQ small grid | paper qGDP-Q | "
-            "paper qGDP-GeQ |")
-    out = [head, "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    head = ("| task | behaviour | "
+            + "".join(f"qGDP-{v.upper() if v == 'q' else 'GeQ'} {name} | "
+                      for v in VARIANTS for name, _ in columns)
+            + "paper qGDP-Q | paper qGDP-GeQ |")
+    out = [head, "|---" + "|---:" * (1 + len(VARIANTS) * len(columns) + 2) + "|"]
     totals = {v: [] for v in VARIANTS}
     dagger = False
     for t in tasks:
@@ -215,13 +243,14 @@ def table1(rows: list[dict], paper: dict | None = None,
         for v in VARIANTS:
             r = by.get((t, v))
             if r is None:
-                cells += ["not run"] * 3
+                cells += ["not run"] * len(columns)
                 totals[v].append(None)
                 continue
             n = f" ({r['seeds']})"
-            cells += [_fmt(r["oracle"]) + n, _fmt(r["held_out"]), _fmt(r["small_oracle"])]
+            cells += [_fmt(r.get(key)) + (n if i == 0 else "")
+                      for i, (_, key) in enumerate(columns)]
             totals[v].append(r["oracle"][0] if r["oracle"] else None)
-        pair = _paper_pair(paper, f"{t}-v2")
+        pair = _paper_pair(paper, _paper_key(t))
         pq, pg = (f"{x:.1f}" for x in pair) if pair else ("–", "–")
         behs = [x for x in files.values() if x is not None]
         b = f"{np.mean(behs):.1f}" if behs else "–"
@@ -233,9 +262,11 @@ def table1(rows: list[dict], paper: dict | None = None,
     for v in VARIANTS:
         vals = totals[v]
         tot.append(f"{sum(vals):.1f}" if vals and all(x is not None for x in vals) else "–")
-    pair = _paper_pair(paper, "locomotion-v2 total")
+    antmaze = all(t.startswith("antmaze-") for t in tasks)
+    pair = _paper_pair(paper, "antmaze-v0 total" if antmaze else "locomotion-v2 total")
     ptq, ptg = (f"{x:.1f}" for x in pair) if pair else ("–", "–")
-    out.append(f"| total (oracle) | | {tot[0]} | | | {tot[1]} | | | {ptq} | {ptg} |")
+    gap = " |" * (len(columns) - 1)
+    out.append(f"| total (oracle) | | {tot[0]} |{gap} {tot[1]} |{gap} {ptq} | {ptg} |")
     if dagger:
         out += ["", "† the runs of this task (its seeds, or its qGDP-Q and qGDP-GeQ runs) "
                     "trained on different files of one recipe (built on different machines; GPU "
@@ -307,7 +338,7 @@ def table1_bars(rows: list[dict], paper: dict | None = None,
         behs = [b for b in _task_files(rows, t).values() if b is not None]
         if behs:
             behaviour[i] = np.mean(behs)
-        pair = _paper_pair(paper, f"{t}-v2")
+        pair = _paper_pair(paper, _paper_key(t))
         if pair:
             paper_q[i], paper_geq[i] = pair
     return {"tasks": list(tasks), "bars": [f"{v}_{w}" for v, w in BARS], "mean": mean,
