@@ -21,17 +21,7 @@
 # DETERMINISTIC=1 adds --xla_gpu_deterministic_ops=true to XLA_FLAGS for build (slower).
 set -u
 budget=$1; mode=$2; shift 2
-cache=$PWD/.device_cache
-mkdir -p "$cache"
-if [ ! -f "$cache/site/.installed" ]; then
-  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
-    --target "$cache/site" .whl/*.whl && touch "$cache/site/.installed" || exit 1
-fi
-export PYTHONPATH=$cache/site:$PWD/src:$PWD PYTHONUNBUFFERED=1 \
-  QGDP_DATA_DIR=${QGDP_DATA_DIR:-$cache/data} JAX_COMPILATION_CACHE_DIR=$cache/xla
-out=${OUT:-/tmp}
-src_hash=$(find src experiments -name '*.py' -o -name '*.sh' | LC_ALL=C sort | xargs sha256sum | sha256sum | cut -c1-16)
-{ nvidia-smi --query-gpu=name --format=csv,noheader; date -u; echo "sources $src_hash"; } > "$out/card.txt"
+. "$(dirname "$0")/device_env.sh"   # wheels, PYTHONPATH, caches, $out, card.txt
 left=$((budget - 75))
 case $mode in
   bench)

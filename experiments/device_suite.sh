@@ -22,19 +22,7 @@
 # (suite --shared), e.g. ALGOS=qgdp,iql,dql SHARED=diffusion_bc,idql_qgdp,iql_awr.
 set -u
 budget=$1; shift
-cache=$PWD/.device_cache
-mkdir -p "$cache"
-if [ ! -f "$cache/site/.installed" ]; then
-  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
-    --target "$cache/site" .whl/*.whl && touch "$cache/site/.installed" || exit 1
-fi
-export PYTHONPATH=$cache/site:$PWD/src PYTHONUNBUFFERED=1 QGDP_DATA_DIR=${QGDP_DATA_DIR:-$cache/data} \
-  JAX_COMPILATION_CACHE_DIR=$cache/xla
-out=${OUT:-/tmp}
-# a copied checkout has no .git of its own, so name the code by a hash of its sources instead
-# (the same command on a local checkout of a commit gives that commit's hash)
-src_hash=$(find src experiments -name '*.py' -o -name '*.sh' | LC_ALL=C sort | xargs sha256sum | sha256sum | cut -c1-16)
-{ nvidia-smi --query-gpu=name --format=csv,noheader; date -u; echo "sources $src_hash"; } > "$out/card.txt"
+. "$(dirname "$0")/device_env.sh"   # wheels, PYTHONPATH, caches, $out, card.txt
 end=$((SECONDS + budget))
 for spec in "$@"; do
   left=$((end - SECONDS))

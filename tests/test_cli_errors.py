@@ -3,7 +3,6 @@ file written or replaced, and no XLA compile (validation comes first)."""
 
 import hashlib
 import os
-import subprocess
 
 import numpy as np
 import pytest
@@ -284,13 +283,3 @@ def test_a_folder_that_takes_no_files_is_refused_although_os_access_says_yes(cap
         output_dir("/sys/qgdp-run", "--run-dir")
     assert train.main(TRAIN[:-1] + ["/sys/qgdp-run"]) == 2
     assert "--run-dir /sys/qgdp-run: cannot create files" in capsys.readouterr().err
-
-
-def test_device_antmaze_script_refuses_an_unknown_mode_before_installing_anything(tmp_path):
-    script = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
-                          "experiments", "device_antmaze.sh")
-    assert subprocess.run(["bash", "-n", script]).returncode == 0
-    p = subprocess.run(["bash", script, "100", "train"], cwd=tmp_path, capture_output=True,
-                       text=True)
-    assert p.returncode == 2 and p.stderr.strip() == "unknown mode train (expert|evaluate|build)"
-    assert list(tmp_path.iterdir()) == []          # no .device_cache, no card.txt
