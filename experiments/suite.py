@@ -168,8 +168,10 @@ def report(a) -> int:
     ant_rows = [r for r in rows if r["task"].startswith("antmaze-")]
     loc_rows = [r for r in rows if not r["task"].startswith("antmaze-")]
     ant_png = os.path.splitext(png)[0] + "_antmaze.png"
-    if ant_rows and a.out:
-        output_file(ant_png, "--out")
+    methods_png = os.path.splitext(png)[0] + "_methods.png"
+    if a.out:
+        for extra in (ant_png, methods_png):
+            output_file(extra, "--out")
     t1 = paper.get("table1_diffusion_methods")
     try:
         text = ""
@@ -186,10 +188,15 @@ def report(a) -> int:
         text += ("## Table 4 analog (runtime)\n\n"
                  + rp.runtime(rows, paper.get("table4_runtime")) + "\n")
         methods = [m for m in rp.method_rows(a.root) if a.profile in (None, m["profile"])]
-        if any(not m["method"].startswith("qgdp-") for m in methods):
+        with_baselines = any(not m["method"].startswith("qgdp-") for m in methods)
+        if with_baselines:
             text += ("\n## Baselines beside qGDP (same data, evaluation seeds and episodes; "
                      "oracle / held-out per seed, mean ± std over seeds; docs/baselines.md)\n\n"
-                     + rp.methods_table(methods) + "\n")
+                     + rp.methods_table(methods, t1)
+                     + f"\n\n![all methods]({os.path.basename(methods_png)})\n"
+                     + "\n## Does qGDP beat each baseline here? (gap = qGDP minus the other, "
+                       "means over seeds; spread = the two std over seeds added; the verdict "
+                       "reads the held-out gap)\n\n" + rp.verdicts_table(methods) + "\n")
     except ValueError as e:  # mixed profiles or datasets in one table
         raise UserError(str(e)) from None
     write_json(os.path.join(a.root, "rows.json"), rows, indent=1)
@@ -197,6 +204,8 @@ def report(a) -> int:
         rp.plot_table1(loc_rows, png, t1)
     if ant_rows:
         rp.plot_table1(ant_rows, ant_png, t1, tasks=rp.ANTMAZE_TASKS)
+    if with_baselines:
+        rp.plot_methods(methods, methods_png)
     if a.out:
         write_text(a.out, text)
     print(text)

@@ -333,7 +333,26 @@ def test_methods_table_pools_seeds_and_names_the_settings(tmp_path):
     for name, s in (("a", qgdp), ("b", iql)):
         os.makedirs(tmp_path / name)
         json.dump(s, open(tmp_path / name / "summary.json", "w"))
-    table = report.methods_table(report.method_rows(str(tmp_path))).splitlines()
-    assert "| hopper-medium | qgdp-q | 70 | 2 | 55.0 ± 5.0 | 45.0 ± 5.0 | – | – |" in table
-    assert "| hopper-medium | idql_qgdp | 3 | 2 | 32.0 ± 2.0 | 29.0 ± 1.0 | – | – |" in table
-    assert "| hopper-medium | iql | 1 | 1 | 45.0 | 44.0 | 300 | 1x H100 |" in table
+    rows = report.method_rows(str(tmp_path))
+    paper = {"columns": ["DQL", "IDQL", "qGDP-Q", "qGDP-GeQ"], "hopper-medium-v2": [90.5, 63.1,
+                                                                                    98.6, 97.2]}
+    table = report.methods_table(rows, paper).splitlines()
+    assert "| hopper-medium | qgdp-q | 70 | 2 | 55.0 ± 5.0 | 45.0 ± 5.0 | – | – | 98.6 |" in table
+    # the paper has no per-task column for IQL or the shared-parts forms
+    assert "| hopper-medium | idql_qgdp | 3 | 2 | 32.0 ± 2.0 | 29.0 ± 1.0 | – | – | – |" in table
+    assert "| hopper-medium | iql | 1 | 1 | 45.0 | 44.0 | 300 | 1x H100 | – |" in table
+    # qGDP-Q against each: held-out gap 45 - 44 = +1.0 inside the spread 5.0 + 0.0; against
+    # idql_qgdp +16.0 outside 5.0 + 1.0
+    v = report.verdicts_table(rows).splitlines()
+    assert ("| hopper-medium | qgdp-q (2 vs 1) | iql | +10.0 (5.0) | +1.0 (5.0) | "
+            "within the spread |") in v
+    assert ("| hopper-medium | qgdp-q (2 vs 2) | idql_qgdp | +23.0 (7.0) | +16.0 (6.0) | "
+            "ahead |") in v
+    assert len(v) == 4
+    assert report.verdict((-3.0, 2.0)) == "behind" and report.verdict(None) == "–"
+    d = report.plot_methods(rows, str(tmp_path / "m.png"))
+    assert (tmp_path / "m.png").read_bytes()[:4] == b"\x89PNG"
+    assert d["tasks"] == ["hopper-medium"] and d["methods"] == ["qgdp-q", "idql_qgdp", "iql"]
+    np.testing.assert_allclose(d["mean"], [[55.0, 32.0, 45.0]])
+    np.testing.assert_allclose(d["std"], [[5.0, 2.0, 0.0]])
+    np.testing.assert_allclose(d["held_out"], [[45.0, 29.0, 44.0]])

@@ -217,3 +217,30 @@ def test_antmaze_table_adds_the_fresh_episode_scores_and_the_papers_v0_rows(tmp_
     assert "| antmaze-umaze | 12.0 | 90.0 (1) | 85.0 | 70.0 | 50.0 (1) | 40.0 | 30.0 |" in md
     assert (tmp_path / "t_antmaze.png").read_bytes()[:4] == b"\x89PNG"
     assert not (tmp_path / "t.png").exists()
+
+
+def test_suite_report_adds_the_baselines_table_verdicts_and_figure(tmp_path):
+    import json
+    from experiments import suite
+    q = _summary("hopper-medium", 0, 2, [50.0, 60.0], [40.0, 50.0])
+    iql = dict(_summary("hopper-medium", 0, 2, [30.0, 32.0], [29.0, 31.0], variant="iql"),
+               algo="iql")
+    for name, s in (("q", q), ("iql", iql)):
+        s["grid"]["selection"] = {"full_grid": {"num_pairs": 70 if name == "q" else 1}}
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "summary.json").write_text(json.dumps(s))
+    pfile = tmp_path / "paper.json"
+    pfile.write_text(json.dumps({"table1_diffusion_methods": {
+        "columns": ["DQL", "qGDP-Q", "qGDP-GeQ"], "hopper-medium-v2": [90.5, 98.6, 97.2]}}))
+    out = tmp_path / "t.md"
+    assert suite.main(["report", "--root", str(tmp_path), "--out", str(out),
+                       "--paper", str(pfile)]) == 0
+    md = out.read_text()
+    assert "| hopper-medium | qgdp-q | 70 | 2 | 55.0 ± 5.0 | 45.0 ± 5.0 |" in md
+    assert "| hopper-medium | iql | 1 | 2 | 31.0 ± 1.0 | 30.0 ± 1.0 |" in md
+    # held-out gap 45 - 30 = 15 against the spread 5 + 1
+    assert ("| hopper-medium | qgdp-q (2 vs 2) | iql | +24.0 (6.0) | +15.0 (6.0) | ahead |"
+            in md)
+    assert "![all methods](t_methods.png)" in md
+    assert (tmp_path / "t_methods.png").read_bytes()[:4] == b"\x89PNG"
+    assert (tmp_path / "t.png").exists() and not (tmp_path / "t_antmaze.png").exists()

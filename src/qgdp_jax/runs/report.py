@@ -77,10 +77,6 @@ def _stats(vals: list[float]) -> tuple[float, float, int] | None:
     return float(np.mean(vals)), float(np.std(vals)), len(vals)
 
 
-def _seed_stats(per_seed: list, grid: str, which: str) -> tuple[float, float, int] | None:
-    return _stats(_seed_values(per_seed, grid, which))
-
-
 def whole_run_phase_seconds(summary: dict) -> dict:
     """{phase: seconds} over the whole run a ``summary.json`` describes; {} when unknown.
 
@@ -413,23 +409,136 @@ def method_rows(root: str) -> list[dict]:
     return out
 
 
-def methods_table(rows: list[dict]) -> str:
-    """Markdown: per (task, method) the oracle and held-out score, mean ± std over the seeds of
-    every run of it, the seeds, and the number of settings each score was picked from."""
+# The paper's Table 1 columns of the methods run here (per task, D4RL); IQL, TD3+BC and BC it
+# reports only as totals (Table 2).
+PAPER_METHOD_COLUMNS = {"qgdp-q": "qGDP-Q", "qgdp-geq": "qGDP-GeQ", "dql": "DQL", "idql": "IDQL"}
+
+
+def method_groups(rows: list[dict]) -> dict:
+    """{(task, method, profile): pooled} over ``method_rows``: every run's seeds together.
+    pooled: oracle / held_out (mean, std, seeds) or None, settings (sorted), train_s (per
+    run), devices."""
     groups: dict = {}
     for r in rows:
         groups.setdefault((r["task"], r["method"], r["profile"]), []).append(r)
+    out = {}
+    for key, rs in sorted(groups.items()):
+        out[key] = {"oracle": _stats([v for r in rs for v in r["oracle"]]),
+                    "held_out": _stats([v for r in rs for v in r["held_out"]]),
+                    "settings": sorted({r["settings"] for r in rs}),
+                    "train_s": [r["train_s"] for r in rs if r["train_s"]],
+                    "devices": sorted({r["device_kind"] for r in rs if r["device_kind"]})}
+    return out
+
+
+def _paper_method(paper: dict | None, task: str, method: str) -> float | None:
+    col = PAPER_METHOD_COLUMNS.get(method)
+    row = (paper or {}).get(_paper_key(task))
+    if col is None or row is None or col not in paper["columns"]:
+        return None
+    return row[paper["columns"].index(col)]
+
+
+def methods_table(rows: list[dict], paper: dict | None = None) -> str:
+    """Markdown: per (task, method) the oracle and held-out score, mean ± std over the seeds of
+    every run of it, the seeds, the number of settings each score was picked from, and the
+    paper's Table 1 number of that method (D4RL; ``PAPER_METHOD_COLUMNS``) where it has one."""
     out = ["| task | method | settings picked from | seeds | oracle | held-out | "
-           "training s per run (compile included) | device |",
-           "|---|---|---:|---:|---|---|---:|---|"]
-    for (task, method, profile), rs in sorted(groups.items()):
-        settings = sorted({r["settings"] for r in rs})
-        o = [v for r in rs for v in r["oracle"]]
-        h = [v for r in rs for v in r["held_out"]]
-        secs = [r["train_s"] for r in rs if r["train_s"]]
-        devs = sorted({r["device_kind"] for r in rs if r["device_kind"]})
-        out.append(f"| {task} | {method} | {','.join(map(str, settings))} | {len(o)} | "
-                   f"{_fmt(_stats(o))} | {_fmt(_stats(h))} | "
+           "training s per run (compile included) | device | paper (D4RL) |",
+           "|---|---|---:|---:|---|---|---:|---|---:|"]
+    for (task, method, _), g in method_groups(rows).items():
+        secs, n = g["train_s"], (g["oracle"] or (0, 0, 0))[2]
+        ref = _paper_method(paper, task, method)
+        out.append(f"| {task} | {method} | {','.join(map(str, g['settings']))} | {n} | "
+                   f"{_fmt(g['oracle'])} | {_fmt(g['held_out'])} | "
                    f"{'–' if not secs else ', '.join(f'{x:.0f}' for x in secs)} | "
-                   f"{', '.join(devs) or '–'} |")
+                   f"{', '.join(g['devices']) or '–'} | {'–' if ref is None else f'{ref:.1f}'} |")
     return "\n".join(out)
+
+
+def _gap(a: tuple | None, b: tuple | None) -> tuple[float, float] | None:
+    """(mean a - mean b, std a + std b): a gap and the two seed spreads added."""
+    if a is None or b is None:
+        return None
+    return a[0] - b[0], a[1] + b[1]
+
+
+def verdict(gap: tuple[float, float] | None) -> str:
+    """'ahead' / 'behind' where the gap is larger than the two seed spreads added, else
+    'within the spread'; '–' without scores."""
+    if gap is None:
+        return "–"
+    d, spread = gap
+    return "ahead" if d > spread else "behind" if d < -spread else "within the spread"
+
+
+def verdicts_table(rows: list[dict]) -> str:
+    """Markdown: per task, each qGDP variant against each other method of that task: the gap in
+    oracle and in held-out score (qGDP minus the other, means over seeds) beside the two seeds'
+    spreads added (std + std), and the verdict on the held-out scores (the fair selection; the
+    oracle where a method has none): qGDP ahead or behind by more than that spread, or within
+    it. Seeds of each side in brackets."""
+    groups = method_groups(rows)
+    out = ["| task | qGDP | against | oracle gap (spread) | held-out gap (spread) | "
+           "verdict (held-out) |", "|---|---|---|---:|---:|---|"]
+    for (task, method, profile), g in groups.items():
+        if not method.startswith("qgdp-"):
+            continue
+        for (t2, other, p2), h in groups.items():
+            if (t2, p2) != (task, profile) or other.startswith("qgdp-"):
+                continue
+            go, gh = _gap(g["oracle"], h["oracle"]), _gap(g["held_out"], h["held_out"])
+            cell = lambda x: "–" if x is None else f"{x[0]:+.1f} ({x[1]:.1f})"  # noqa: E731
+            seeds = f" ({(g['oracle'] or (0, 0, 0))[2]} vs {(h['oracle'] or (0, 0, 0))[2]})"
+            out.append(f"| {task} | {method}{seeds} | {other} | {cell(go)} | {cell(gh)} | "
+                       f"{verdict(gh if gh is not None else go)} |")
+    return "\n".join(out)
+
+
+def methods_bars(rows: list[dict]) -> dict:
+    """What ``plot_methods`` draws: tasks and methods (qGDP's variants first), per (task,
+    method) the oracle mean and std over seeds and the held-out mean (NaN where not run)."""
+    groups = method_groups(rows)
+    tasks = sorted({t for t, _, _ in groups})
+    methods = sorted({m for _, m, _ in groups}, key=lambda m: (not m.startswith("qgdp-"), m))
+    nan = float("nan")
+    mean = np.full((len(tasks), len(methods)), nan)
+    std, held = np.full_like(mean, nan), np.full_like(mean, nan)
+    for (t, m, _), g in groups.items():
+        i, j = tasks.index(t), methods.index(m)
+        if g["oracle"]:
+            mean[i, j], std[i, j] = g["oracle"][0], g["oracle"][1]
+        if g["held_out"]:
+            held[i, j] = g["held_out"][0]
+    return {"tasks": tasks, "methods": methods, "mean": mean, "std": std, "held_out": held}
+
+
+def plot_methods(rows: list[dict], path: str) -> dict:
+    """Every method per task as one PNG: bars of the oracle score (mean over seeds, std as
+    error bars), the held-out score as a black dot on each bar. Returns ``methods_bars``."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    d = methods_bars(rows)
+    nt, nm = len(d["tasks"]), len(d["methods"])
+    width = 0.8 / max(nm, 1)
+    x = np.arange(nt)
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.35 * nt * nm + 2.0), 4.0))
+    try:
+        for j, m in enumerate(d["methods"]):
+            xs = x - 0.4 + width * (j + 0.5)
+            ax.bar(xs, d["mean"][:, j], width, yerr=d["std"][:, j], capsize=2, label=m)
+            ax.plot(xs, d["held_out"][:, j], "k.", markersize=4)
+        ax.plot([], [], "k.", label="held-out")
+        ax.set_xticks(x)
+        ax.set_xticklabels(d["tasks"], rotation=20, ha="right", fontsize=8)
+        ax.set_ylabel("normalized score (oracle, mean ± std over seeds)")
+        ax.set_title("all methods on the same data and evaluation", fontsize=10)
+        ax.legend(fontsize=7, ncol=min(nm + 1, 5))
+        fig.tight_layout()
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=120, format="png")
+    finally:
+        plt.close(fig)
+    return d
