@@ -1,0 +1,52 @@
+"""experiments.bench_warp: MJX's JAX and Warp implementations side by side (the CLI's input
+rules here; the rollouts under the long marker; the Warp parity only where warp is installed,
+which the project's dependencies do not include)."""
+import sys
+
+import numpy as np
+import pytest
+
+from experiments import bench_warp
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--impls", "cuda"], "unknown implementation 'cuda'"),
+    (["--impls", "jax", "--parity-steps", "5"], "compares both implementations"),
+    (["--impls", "jax", "--batch", "0"], "--batch"),
+    (["--impls", "jax", "--parity-batch", "0"], "--parity-batch"),
+    (["--envs", "humanoid"], "invalid choice"),
+])
+def test_bad_input_is_one_line_and_exit_2(argv, needle, capsys):
+    assert bench_warp.main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0], err
+
+
+def test_warp_without_its_packages_is_refused_in_one_line(monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "warp", None)   # import warp -> ImportError
+    monkeypatch.setitem(sys.modules, "mujoco_warp", None)
+    assert bench_warp.main(["--impls", "jax", "warp", "--envs", "hopper"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "pip install warp-lang==1.19.0 mujoco-warp==4.0.0" in err[0]
+
+
+@pytest.mark.long
+def test_rollouts_are_the_same_for_one_key_and_nudged_states_drift():
+    import jax
+    run = bench_warp.make_rollout("hopper", "jax", batch=2, steps=6)
+    a, b = (np.asarray(run(jax.random.PRNGKey(3))) for _ in range(2))
+    assert a.shape == (6, 2, 6) and np.array_equal(a, b)      # (steps, worlds, nq)
+    assert not np.allclose(a[:, 0], a[:, 1])                  # two different worlds
+    nudged = np.asarray(bench_warp.make_rollout("hopper", "jax", 2, 6, 1e-3)(
+        jax.random.PRNGKey(3)))
+    gap = np.abs(nudged - a).max(axis=(1, 2))
+    assert 0 < gap[0] < 0.01
+    r = bench_warp.speed("hopper", "jax", batch=2, steps=6, repeats=1)
+    assert r["env_steps_per_s"] > 0 and len(r["walls_s"]) == 1
+
+
+@pytest.mark.long
+def test_warp_follows_jax_on_hopper():
+    pytest.importorskip("mujoco_warp")
+    r = bench_warp.parity("hopper", batch=2, steps=20)
+    assert r["max_qpos_gap"] < 1e-4, r["qpos_gap"]
