@@ -35,6 +35,14 @@ def steps_per_second(env_name: str, physics: str, batch: int, steps: int, repeat
         s, _ = jax.lax.scan(body, s, jax.random.split(key, steps))
         return s.obs.sum()
 
+    return dict(env=env_name, physics=physics, batch=batch, steps=steps,
+                **time_keyed(run, batch * steps, repeats))
+
+
+def time_keyed(run, env_steps: int, repeats: int = 3) -> dict:
+    """Time a jitted ``run(key)`` of ``env_steps`` env steps: the first call (compile + run)
+    with key 0, then ``repeats`` calls with keys 1.. (the same program, other draws); env steps
+    per second from the best of those."""
     t0 = time.time()
     run(jax.random.PRNGKey(0)).block_until_ready()
     compile_s = time.time() - t0
@@ -43,10 +51,8 @@ def steps_per_second(env_name: str, physics: str, batch: int, steps: int, repeat
         t0 = time.time()
         run(jax.random.PRNGKey(i + 1)).block_until_ready()
         walls.append(time.time() - t0)
-    best = min(walls)
-    return dict(env=env_name, physics=physics, batch=batch, steps=steps,
-                compile_and_first_s=round(compile_s, 2), walls_s=[round(w, 4) for w in walls],
-                env_steps_per_s=round(batch * steps / best, 1))
+    return dict(compile_and_first_s=round(compile_s, 2), walls_s=[round(w, 4) for w in walls],
+                env_steps_per_s=round(env_steps / min(walls), 1))
 
 
 @cli_main

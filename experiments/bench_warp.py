@@ -21,7 +21,6 @@ the project's dependencies); without them ``--impls warp`` is refused in one lin
 from __future__ import annotations
 
 import sys
-import time
 
 from experiments.common import (ArgumentParser, UserError, at_least, cli_main, exit_status,
                                 output_file, write_json)
@@ -156,19 +155,9 @@ def parity(env: str, batch: int, steps: int, seed: int = 0) -> dict:
 
 
 def speed(env: str, impl: str, batch: int, steps: int, repeats: int = 3) -> dict:
-    import jax
-    run = make_rollout(env, impl, batch, steps)
-    t0 = time.time()
-    run(jax.random.PRNGKey(0)).block_until_ready()
-    compile_s = time.time() - t0
-    walls = []
-    for i in range(repeats):
-        t0 = time.time()
-        run(jax.random.PRNGKey(i + 1)).block_until_ready()
-        walls.append(time.time() - t0)
+    from experiments.bench_physics import time_keyed
     return dict(env=env, impl=impl, batch=batch, steps=steps,
-                compile_and_first_s=round(compile_s, 2), walls_s=[round(w, 4) for w in walls],
-                env_steps_per_s=round(batch * steps / min(walls), 1))
+                **time_keyed(make_rollout(env, impl, batch, steps), batch * steps, repeats))
 
 
 @cli_main

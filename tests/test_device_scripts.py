@@ -1,5 +1,5 @@
 """The GPU runners' shell (experiments/device_*.sh), run here without a GPU: their shared
-preamble (device_env.sh) and the AntMaze runner's refusal of an unknown mode."""
+preamble (device_env.sh) and the AntMaze runner's exit 2 on an unknown mode."""
 import hashlib
 import os
 import shutil

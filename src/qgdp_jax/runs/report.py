@@ -463,6 +463,10 @@ def _gap(a: tuple | None, b: tuple | None) -> tuple[float, float] | None:
     return a[0] - b[0], a[1] + b[1]
 
 
+def _gap_cell(gap: tuple[float, float] | None) -> str:
+    return "–" if gap is None else f"{gap[0]:+.1f} ({gap[1]:.1f})"
+
+
 def verdict(gap: tuple[float, float] | None) -> str:
     """'ahead' / 'behind' where the gap is larger than the two seed spreads added, else
     'within the spread'; '–' without scores."""
@@ -488,10 +492,9 @@ def verdicts_table(rows: list[dict]) -> str:
             if (t2, p2) != (task, profile) or other.startswith("qgdp-"):
                 continue
             go, gh = _gap(g["oracle"], h["oracle"]), _gap(g["held_out"], h["held_out"])
-            cell = lambda x: "–" if x is None else f"{x[0]:+.1f} ({x[1]:.1f})"  # noqa: E731
             seeds = f" ({(g['oracle'] or (0, 0, 0))[2]} vs {(h['oracle'] or (0, 0, 0))[2]})"
-            out.append(f"| {task} | {method}{seeds} | {other} | {cell(go)} | {cell(gh)} | "
-                       f"{verdict(gh if gh is not None else go)} |")
+            out.append(f"| {task} | {method}{seeds} | {other} | {_gap_cell(go)} | "
+                       f"{_gap_cell(gh)} | {verdict(gh if gh is not None else go)} |")
     return "\n".join(out)
 
 
