@@ -6,7 +6,8 @@ import shutil
 import subprocess
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SCRIPTS = ("device_env.sh", "device_suite.sh", "device_behaviour.sh", "device_antmaze.sh")
+SCRIPTS = ("device_env.sh", "device_suite.sh", "device_behaviour.sh", "device_antmaze.sh",
+           "device_parallel.sh")
 
 
 def test_every_runner_parses_and_sources_the_shared_preamble():
@@ -57,3 +58,67 @@ def test_device_antmaze_refuses_an_unknown_mode_before_installing_anything(tmp_p
                        text=True)
     assert p.returncode == 2 and p.stderr.strip() == "unknown mode train (expert|evaluate|build)"
     assert list(tmp_path.iterdir()) == []          # no .device_cache, no card.txt
+
+
+def _stand_in_layout(tmp_path):
+    """A copy of the runners' layout with the wheels marked installed and a stand-in nvidia-smi;
+    returns the environment to run a runner in."""
+    (tmp_path / "experiments").mkdir()
+    for name in ("device_env.sh", "device_parallel.sh"):
+        shutil.copy(os.path.join(ROOT, "experiments", name), tmp_path / "experiments")
+    (tmp_path / ".device_cache" / "site").mkdir(parents=True)
+    (tmp_path / ".device_cache" / "site" / ".installed").touch()
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    (bin_dir / "nvidia-smi").write_text("#!/bin/sh\necho 'Stand-in GPU'\n")
+    (bin_dir / "nvidia-smi").chmod(0o755)
+    return dict(os.environ, PATH=f"{bin_dir}:{os.environ['PATH']}")
+
+
+def test_device_parallel_runs_every_job_with_its_share_and_packs_each_folder(tmp_path):
+    """Two jobs of a stand-in runner: each gets the budget, its words, its own OUT and 0.45 of
+    the card's memory; each folder comes back as NAME.tar.gz holding the job's files and
+    card.txt; the log has an exit line per job (the runner's own status)."""
+    import tarfile
+    env = _stand_in_layout(tmp_path)
+    (tmp_path / "experiments" / "device_fake.sh").write_text(
+        '. "$(dirname "$0")/device_env.sh"\n'
+        'echo "$* $XLA_PYTHON_CLIENT_MEM_FRACTION" > "$out/args.txt"\n'
+        '[ "$3" = one ] || exit 3\n')
+    out = tmp_path / "out"
+    out.mkdir()
+    p = subprocess.run(["bash", "experiments/device_parallel.sh", "90", "fake train one",
+                        "fake train two x"], cwd=tmp_path, env=dict(env, OUT=str(out)),
+                       capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    assert sorted(f.name for f in out.iterdir()) == [
+        "card.txt", "fake_train_one.tar.gz", "fake_train_two_x.tar.gz", "parallel_log.txt"]
+    for name, args in (("fake_train_one", "90 train one 0.45"),
+                       ("fake_train_two_x", "90 train two x 0.45")):
+        with tarfile.open(out / f"{name}.tar.gz") as tar:
+            members = {m.name.lstrip("./") for m in tar.getmembers() if m.isfile()}
+            assert members == {"args.txt", "card.txt", "runner_stdout.txt"}
+            assert tar.extractfile("./args.txt").read().decode().strip() == args
+    log = (out / "parallel_log.txt").read_text().splitlines()
+    ends = sorted(line.split()[1] + " " + line.split()[-1] for line in log
+                  if line.startswith("end "))
+    assert ends == ["fake_train_one 0", "fake_train_two_x 3"]
+
+
+def test_device_parallel_refuses_a_bad_job_list_in_one_line(tmp_path):
+    env = _stand_in_layout(tmp_path)
+    out = tmp_path / "out"
+    out.mkdir()
+    for args, msg in (
+            (["90"], "usage: device_parallel.sh BUDGET_S \"RUNNER MODE [ARG ...]\" [...]"),
+            (["x", "suite a"], "usage: device_parallel.sh BUDGET_S \"RUNNER MODE [ARG ...]\" [...]"),
+            (["90", "nope train"], "unknown runner 'nope' in job 'nope train' "
+                                   "(behaviour|antmaze|suite)"),
+            (["90", "parallel a"], "unknown runner 'parallel' in job 'parallel a' "
+                                   "(behaviour|antmaze|suite)"),
+            (["90"] + [f"env {i}" for i in range(8)], "at most 7 jobs (8 given): the tool "
+                                                      "returns 8 files")):
+        p = subprocess.run(["bash", "experiments/device_parallel.sh", *args], cwd=tmp_path,
+                           env=dict(env, OUT=str(out)), capture_output=True, text=True)
+        assert (p.returncode, p.stderr.strip()) == (2, msg), args
+    assert list(out.iterdir()) == []                  # nothing written
