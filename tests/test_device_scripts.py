@@ -122,3 +122,38 @@ def test_device_parallel_refuses_a_bad_job_list_in_one_line(tmp_path):
                            env=dict(env, OUT=str(out)), capture_output=True, text=True)
         assert (p.returncode, p.stderr.strip()) == (2, msg), args
     assert list(out.iterdir()) == []                  # nothing written
+
+
+def test_slim_wheels_drops_the_gui_parts_and_their_record_lines(tmp_path):
+    """A constructed wheel: the dropped members and their RECORD lines go, every other member
+    keeps its bytes; a second pass leaves the file byte for byte; a wheel with nothing to drop
+    is not rewritten."""
+    import zipfile
+    from experiments import slim_wheels
+    keep = {"mujoco/__init__.py": b"x = 1\n", "mujoco/libmujoco.so.3": b"\x7fELF" * 100,
+            "mujoco/mjx/_src/io.py": b"y = 2\n"}
+    drop = {"mujoco/experimental/studio/ux.so": b"z" * 1000,
+            "mujoco/_simulate.cpython-312.so": b"s" * 500,
+            "mujoco/_render_filament.cpython-312.so": b"f" * 500,
+            "mujoco/mjx/test_data/humanoid.xml": b"<mujoco/>"}
+    record = "".join(f"{n},sha256=x,{len(b)}\n" for n, b in {**keep, **drop}.items())
+    record += "mujoco-3.17.0.dist-info/RECORD,,\n"
+    wheel = tmp_path / "mujoco-3.17.0-cp312-cp312-linux_x86_64.whl"
+    with zipfile.ZipFile(wheel, "w") as z:
+        for n, b in {**keep, **drop}.items():
+            z.writestr(n, b)
+        z.writestr("mujoco-3.17.0.dist-info/RECORD", record)
+    other = tmp_path / "brax-0.14.2-py3-none-any.whl"
+    with zipfile.ZipFile(other, "w") as z:
+        z.writestr("brax/__init__.py", b"")
+    other_bytes = other.read_bytes()
+    assert slim_wheels.main([str(tmp_path)]) == 0
+    with zipfile.ZipFile(wheel) as z:
+        assert sorted(z.namelist()) == sorted([*keep, "mujoco-3.17.0.dist-info/RECORD"])
+        assert all(z.read(n) == b for n, b in keep.items())
+        lines = z.read("mujoco-3.17.0.dist-info/RECORD").decode().splitlines()
+    assert [l.split(",")[0] for l in lines] == [*keep, "mujoco-3.17.0.dist-info/RECORD"]
+    once = wheel.read_bytes()
+    assert slim_wheels.main([str(tmp_path)]) == 0
+    assert wheel.read_bytes() == once and other.read_bytes() == other_bytes
+    assert slim_wheels.main([str(tmp_path / "missing")]) == 2
