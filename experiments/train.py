@@ -193,8 +193,9 @@ def _load_data(args, spec) -> LoadedData:
                         f"{ds.action_dim}; {args.task} needs {obs_dim}, {action_dim}")
     try:
         ret = episode_returns(np.asarray(ds.rewards), ends)
-        if spec.backend == "antmaze":   # episodes that reach the goal, x 100
-            behaviour = float(100.0 * np.mean(ret > 0))
+        if spec.backend == "antmaze":
+            from qgdp_jax.data import antmaze_data
+            behaviour = antmaze_data.behaviour_success(ret)
         else:
             behaviour = float(spec.normalized_score(ret.mean(), "d4rl"))
     except (envs.EnvError, ValueError):

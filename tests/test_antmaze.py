@@ -188,6 +188,9 @@ def test_relabel_and_stats_constructed():
     st = antmaze_data.stats("antmaze-umaze", out)
     assert (st["episodes"], st["goal_episodes"], st["max_length"]) == (3, 2, 3)
     assert st["transitions"] == 7 and st["terminals"] == 3 and st["mean_return"] == 1.0
+    assert st["behaviour_success"] == pytest.approx(200.0 / 3)     # 2 of 3 episodes
+    # the same definition for a D4RL file's episode returns (experiments.train)
+    assert antmaze_data.behaviour_success([0.0, 2.0, 0.0, 1.0]) == 50.0
     assert antmaze_data._chunk_len(1001) == 91
 
 

@@ -242,6 +242,12 @@ def from_arrays(task: str, raw: dict) -> tuple[Dataset, np.ndarray]:
     return make_dataset(**arrays, obs_dim=antmaze.OBS_DIM, action_dim=antmaze.ACTION_DIM), ends
 
 
+def behaviour_success(returns) -> float:
+    """100 x the share of episodes that reach the evaluation goal (a positive return: the
+    sparse reward is 1 at the goal and 0 elsewhere), on the scale of AntMaze's score."""
+    return float(100.0 * np.mean(np.asarray(returns) > 0))
+
+
 def stats(task: str, raw: dict, *_args) -> dict:
     """Transitions, episodes (timeout-delimited), rows at the goal, and how many episodes ever
     reach the evaluation goal (``goal_episodes``; x 100 / episodes = ``behaviour_success``)."""
@@ -260,4 +266,4 @@ def stats(task: str, raw: dict, *_args) -> dict:
                 mean_length=float(lengths.mean()), max_length=int(lengths.max()),
                 complete_episodes=int((lengths >= lengths.max()).sum()),
                 goal_episodes=int(hit.sum()),
-                behaviour_success=float(100.0 * hit.mean()), normalized_score=None)
+                behaviour_success=behaviour_success(ret), normalized_score=None)
