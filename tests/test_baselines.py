@@ -105,6 +105,53 @@ def test_idql_select_best_uses_the_first_n_candidates():
     np.testing.assert_array_equal(knob_mask(4, 2.0), [True, True, False, False])
 
 
+def test_ln_resnet_score_net_has_the_published_shape_and_dropout_only_in_training():
+    """Parameter count by hand (A 2, S 3, hidden 8, 2 blocks, Fourier 6, cond 4); the label
+    inputs are ignored; eval mode is deterministic, training mode drops units per key."""
+    from qgdp_jax.networks import LNResNetEps
+    net = LNResNetEps(2, hidden_dim=8, num_blocks=2, time_dim=6, cond_dim=4, dropout_rate=0.5)
+    a, t, s = jnp.ones((5, 2)), jnp.arange(5) % 3, jnp.ones((5, 3))
+    y, null = jnp.zeros((5,)), jnp.ones((5,), bool)
+    params = net.init(jax.random.key(0), a, t, y, null, s)["params"]
+    h, c, d = 8, 4, 6
+    want = (d // 2 + (d * 2 * c + 2 * c) + (2 * c * c + c) + ((2 + 3 + c) * h + h)
+            + 2 * (2 * h + (h * 4 * h + 4 * h) + (4 * h * h + h)) + (h * 2 + 2))
+    assert sum(x.size for x in jax.tree.leaves(params)) == want
+    f = lambda *args, **kw: net.apply({"params": params}, *args, **kw)
+    out = f(a, t, y, null, s)
+    assert out.shape == (5, 2)
+    np.testing.assert_array_equal(out, f(a, t, jnp.full((5,), 0.7), ~null, s))
+    k1, k2 = jax.random.key(1), jax.random.key(2)
+    d1 = f(a, t, y, null, s, training=True, rngs={"dropout": k1})
+    np.testing.assert_array_equal(d1, f(a, t, y, null, s, training=True, rngs={"dropout": k1}))
+    assert not np.allclose(d1, f(a, t, y, null, s, training=True, rngs={"dropout": k2}))
+    assert not np.allclose(d1, out)
+
+
+def test_idql_pub_keeps_an_ema_of_the_score_net_and_samples_from_it():
+    """Two steps at actor_ema 0.5: ema = 0.5 p2 + 0.25 p1 + 0.25 p0, leaf by leaf; the
+    policy's eps params are the EMA; plain idql's are the live params."""
+    data = bandit(n=256)
+    cfg = agents.make_config("idql_pub", profile="tiny", actor_ema=0.5)
+    assert (cfg.score_net, cfg.batch_size) == ("ln_resnet", 64)
+    assert agents.make_config("idql_pub").batch_size == 512
+    assert agents.make_config("idql_pub", profile="paper").num_steps == 3_000_000
+    agent = agents.make_baseline(cfg, 1, 2)
+    st0 = agent.init(jax.random.key(0))
+    batch = sample_batch(jax.random.key(1), data, 64)
+    st1, _ = agent.train_step(st0, batch, jax.random.key(2))
+    st2, _ = agent.train_step(st1, batch, jax.random.key(3))
+    want = jax.tree.map(lambda p0, p1, p2: 0.5 * p2 + 0.25 * p1 + 0.25 * p0,
+                        st0.eps.params, st1.eps.params, st2.eps.params)
+    for w, g in zip(jax.tree.leaves(want), jax.tree.leaves(st2.eps_ema)):
+        np.testing.assert_allclose(g, w, rtol=1e-6, atol=1e-7)
+    assert not np.allclose(jax.tree.leaves(st2.eps_ema)[0], jax.tree.leaves(st2.eps.params)[0])
+    assert agent.policy_params(st2)["eps"] is st2.eps_ema
+    plain = agents.make_baseline(agents.make_config("idql", profile="tiny"), 1, 2)
+    ps = plain.init(jax.random.key(0))
+    assert plain.policy_params(ps)["eps"] is ps.eps.params
+
+
 # ----------------------------------------------------------------------------- configs
 
 def test_configs_validate_in_one_line_and_round_trip():
@@ -115,6 +162,11 @@ def test_configs_validate_in_one_line_and_round_trip():
         agents.make_config("iql", batch_size=0)
     with pytest.raises(ConfigError, match="expectile"):
         agents.make_config("idql", expectile=1.0)
+    for bad, msg in ((dict(score_net="unet"), "score_net must be one of mlp, ln_resnet"),
+                     (dict(dropout_rate=1.0), "dropout_rate must be in"),
+                     (dict(time_dim=7), "time_dim must be an even integer")):
+        with pytest.raises(ConfigError, match=msg):
+            agents.make_config("idql_pub", **bad)
     with pytest.raises(ConfigError, match="unknown dql config keys"):
         agents.make_config("dql", nonsense=1)
     with pytest.raises(ConfigError, match="unknown algorithm"):
@@ -162,6 +214,8 @@ LEARN = {
     "td3bc": dict(num_steps=400),
     "dql": dict(num_steps=300, num_candidates=16),
     "idql": dict(num_steps=300, critic_hidden_dim=64, max_candidates=16),
+    "idql_pub": dict(num_steps=300, critic_hidden_dim=64, max_candidates=16, num_blocks=2,
+                     cond_dim=32, time_dim=16, actor_ema=0.05),
 }
 
 
@@ -176,7 +230,7 @@ def test_each_method_learns_the_best_action(algo):
     state, metrics = jax.jit(agents.make_train(agent))(jax.random.key(0), data)
     assert all(np.all(np.isfinite(v)) for v in jax.tree.leaves(metrics))
     s = jnp.asarray(np.linspace(-1, 1, 32, dtype=np.float32)[:, None])
-    knob = {"dql": 1e-3, "idql": 16.0}.get(algo, 0.0)  # DQL: ~argmax; IDQL: all candidates
+    knob = {"dql": 1e-3, "idql": 16.0, "idql_pub": 16.0}.get(algo, 0.0)  # DQL ~argmax; IDQL all
     acts = np.asarray(agent.sample(agent.policy_params(state), s, knob, 0.0, jax.random.key(1)))
     dist = np.linalg.norm(acts - A_STAR, axis=-1).mean()
     # cloning uniform actions gives their mean (0, 0), 0.71 from a*; TD3+BC's BC term keeps it

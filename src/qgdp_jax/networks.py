@@ -158,6 +158,38 @@ class _EmbedMLP(nn.Module):
         return nn.Dense(self.embed_dim)(act(nn.Dense(2 * self.embed_dim)(x)))
 
 
+class LNResNetEps(nn.Module):
+    """IDQL's published noise predictor (Hansen-Estruch et al. 2023, ``ln_resnet``), with
+    EpsNet's call signature (the label and null flag are ignored: it is unconditional).
+
+    The step t (B,) goes through learnable Fourier features (``time_dim``; weights N(0, 0.2))
+    and a Dense(2c)-Mish-Dense(c) MLP (c = ``cond_dim``); [a_t, s, that] (B, A + S + c) is
+    lifted to ``hidden_dim`` and passed through ``num_blocks`` residual blocks x + Dense(h)(
+    Mish(Dense(4h)(LayerNorm(Dropout(x))))), then Mish and Dense(A). (B, A). Dropout is active
+    only with ``training=True`` (a ``dropout`` rng is then needed)."""
+
+    action_dim: int
+    hidden_dim: int = 256
+    num_blocks: int = 3
+    time_dim: int = 64
+    cond_dim: int = 128
+    dropout_rate: float = 0.1
+
+    @nn.compact
+    def __call__(self, a_t, t, label, is_null, s, training: bool = False):
+        del label, is_null
+        w = self.param("time_fourier", nn.initializers.normal(0.2), (self.time_dim // 2, 1))
+        f = 2.0 * jnp.pi * t.astype(jnp.float32)[:, None] @ w.T
+        cond = jnp.concatenate([jnp.cos(f), jnp.sin(f)], axis=-1)
+        cond = nn.Dense(self.cond_dim)(mish(nn.Dense(2 * self.cond_dim)(cond)))
+        x = nn.Dense(self.hidden_dim)(jnp.concatenate([a_t, s, cond], axis=-1))
+        for _ in range(self.num_blocks):
+            h = nn.Dropout(self.dropout_rate)(x, deterministic=not training)
+            h = nn.Dense(4 * self.hidden_dim)(nn.LayerNorm()(h))
+            x = x + nn.Dense(self.hidden_dim)(mish(h))
+        return nn.Dense(self.action_dim)(mish(x))
+
+
 def init_ensemble(module: nn.Module, key: jax.Array, size: int, *example: jax.Array):
     """Initialise ``size`` independent copies of ``module``; params gain a leading axis."""
     return jax.vmap(lambda k: module.init(k, *example)["params"])(jax.random.split(key, size))

@@ -6,7 +6,8 @@
     train = agents.make_train(agent)                          # or training.train_baseline_seeds
     state, metrics = jax.jit(jax.vmap(train, in_axes=(0, None)))(keys, dataset)
 
-Trained here: bc, iql, td3bc, dql, idql (each a module with its config, losses and agent).
+Trained here: bc, iql, td3bc, dql, idql (each a module with its config, losses and agent) and
+idql_pub (IDQL with its published score network, ``agents.idql``).
 From a qGDP run's parts (``agents.shared``): diffusion_bc, idql_qgdp (no training), iql_awr.
 Settings, sources and how to run them: docs/baselines.md.
 """
@@ -18,11 +19,13 @@ from qgdp_jax.agents.common import Baseline, BaselineConfig, make_train
 from qgdp_jax.config import ConfigError
 
 CONFIGS = {"bc": bc.BCConfig, "iql": iql.IQLConfig, "td3bc": td3bc.TD3BCConfig,
-           "dql": dql.DQLConfig, "idql": idql.IDQLConfig, "iql_awr": shared.IQLAWRConfig}
+           "dql": dql.DQLConfig, "idql": idql.IDQLConfig, "idql_pub": idql.IDQLPublishedConfig,
+           "iql_awr": shared.IQLAWRConfig}
 _MAKERS = {"bc": bc.make_agent, "iql": iql.make_agent, "td3bc": td3bc.make_agent,
-           "dql": dql.make_agent, "idql": idql.make_agent, "iql_awr": shared.make_iql_awr}
+           "dql": dql.make_agent, "idql": idql.make_agent, "idql_pub": idql.make_agent,
+           "iql_awr": shared.make_iql_awr}
 # trained on their own by ``experiments.train --algo``; iql_awr needs a qGDP critic
-BASELINES = ("bc", "iql", "td3bc", "dql", "idql")
+BASELINES = ("bc", "iql", "td3bc", "dql", "idql", "idql_pub")
 ALGOS = ("qgdp",) + BASELINES
 SHARED = shared.SHARED
 
@@ -38,13 +41,16 @@ PROFILES = {
     "paper": {"bc": dict(num_steps=1_000_000), "iql": dict(num_steps=1_000_000),
               "td3bc": dict(num_steps=1_000_000),
               "dql": dict(num_steps=200_000, batch_size=2560),
-              "idql": dict(num_steps=1_000_000), "iql_awr": dict(num_steps=1_000_000)},
+              "idql": dict(num_steps=1_000_000), "idql_pub": dict(num_steps=3_000_000),
+              "iql_awr": dict(num_steps=1_000_000)},
     "cpu": {a: dict(num_steps=6000, steps_per_dispatch=500) for a in CONFIGS},
     "tiny": {a: dict(num_steps=40, steps_per_dispatch=10, batch_size=64) for a in CONFIGS},
 }
 _TINY_NETS = {"bc": dict(hidden_dim=32), "iql": dict(hidden_dim=32), "td3bc": dict(hidden_dim=32),
               "dql": dict(hidden_dim=32, num_candidates=8),
               "idql": dict(hidden_dim=32, critic_hidden_dim=32, max_candidates=16),
+              "idql_pub": dict(hidden_dim=32, critic_hidden_dim=32, max_candidates=16,
+                               cond_dim=16, time_dim=8),
               "iql_awr": dict(hidden_dim=32)}
 for _a, _o in _TINY_NETS.items():
     PROFILES["tiny"][_a].update(_o)
@@ -59,7 +65,7 @@ def task_defaults(algo: str, task: str | None) -> dict:
     if task.startswith("antmaze"):
         if algo in ("iql", "iql_awr"):
             out.update(expectile=0.9, beta=10.0)
-        if algo == "idql":
+        if algo in ("idql", "idql_pub"):
             out.update(expectile=0.9)
     if algo == "dql" and task in DQL_GRAD_NORM:
         out.update(max_grad_norm=DQL_GRAD_NORM[task])

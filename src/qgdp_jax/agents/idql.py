@@ -2,10 +2,13 @@
 policy; at test time N candidates from the diffusion, the one with the largest
 min(Q_1, Q_2) is played. N is the test-time knob (16, 64, 256; 64 the published default).
 
-This form uses the project's parts: IQL's critic (``agents.iql``, 2 x 256 ReLU, expectile 0.7)
+``idql`` uses the project's parts: IQL's critic (``agents.iql``, 2 x 256 ReLU, expectile 0.7)
 and qGDP's eps-net (3 x 256 Mish) with every label null, T = 5, VP schedule, qGDP's sampler.
-The published score network (LN-ResNet, 3 blocks of Dense 1024) is not built here. The
-training-free form on a qGDP checkpoint is ``agents.shared`` (same ``select_best``).
+``idql_pub`` is the published form (the authors' offline launcher): the same critic, the
+LN-ResNet score network (``networks.LNResNetEps``: 3 residual blocks of Dense 1024, LayerNorm,
+dropout 0.1), an EMA of the score network (rate 0.001) that the candidates are sampled from,
+batch 512, 3M steps in the paper profile. The training-free form on a qGDP checkpoint is
+``agents.shared`` (same ``select_best``).
 """
 
 from __future__ import annotations
@@ -15,16 +18,19 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import optax
 from flax import struct
 
 from qgdp_jax import diffusion, sampler
 from qgdp_jax.agents import iql
+from qgdp_jax.config import ConfigError
 from qgdp_jax.agents.common import (Baseline, BaselineConfig, TrainState, adam, apply_gradients,
                                     check_chain, in_range, knob_mask, make_scan, new_train_state,
                                     positive, positive_int, relu_mlp)
-from qgdp_jax.networks import EpsNet, apply_ensemble, critic_input, init_ensemble
+from qgdp_jax.networks import EpsNet, LNResNetEps, apply_ensemble, critic_input, init_ensemble
 
 IDQL_N = (16, 64, 256)
+SCORE_NETS = ("mlp", "ln_resnet")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,6 +53,14 @@ class IDQLConfig(BaselineConfig):
     max_candidates: int = 256   # candidates drawn per state; a knob N uses the first N
     clip_denoised: bool = True
     sample_variance: str = "beta"
+    # score network: "mlp" (qGDP's eps-net: hidden_dim, num_layers, embed_dim) or "ln_resnet"
+    # (the published one: hidden_dim, num_blocks, time_dim, cond_dim, dropout_rate)
+    score_net: str = "mlp"
+    num_blocks: int = 3
+    time_dim: int = 64
+    cond_dim: int = 128
+    dropout_rate: float = 0.1
+    actor_ema: float = 0.0      # > 0: candidates come from an EMA of the score network
 
     def validate(self) -> None:
         super().validate()
@@ -54,14 +68,33 @@ class IDQLConfig(BaselineConfig):
         in_range("target_ema", self.target_ema, 0.0, 1.0, closed=True)
         in_range("expectile", self.expectile, 0.0, 1.0)
         for name in ("critic_hidden_dim", "critic_layers", "hidden_dim", "num_layers",
-                     "embed_dim", "diffusion_steps", "max_candidates"):
+                     "embed_dim", "diffusion_steps", "max_candidates", "num_blocks", "cond_dim"):
             positive_int(name, getattr(self, name))
+        if self.score_net not in SCORE_NETS:
+            raise ConfigError(f"score_net must be one of {', '.join(SCORE_NETS)}, "
+                              f"got {self.score_net!r}")
+        if self.time_dim < 2 or self.time_dim % 2:
+            raise ConfigError(f"time_dim must be an even integer >= 2, got {self.time_dim!r}")
+        if not 0.0 <= self.dropout_rate < 1.0:
+            raise ConfigError(f"dropout_rate must be in [0, 1), got {self.dropout_rate!r}")
+        in_range("actor_ema", self.actor_ema, 0.0, 1.0, closed=True)
         check_chain(self)
+
+
+@dataclasses.dataclass(frozen=True)
+class IDQLPublishedConfig(IDQLConfig):
+    """IDQL with the score network and settings of the authors' offline launcher."""
+    algo = "idql_pub"
+
+    score_net: str = "ln_resnet"
+    actor_ema: float = 0.001
+    batch_size: int = 512
 
 
 @struct.dataclass
 class IDQLState:
     eps: TrainState
+    eps_ema: object         # EMA of eps.params at rate actor_ema (equal to the init if 0)
     q: TrainState
     target_q: object
     value: TrainState
@@ -89,7 +122,12 @@ def make_agent(cfg: IDQLConfig, obs_dim: int, action_dim: int) -> Baseline:
 
 @functools.lru_cache(maxsize=8)
 def _make_agent(cfg: IDQLConfig, obs_dim: int, action_dim: int) -> Baseline:
-    eps_net = EpsNet(action_dim, cfg.hidden_dim, cfg.num_layers, cfg.embed_dim)
+    if cfg.score_net == "ln_resnet":
+        eps_net = LNResNetEps(action_dim, cfg.hidden_dim, cfg.num_blocks, cfg.time_dim,
+                              cfg.cond_dim, cfg.dropout_rate)
+    else:
+        eps_net = EpsNet(action_dim, cfg.hidden_dim, cfg.num_layers, cfg.embed_dim)
+    dropout = cfg.score_net == "ln_resnet" and cfg.dropout_rate > 0
     qnet = relu_mlp(1, cfg.critic_hidden_dim, cfg.critic_layers)
     vnet = relu_mlp(1, cfg.critic_hidden_dim, cfg.critic_layers)
     sched = diffusion.make_schedule(cfg.diffusion_steps, cfg.beta_min, cfg.beta_max)
@@ -104,9 +142,15 @@ def _make_agent(cfg: IDQLConfig, obs_dim: int, action_dim: int) -> Baseline:
         return eps_net.apply({"params": params}, *args)
 
     def bc_loss(params, key, a, s):
-        """The unweighted eps-loss mean ||eps - eps_theta(a_t, t | s)||^2, labels null."""
-        return diffusion.cfg_loss(functools.partial(eps, params), sched, key, a, s,
-                                  jnp.zeros((a.shape[0],)), 1.0)
+        """The unweighted eps-loss mean ||eps - eps_theta(a_t, t | s)||^2, labels null (the
+        published code sums over action dims: A times this, which Adam's step does not see)."""
+        if dropout:    # the score net in training mode, its own dropout key
+            key, k_drop = jax.random.split(key)
+            fn = lambda *args: eps_net.apply({"params": params}, *args, training=True,
+                                             rngs={"dropout": k_drop})
+        else:
+            fn = functools.partial(eps, params)
+        return diffusion.cfg_loss(fn, sched, key, a, s, jnp.zeros((a.shape[0],)), 1.0)
 
     def init(key, dataset=None):
         del dataset
@@ -115,17 +159,22 @@ def _make_agent(cfg: IDQLConfig, obs_dim: int, action_dim: int) -> Baseline:
         ep = eps_net.init(k_e, a, jnp.zeros((1,), jnp.int32), jnp.zeros((1,)),
                           jnp.ones((1,), bool), s)["params"]
         qp = init_ensemble(qnet, k_q, iql.NUM_Q, critic_input(s, a))
-        return IDQLState(new_train_state(eps_tx, ep), new_train_state(q_tx, qp), qp,
+        return IDQLState(new_train_state(eps_tx, ep), ep, new_train_state(q_tx, qp), qp,
                          new_train_state(v_tx, vnet.init(k_v, s)["params"]))
 
     def train_step(state: IDQLState, batch, key):
         g, m_e = jax.grad(bc_loss, has_aux=True)(state.eps.params, key, batch.actions,
                                                  batch.observations)
         q_ts, target, v_ts, m_c = critic_update(state.q, state.target_q, state.value, batch)
-        return IDQLState(apply_gradients(eps_tx, state.eps, g), q_ts, target, v_ts), {**m_e, **m_c}
+        eps_ts = apply_gradients(eps_tx, state.eps, g)
+        eps_ema = state.eps_ema
+        if cfg.actor_ema > 0:
+            eps_ema = optax.incremental_update(eps_ts.params, eps_ema, cfg.actor_ema)
+        return IDQLState(eps_ts, eps_ema, q_ts, target, v_ts), {**m_e, **m_c}
 
     def policy_params(state: IDQLState):
-        return {"eps": state.eps.params, "target_q": state.target_q}
+        eps_params = state.eps_ema if cfg.actor_ema > 0 else state.eps.params
+        return {"eps": eps_params, "target_q": state.target_q}
 
     def sample(params, states, n=64.0, lam=None, key=None):
         """max_candidates actions per state, the best of the first n by min_i Q_target_i."""

@@ -411,7 +411,8 @@ def method_rows(root: str) -> list[dict]:
 
 # The paper's Table 1 columns of the methods run here (per task, D4RL); IQL, TD3+BC and BC it
 # reports only as totals (Table 2).
-PAPER_METHOD_COLUMNS = {"qgdp-q": "qGDP-Q", "qgdp-geq": "qGDP-GeQ", "dql": "DQL", "idql": "IDQL"}
+PAPER_METHOD_COLUMNS = {"qgdp-q": "qGDP-Q", "qgdp-geq": "qGDP-GeQ", "dql": "DQL", "idql": "IDQL",
+                        "idql_pub": "IDQL"}
 
 
 def method_groups(rows: list[dict]) -> dict:
