@@ -114,7 +114,7 @@ def test_ln_resnet_score_net_has_the_published_shape_and_dropout_only_in_trainin
     y, null = jnp.zeros((5,)), jnp.ones((5,), bool)
     params = net.init(jax.random.key(0), a, t, y, null, s)["params"]
     h, c, d = 8, 4, 6
-    want = (d // 2 + (d * 2 * c + 2 * c) + (2 * c * c + c) + ((2 + 3 + c) * h + h)
+    want = (d // 2 + (d * c + c) + (c * c + c) + ((2 + 3 + c) * h + h)
             + 2 * (2 * h + (h * 4 * h + 4 * h) + (4 * h * h + h)) + (h * 2 + 2))
     assert sum(x.size for x in jax.tree.leaves(params)) == want
     f = lambda *args, **kw: net.apply({"params": params}, *args, **kw)

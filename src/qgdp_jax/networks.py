@@ -163,7 +163,7 @@ class LNResNetEps(nn.Module):
     EpsNet's call signature (the label and null flag are ignored: it is unconditional).
 
     The step t (B,) goes through learnable Fourier features (``time_dim``; weights N(0, 0.2))
-    and a Dense(2c)-Mish-Dense(c) MLP (c = ``cond_dim``); [a_t, s, that] (B, A + S + c) is
+    and a Dense(c)-Mish-Dense(c) MLP (c = ``cond_dim``); [a_t, s, that] (B, A + S + c) is
     lifted to ``hidden_dim`` and passed through ``num_blocks`` residual blocks x + Dense(h)(
     Mish(Dense(4h)(LayerNorm(Dropout(x))))), then Mish and Dense(A). (B, A). Dropout is active
     only with ``training=True`` (a ``dropout`` rng is then needed)."""
@@ -181,7 +181,7 @@ class LNResNetEps(nn.Module):
         w = self.param("time_fourier", nn.initializers.normal(0.2), (self.time_dim // 2, 1))
         f = 2.0 * jnp.pi * t.astype(jnp.float32)[:, None] @ w.T
         cond = jnp.concatenate([jnp.cos(f), jnp.sin(f)], axis=-1)
-        cond = nn.Dense(self.cond_dim)(mish(nn.Dense(2 * self.cond_dim)(cond)))
+        cond = nn.Dense(self.cond_dim)(mish(nn.Dense(self.cond_dim)(cond)))
         x = nn.Dense(self.hidden_dim)(jnp.concatenate([a_t, s, cond], axis=-1))
         for _ in range(self.num_blocks):
             h = nn.Dropout(self.dropout_rate)(x, deterministic=not training)
