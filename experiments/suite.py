@@ -221,7 +221,7 @@ def main(argv=None) -> int:
                    "AntMaze tasks) or a comma list")
     r.add_argument("--variants", default="q,geq")
     r.add_argument("--algos", default="qgdp",
-                   help="qgdp (its --variants) and/or baselines: bc, iql, td3bc, dql, idql")
+                   help="qgdp (its --variants) and/or baselines: bc, iql, td3bc, dql, idql, idql_pub")
     r.add_argument("--shared", default=None, metavar="NAMES",
                    help="qGDP runs also score diffusion_bc,idql_qgdp,iql_awr from their parts")
     r.add_argument("--seeds", type=int, default=None, help="seeds vmapped in one run (3)")

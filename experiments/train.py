@@ -33,7 +33,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--task", default="hopper-medium-replay", help="D4RL-style task name")
     p.add_argument("--variant", default="q", help="q (qGDP-Q, eq. 12) or geq (qGDP-GeQ, eq. 13)")
     p.add_argument("--algo", default="qgdp",
-                   help="qgdp, or a baseline: bc, iql, td3bc, dql, idql (docs/baselines.md)")
+                   help="qgdp, or a baseline: bc, iql, td3bc, dql, idql, idql_pub (docs/baselines.md)")
     p.add_argument("--shared", default=None, metavar="NAMES",
                    help="qGDP only: also score diffusion_bc, idql_qgdp, iql_awr (comma list) "
                         "from this run's parts")
