@@ -7,14 +7,14 @@ import subprocess
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPTS = ("device_env.sh", "device_suite.sh", "device_behaviour.sh", "device_antmaze.sh",
-           "device_parallel.sh")
+           "device_parallel.sh", "device_carry.sh")
 
 
 def test_every_runner_parses_and_sources_the_shared_preamble():
     for name in SCRIPTS:
         path = os.path.join(ROOT, "experiments", name)
         assert subprocess.run(["bash", "-n", path]).returncode == 0, name
-        if name != "device_env.sh":
+        if name not in ("device_env.sh", "device_carry.sh"):   # the latter runs here
             assert '. "$(dirname "$0")/device_env.sh"' in open(path).read(), name
 
 
@@ -157,3 +157,30 @@ def test_slim_wheels_drops_the_gui_parts_and_their_record_lines(tmp_path):
     assert slim_wheels.main([str(tmp_path)]) == 0
     assert wheel.read_bytes() == once and other.read_bytes() == other_bytes
     assert slim_wheels.main([str(tmp_path / "missing")]) == 2
+
+
+def test_device_carry_takes_each_jobs_resume_state_and_nothing_else(tmp_path):
+    """From two job tars: the run tarball and the expert's state land in .device_carry/, the
+    logs do not; a folder without job tars is exit 2."""
+    import tarfile
+    calls = tmp_path / "files"
+    calls.mkdir()
+    for name, members in (("behaviour_train_hopper", ("hopper_run.tar.gz", "hopper_log.txt")),
+                          ("antmaze_expert", ("ant_expert_state.npz", "ant_expert.npz",
+                                              "expert_log.txt"))):
+        folder = tmp_path / name
+        folder.mkdir()
+        for m in members:
+            (folder / m).write_text(m)
+        with tarfile.open(calls / f"{name}.tar.gz", "w:gz") as tar:
+            tar.add(folder, arcname=".")
+    script = os.path.join(ROOT, "experiments", "device_carry.sh")
+    p = subprocess.run(["bash", script, str(calls)], cwd=tmp_path, capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    carry = tmp_path / ".device_carry"
+    assert sorted(f.name for f in carry.iterdir()) == ["ant_expert_state.npz", "hopper_run.tar.gz"]
+    assert (carry / "hopper_run.tar.gz").read_text() == "hopper_run.tar.gz"
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    p = subprocess.run(["bash", script, str(empty)], cwd=tmp_path, capture_output=True, text=True)
+    assert p.returncode == 2 and p.stderr.strip() == f"no job tar (NAME.tar.gz) in {empty}"
