@@ -13,7 +13,8 @@
 # included). On a fresh machine the run is restored from .device_carry/ENV_run.tar.gz (the
 # ENV_run.tar.gz an earlier call sent back: light checkpoint without the buffer, partial
 # artefacts; the buffer is refilled by the policy for --refill-steps before updates resume).
-# Returns in $OUT: ENV_run.tar.gz, ENV_log.txt, card.txt, and once the return has plateaued
+# Returns in $OUT: ENV_run.tar.gz (curve, snapshots so far, the newest light checkpoint),
+# ENV_log.txt, card.txt, and once the return has plateaued
 # ENV_policies.npz + ENV_curve.json (copy them to src/qgdp_jax/assets/behaviour_v2/).
 # Exit status of the trainer: 0 done, 3 cut (run the same command again).
 # build: `experiments.datasets info TASKS --recipe v2 --json-out $OUT/v2_info.json` (builds
@@ -46,7 +47,10 @@ case $mode in
       --min-steps 1000000 --max-steps 8000000 "${extra[@]}" >> "$out/${env}_log.txt" 2>&1
     rc=$?
     echo "[device_behaviour] $env exit $rc at $(date -u +%FT%TZ)" >> "$out/${env}_log.txt"
-    tar -czf "$out/${env}_run.tar.gz" -C "$run" "${env}_curve.json" "${env}_policies.npz" light 2>/dev/null
+    # the newest light checkpoint only (orbax keeps two): what a fresh machine resumes from
+    newest=$(ls "$run/light" 2>/dev/null | grep -E '^[0-9]+$' | sort -n | tail -1)
+    tar -czf "$out/${env}_run.tar.gz" -C "$run" "${env}_curve.json" "${env}_policies.npz" \
+      ${newest:+light/$newest} 2>/dev/null
     for f in "${env}_policies.npz" "${env}_curve.json"; do
       [ -f "$cache/behaviour_v2/out/$f" ] && cp "$cache/behaviour_v2/out/$f" "$out/"
     done

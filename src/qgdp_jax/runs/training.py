@@ -191,8 +191,6 @@ def train_seeds(cfg: QGDPConfig, dataset: Dataset, *, num_seeds: int, seed: int,
     The seed axis is sharded over ``jax.devices()`` when it divides evenly; the dataset is
     replicated.
     """
-    from tqdm.auto import tqdm
-
     fns = phase_fns(cfg, dataset.obs_dim, dataset.action_dim)
     n_dev = len(jax.devices())
     mesh = batch_mesh() if n_dev > 1 and num_seeds % n_dev == 0 else None
@@ -221,16 +219,49 @@ def train_seeds(cfg: QGDPConfig, dataset: Dataset, *, num_seeds: int, seed: int,
 
     meta_extra = dict(extra_meta or {}, seed=seed)
     counts = None
-    totals = {p: sum(n for ph, _, n in chunks if ph == p) for p in PHASES}
-    seconds = {p: 0.0 for p in PHASES}
-    steps_done = {p: 0 for p in PHASES}
-    bars = {}
 
     def save(n_done: int, st) -> None:
         ckpt.save(checkpoint_dir, n_done, st, cfg, obs_dim=dataset.obs_dim,
                   action_dim=dataset.action_dim, num_seeds=num_seeds,
                   extra=dict(meta_extra, phase=chunks[n_done - 1][0], chunk=n_done))
 
+    def dispatch(phase, c, n, st):
+        nonlocal counts
+        keys = chunk_keys(seed_keys, phase, c)
+        if phase == "critic":
+            return critic_fn(st, dataset, keys, n)
+        if counts is None:
+            counts = label_fn(st, dataset)  # frozen critic: labels computed once
+        return actor_fn(st, dataset, counts, keys, n)
+
+    state, seconds, steps_done = _drive(
+        chunks, start, state, dispatch, save, rows=rows, checkpoint_dir=checkpoint_dir,
+        metrics_path=metrics_path, checkpoint_every=checkpoint_every,
+        steps_per_dispatch=cfg.steps_per_dispatch, progress=progress, stop_after=stop_after,
+        label=lambda phase: f"{phase} phase", where=lambda phase: f"the {phase} phase")
+    seconds = {p: seconds.get(p, 0.0) for p in PHASES}
+    sps = {p: (steps_done.get(p, 0) / seconds[p] if seconds[p] > 0 else None) for p in PHASES}
+    return RunResult(state, rows, seconds, sps, done)
+
+
+def _drive(chunks, start: int, state, dispatch: Callable, save: Callable, *, rows: list,
+           checkpoint_dir: str, metrics_path: str, checkpoint_every: int,
+           steps_per_dispatch: int, progress: bool, stop_after: int | None,
+           label: Callable, where: Callable):
+    """The dispatch loop of ``train_seeds`` and ``train_baseline_seeds``: runs ``chunks[start:]``
+    ((phase, chunk, steps) each) through ``dispatch(phase, chunk, steps, state) -> (state,
+    metrics)``, records a metrics row per dispatch (its wall time, per-seed values), stops on a
+    non-finite metric, calls ``save(dispatches_done, state)`` every ``checkpoint_every``
+    dispatches and at the end of each phase, one progress bar per phase (``label(phase)``).
+    On Ctrl-C it saves the newest recorded state first. Returns (state, seconds per phase,
+    steps per phase)."""
+    from tqdm.auto import tqdm
+
+    totals, seconds, steps_done = {}, {}, {}
+    for ph, _, n in chunks:
+        totals[ph] = totals.get(ph, 0) + n
+        seconds[ph], steps_done[ph] = 0.0, 0
+    bars = {}
     # the newest state whose metrics are recorded, and its dispatch count: what Ctrl-C saves
     recorded, recorded_g = state, start
     t_mark = time.perf_counter()  # when the previous dispatch was recorded (or the phase began)
@@ -248,12 +279,12 @@ def train_seeds(cfg: QGDPConfig, dataset: Dataset, *, num_seeds: int, seed: int,
         if bad:
             last = ckpt.latest_step(checkpoint_dir)
             raise TrainingError(
-                f"non-finite {', '.join(bad)} in the {phase} phase at dispatch {c} "
-                f"(step {c * cfg.steps_per_dispatch + n}); last good checkpoint: "
+                f"non-finite {', '.join(bad)} in {where(phase)} at dispatch {c} "
+                f"(step {c * steps_per_dispatch + n}); last good checkpoint: "
                 f"{'none' if last is None else os.path.join(checkpoint_dir, str(last))}")
         # seconds: this dispatch's wall time (with its compile, if first in the process), so
         # the rows of a run resumed across processes still sum to its whole training time
-        row = {"phase": phase, "chunk": g, "phase_step": c * cfg.steps_per_dispatch + n,
+        row = {"phase": phase, "chunk": g, "phase_step": c * steps_per_dispatch + n,
                "seconds": dt,
                **{k: short_floats(np.mean(v)) for k, v in m.items()},
                "per_seed": {k: short_floats(v) for k, v in m.items()}}
@@ -283,18 +314,12 @@ def train_seeds(cfg: QGDPConfig, dataset: Dataset, *, num_seeds: int, seed: int,
                 for b in bars.values():
                     b.close()
                 before = sum(m for ph, _, m in chunks[:g] if ph == phase)
-                bars[phase] = tqdm(total=totals[phase], initial=before, desc=f"{phase} phase",
+                bars[phase] = tqdm(total=totals[phase], initial=before, desc=label(phase),
                                    unit="step", unit_scale=True, disable=not progress,
                                    dynamic_ncols=True)
             if pending is None:
                 t_mark = time.perf_counter()
-            keys = chunk_keys(seed_keys, phase, c)
-            if phase == "critic":
-                state, m = critic_fn(state, dataset, keys, n)
-            else:
-                if counts is None:
-                    counts = label_fn(state, dataset)  # frozen critic: labels computed once
-                state, m = actor_fn(state, dataset, counts, keys, n)
+            state, m = dispatch(phase, c, n, state)
             if pending is not None:
                 finish(*pending)
             pending = (g, state, m)
@@ -305,10 +330,10 @@ def train_seeds(cfg: QGDPConfig, dataset: Dataset, *, num_seeds: int, seed: int,
         if recorded_g > start and ckpt.latest_step(checkpoint_dir) != recorded_g:
             save(recorded_g, recorded)
         raise
-    for b in bars.values():
-        b.close()
-    sps = {p: (steps_done[p] / seconds[p] if seconds[p] > 0 else None) for p in PHASES}
-    return RunResult(state, rows, seconds, sps, done)
+    finally:
+        for b in bars.values():
+            b.close()
+    return state, seconds, steps_done
 
 
 # ----------------------------------------------------------------------------- baselines
@@ -343,8 +368,6 @@ def train_baseline_seeds(cfg, dataset: Dataset, *, num_seeds: int, seed: int, ch
     "train"). Dispatch c of seed i is keyed by ``dispatch_key(key_i, 0, c)``, as
     ``agents.make_train``. ``prepare(state) -> state`` runs on a fresh (not a restored) state:
     IQL-AWR puts qGDP's trained critic in there."""
-    from tqdm.auto import tqdm
-
     from qgdp_jax.agents.common import TRAIN_PHASE
 
     init_fn, scan_fn = baseline_fns(cfg, dataset.obs_dim, dataset.action_dim)
@@ -367,64 +390,22 @@ def train_baseline_seeds(cfg, dataset: Dataset, *, num_seeds: int, seed: int, ch
     rows = _read_rows(metrics_path, start)
     _write_rows(metrics_path, rows)
     meta_extra = dict(extra_meta or {}, seed=seed)
-    seconds, steps_done = 0.0, 0
-    bar = tqdm(total=cfg.num_steps, initial=sum(n for _, _, n in chunks[:start]),
-               desc=f"{cfg.algo} training", unit="step", unit_scale=True, disable=not progress,
-               dynamic_ncols=True)
 
     def save(n_done: int, st) -> None:
         ckpt.save(checkpoint_dir, n_done, st, cfg, obs_dim=dataset.obs_dim,
                   action_dim=dataset.action_dim, num_seeds=num_seeds,
                   extra=dict(meta_extra, phase=BASELINE_PHASE, chunk=n_done))
 
-    recorded, recorded_g = state, start
-    t_mark = time.perf_counter()
+    def dispatch(phase, c, n, st):
+        keys = jax.vmap(lambda k: dispatch_key(k, TRAIN_PHASE, c))(seed_keys)
+        return scan_fn(st, dataset, keys, n)
 
-    def finish(g: int, st, m) -> None:
-        nonlocal recorded, recorded_g, t_mark, seconds, steps_done
-        _, c, n = chunks[g]
-        m = jax.device_get(m)
-        now = time.perf_counter()
-        dt, t_mark = now - t_mark, now
-        seconds += dt
-        steps_done += n
-        bad = [k for k, v in m.items() if not np.all(np.isfinite(v))]
-        if bad:
-            last = ckpt.latest_step(checkpoint_dir)
-            raise TrainingError(
-                f"non-finite {', '.join(bad)} in {cfg.algo} training at dispatch {c} (step "
-                f"{c * cfg.steps_per_dispatch + n}); last good checkpoint: "
-                f"{'none' if last is None else os.path.join(checkpoint_dir, str(last))}")
-        row = {"phase": BASELINE_PHASE, "chunk": g, "phase_step": c * cfg.steps_per_dispatch + n,
-               "seconds": dt, **{k: short_floats(np.mean(v)) for k, v in m.items()},
-               "per_seed": {k: short_floats(v) for k, v in m.items()}}
-        rows.append(row)
-        _append_row(metrics_path, row)
-        bar.update(n)
-        bar.set_postfix({k: f"{row[k]:.3g}" for k in m if k.endswith("loss")})
-        recorded, recorded_g = st, g + 1
-        if (g + 1) % checkpoint_every == 0 or g + 1 == len(chunks):
-            save(g + 1, st)
-
-    pending = None  # one dispatch queued ahead of the host's recording, as in train_seeds
-    try:
-        for g in range(start, len(chunks)):
-            if stop_after is not None and g >= stop_after:
-                break
-            _, c, n = chunks[g]
-            keys = jax.vmap(lambda k: dispatch_key(k, TRAIN_PHASE, c))(seed_keys)
-            state, m = scan_fn(state, dataset, keys, n)
-            if pending is not None:
-                finish(*pending)
-            pending = (g, state, m)
-        if pending is not None:
-            finish(*pending)
-    except KeyboardInterrupt:
-        if recorded_g > start and ckpt.latest_step(checkpoint_dir) != recorded_g:
-            save(recorded_g, recorded)
-        raise
-    finally:
-        bar.close()
+    state, seconds, steps_done = _drive(
+        chunks, start, state, dispatch, save, rows=rows, checkpoint_dir=checkpoint_dir,
+        metrics_path=metrics_path, checkpoint_every=checkpoint_every,
+        steps_per_dispatch=cfg.steps_per_dispatch, progress=progress, stop_after=stop_after,
+        label=lambda phase: f"{cfg.algo} training", where=lambda phase: f"{cfg.algo} training")
+    seconds, steps_done = seconds[BASELINE_PHASE], steps_done[BASELINE_PHASE]
     sps = {BASELINE_PHASE: steps_done / seconds if seconds > 0 else None}
     return RunResult(state, rows, {BASELINE_PHASE: seconds}, sps, done)
 
