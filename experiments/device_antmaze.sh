@@ -18,6 +18,7 @@
 # from .device_carry/, are skipped) and evaluate_log.txt.
 # build: `experiments.datasets info TASKS --json-out $OUT/antmaze_info.json` (builds each 1M set
 # from the committed expert; stats, sha256 and build seconds come back) and build_log.txt.
+# The runner exits with the trainer's status: 0 done, 3 cut, 124 or 137 stopped by the time limit.
 set -u
 budget=$1; mode=$2; shift 2
 case $mode in expert|evaluate|build) ;; *)
@@ -34,7 +35,8 @@ case $mode in
     resume=(); [ -f "$run/ant_expert_state.npz" ] && resume=(--resume)
     timeout -k 15 -s INT "$((budget - 30))" python -m experiments.antmaze_expert train \
       --out "$run" --wall-seconds "$((budget - 60))" "${resume[@]}" >> "$out/expert_log.txt" 2>&1
-    echo "[device_antmaze] expert exit $? at $(date -u +%FT%TZ)" >> "$out/expert_log.txt"
+    rc=$?
+    echo "[device_antmaze] expert exit $rc at $(date -u +%FT%TZ)" >> "$out/expert_log.txt"
     for f in ant_expert.npz ant_expert.json ant_expert_state.npz; do
       [ -f "$run/$f" ] && cp "$run/$f" "$out/"
     done
@@ -46,13 +48,16 @@ case $mode in
       cp .device_carry/controller_success.json "$ev/"
     timeout -k 15 -s INT "$((budget - 30))" python -m experiments.antmaze_expert evaluate \
       --out "$ev" --episodes "${EPISODES:-100}" "${assets[@]}" > "$out/evaluate_log.txt" 2>&1
-    echo "[device_antmaze] evaluate exit $? at $(date -u +%FT%TZ)" >> "$out/evaluate_log.txt"
+    rc=$?
+    echo "[device_antmaze] evaluate exit $rc at $(date -u +%FT%TZ)" >> "$out/evaluate_log.txt"
     [ -f "$ev/controller_success.json" ] && cp "$ev/controller_success.json" "$out/"
     tail -c 1500 "$out/evaluate_log.txt" ;;
   build)
     timeout -k 15 -s INT "$((budget - 30))" python -m experiments.datasets info "$@" \
       --json-out "$out/antmaze_info.json" > "$out/build_log.txt" 2>&1
-    echo "[device_antmaze] build exit $? at $(date -u +%FT%TZ)" >> "$out/build_log.txt"
+    rc=$?
+    echo "[device_antmaze] build exit $rc at $(date -u +%FT%TZ)" >> "$out/build_log.txt"
     tail -c 1500 "$out/build_log.txt" ;;
 esac
 date -u >> "$out/card.txt"
+exit "${rc:-0}"   # the trainer's status (3: cut, run the same command again)

@@ -16,7 +16,8 @@
 # Returns in $OUT: ENV_run.tar.gz (curve, snapshots so far, the newest light checkpoint),
 # ENV_log.txt, card.txt, and once the return has plateaued
 # ENV_policies.npz + ENV_curve.json (copy them to src/qgdp_jax/assets/behaviour_v2/).
-# Exit status of the trainer: 0 done, 3 cut (run the same command again).
+# The runner exits with the trainer's status: 0 done, 3 cut (run the same command again), 124 or
+# 137 stopped by the time limit (the state of its last save stays).
 # build: `experiments.datasets info TASKS --recipe v2 --json-out $OUT/v2_info.json` (builds
 # each set, Minari under .device_cache/data/minari; stats and sha256 come back).
 # DETERMINISTIC=1 adds --xla_gpu_deterministic_ops=true to XLA_FLAGS for build (slower).
@@ -28,6 +29,7 @@ case $mode in
   bench)
     timeout -k 15 "$budget" python -m experiments.bench_physics --batch 128 1000 --steps 200 \
       --json-out "$out/bench_physics.json" > "$out/bench_log.txt" 2>&1
+    rc=$?
     tail -c 1500 "$out/bench_log.txt" ;;
   train)
     env=$1
@@ -59,8 +61,10 @@ case $mode in
     [ "${DETERMINISTIC:-0}" = 1 ] && export XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_deterministic_ops=true"
     timeout -k 15 -s INT "$((budget - 30))" python -m experiments.datasets info "$@" --recipe v2 \
       --json-out "$out/v2_info.json" > "$out/build_log.txt" 2>&1
-    echo "[device_behaviour] build exit $? at $(date -u +%FT%TZ)" >> "$out/build_log.txt"
+    rc=$?
+    echo "[device_behaviour] build exit $rc at $(date -u +%FT%TZ)" >> "$out/build_log.txt"
     tail -c 1500 "$out/build_log.txt" ;;
   *) echo "unknown mode $mode (bench|train|build)" >&2; exit 2 ;;
 esac
 date -u >> "$out/card.txt"
+exit "${rc:-0}"   # the trainer's status (3: cut, run the same command again)

@@ -184,3 +184,22 @@ def test_device_carry_takes_each_jobs_resume_state_and_nothing_else(tmp_path):
     empty.mkdir()
     p = subprocess.run(["bash", script, str(empty)], cwd=tmp_path, capture_output=True, text=True)
     assert p.returncode == 2 and p.stderr.strip() == f"no job tar (NAME.tar.gz) in {empty}"
+
+
+def test_runners_exit_with_the_trainers_status(tmp_path):
+    """device_antmaze.sh expert and device_behaviour.sh train with a stand-in python that
+    exits 3 (a cut run): each runner exits 3 and logs it, so device_parallel.sh's log shows
+    the trainer's status."""
+    env = _stand_in_layout(tmp_path)
+    for name in ("device_antmaze.sh", "device_behaviour.sh"):
+        shutil.copy(os.path.join(ROOT, "experiments", name), tmp_path / "experiments")
+    (tmp_path / "bin" / "python").write_text("#!/bin/sh\nexit 3\n")
+    (tmp_path / "bin" / "python").chmod(0o755)
+    for args, log in ((["device_antmaze.sh", "100", "expert"], "expert_log.txt"),
+                      (["device_behaviour.sh", "100", "train", "hopper"], "hopper_log.txt")):
+        out = tmp_path / ("out_" + args[0])
+        out.mkdir()
+        p = subprocess.run(["bash", f"experiments/{args[0]}", *args[1:]], cwd=tmp_path,
+                           env=dict(env, OUT=str(out)), capture_output=True, text=True)
+        assert p.returncode == 3, (args, p.stderr)
+        assert " exit 3 at " in (out / log).read_text()
