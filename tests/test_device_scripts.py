@@ -10,6 +10,21 @@ SCRIPTS = ("device_env.sh", "device_suite.sh", "device_behaviour.sh", "device_an
            "device_parallel.sh", "device_carry.sh")
 
 
+def _stand_in_layout(tmp_path, scripts=("device_env.sh", "device_parallel.sh")):
+    """A copy of the runners' layout (``scripts`` from experiments/) with the wheels marked
+    installed and a stand-in nvidia-smi; returns the environment to run a runner in."""
+    (tmp_path / "experiments").mkdir()
+    for name in scripts:
+        shutil.copy(os.path.join(ROOT, "experiments", name), tmp_path / "experiments")
+    (tmp_path / ".device_cache" / "site").mkdir(parents=True)
+    (tmp_path / ".device_cache" / "site" / ".installed").touch()
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    (bin_dir / "nvidia-smi").write_text("#!/bin/sh\necho 'Stand-in GPU'\n")
+    (bin_dir / "nvidia-smi").chmod(0o755)
+    return dict(os.environ, PATH=f"{bin_dir}:{os.environ['PATH']}")
+
+
 def test_every_runner_parses_and_sources_the_shared_preamble():
     for name in SCRIPTS:
         path = os.path.join(ROOT, "experiments", name)
@@ -24,17 +39,9 @@ def test_device_env_sets_the_paths_and_writes_card_txt(tmp_path):
     sha256sum lines, 16 hex digits)."""
     (tmp_path / "src").mkdir()
     (tmp_path / "src" / "a.py").write_text("x = 1\n")
-    (tmp_path / "experiments").mkdir()
-    shutil.copy(os.path.join(ROOT, "experiments", "device_env.sh"), tmp_path / "experiments")
-    (tmp_path / ".device_cache" / "site").mkdir(parents=True)
-    (tmp_path / ".device_cache" / "site" / ".installed").touch()
-    bin_dir = tmp_path / "bin"
-    bin_dir.mkdir()
-    (bin_dir / "nvidia-smi").write_text("#!/bin/sh\necho 'Stand-in GPU'\n")
-    (bin_dir / "nvidia-smi").chmod(0o755)
     out = tmp_path / "out"
     out.mkdir()
-    env = dict(os.environ, PATH=f"{bin_dir}:{os.environ['PATH']}", OUT=str(out))
+    env = dict(_stand_in_layout(tmp_path, ("device_env.sh",)), OUT=str(out))
     env.pop("QGDP_DATA_DIR", None)
     p = subprocess.run(["bash", "-c", '. experiments/device_env.sh; echo "$PYTHONPATH|'
                         '$QGDP_DATA_DIR|$JAX_COMPILATION_CACHE_DIR|$out|$src_hash"'],
@@ -58,21 +65,6 @@ def test_device_antmaze_refuses_an_unknown_mode_before_installing_anything(tmp_p
                        text=True)
     assert p.returncode == 2 and p.stderr.strip() == "unknown mode train (expert|evaluate|build)"
     assert list(tmp_path.iterdir()) == []          # no .device_cache, no card.txt
-
-
-def _stand_in_layout(tmp_path):
-    """A copy of the runners' layout with the wheels marked installed and a stand-in nvidia-smi;
-    returns the environment to run a runner in."""
-    (tmp_path / "experiments").mkdir()
-    for name in ("device_env.sh", "device_parallel.sh"):
-        shutil.copy(os.path.join(ROOT, "experiments", name), tmp_path / "experiments")
-    (tmp_path / ".device_cache" / "site").mkdir(parents=True)
-    (tmp_path / ".device_cache" / "site" / ".installed").touch()
-    bin_dir = tmp_path / "bin"
-    bin_dir.mkdir()
-    (bin_dir / "nvidia-smi").write_text("#!/bin/sh\necho 'Stand-in GPU'\n")
-    (bin_dir / "nvidia-smi").chmod(0o755)
-    return dict(os.environ, PATH=f"{bin_dir}:{os.environ['PATH']}")
 
 
 def test_device_parallel_runs_every_job_with_its_share_and_packs_each_folder(tmp_path):
