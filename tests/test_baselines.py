@@ -334,6 +334,19 @@ def test_baseline_checkpoint_round_trip_and_resume(tmp_path):
         training.check_resumable(part, agents.make_config("bc"), 2, 7)
 
 
+def test_idql_pub_checkpoint_restores_leaf_by_leaf_ema_included(tmp_path):
+    cfg = agents.make_config("idql_pub", profile="tiny", num_steps=20, steps_per_dispatch=10)
+    r = training.train_baseline_seeds(cfg, bandit(n=128), num_seeds=2, seed=3,
+                                      checkpoint_dir=str(tmp_path / "ck"), checkpoint_every=1,
+                                      metrics_path=str(tmp_path / "m.jsonl"), progress=False)
+    restored, rcfg, meta = checkpoint.restore(str(tmp_path / "ck"))
+    assert rcfg == cfg and meta["algo"] == "idql_pub" and type(restored) is idql.IDQLState
+    for x, y in zip(jax.tree.leaves(restored), jax.tree.leaves(r.state)):
+        np.testing.assert_array_equal(x, y)
+    assert not np.allclose(jax.tree.leaves(restored.eps_ema)[0],
+                           jax.tree.leaves(restored.eps.params)[0])
+
+
 def test_qgdp_checkpoint_meta_has_no_algo_key(tmp_path):
     cfg = QGDPConfig(hidden_dim=8, num_quantiles=3)
     state = make_agent(cfg, 1, 2).init(jax.random.key(0))
