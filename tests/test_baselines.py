@@ -139,8 +139,9 @@ def test_idql_pub_keeps_an_ema_of_the_score_net_and_samples_from_it():
     agent = agents.make_baseline(cfg, 1, 2)
     st0 = agent.init(jax.random.key(0))
     batch = sample_batch(jax.random.key(1), data, 64)
-    st1, _ = agent.train_step(st0, batch, jax.random.key(2))
-    st2, _ = agent.train_step(st1, batch, jax.random.key(3))
+    step = jax.jit(agent.train_step)
+    st1, _ = step(st0, batch, jax.random.key(2))
+    st2, _ = step(st1, batch, jax.random.key(3))
     want = jax.tree.map(lambda p0, p1, p2: 0.5 * p2 + 0.25 * p1 + 0.25 * p0,
                         st0.eps.params, st1.eps.params, st2.eps.params)
     for w, g in zip(jax.tree.leaves(want), jax.tree.leaves(st2.eps_ema)):
