@@ -335,6 +335,7 @@ def test_baseline_checkpoint_round_trip_and_resume(tmp_path):
         training.check_resumable(part, agents.make_config("bc"), 2, 7)
 
 
+@pytest.mark.long
 def test_idql_pub_checkpoint_restores_leaf_by_leaf_ema_included(tmp_path):
     cfg = agents.make_config("idql_pub", profile="tiny", num_steps=20, steps_per_dispatch=10)
     r = training.train_baseline_seeds(cfg, bandit(n=128), num_seeds=2, seed=3,
