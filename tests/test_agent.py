@@ -170,6 +170,27 @@ def test_eq15_literal_reverse_step():
     np.testing.assert_allclose(m1, m2, rtol=1e-5, atol=1e-6)
 
 
+def test_reverse_chain_clip_every_step_clips_each_intermediate_action():
+    """IDQL's published sampler: each a^{i-1} clipped, the chain recomputed step by step with
+    the same keys; with an eps that pushes past the upper bound and back on the last step,
+    clipping only the end gives another action."""
+    from qgdp_jax.diffusion import make_schedule
+    sch = make_schedule(3)
+    eps_at = lambda a, t: jnp.where(jnp.reshape(t, (-1, 1)) > 0, -3.0, 3.0) * jnp.ones_like(a)
+    key = jax.random.key(4)
+    kw = dict(clip_denoised=False, sample_variance="beta", max_action=1.0)
+    got = sampler.reverse_chain(eps_at, sch, key, 5, 2, clip_every_step=True, **kw)
+    k_init, k_steps = jax.random.split(key)
+    a = jax.random.normal(k_init, (5, 2))
+    for i, k in enumerate(jax.random.split(k_steps, 3)):
+        t = 2 - i
+        a = sampler.reverse_step(sch, a, t, eps_at(a, t), jax.random.normal(k, a.shape), **kw)
+        a = jnp.clip(a, -1.0, 1.0)
+    np.testing.assert_allclose(got, a, rtol=1e-6)
+    end_only = sampler.reverse_chain(eps_at, sch, key, 5, 2, **kw)
+    assert not np.allclose(got, end_only, atol=1e-3)
+
+
 def test_sample_actions_defaults_are_the_configs():
     """A direct library call samples as the agent does by default: eq. 15's variance beta_i."""
     from qgdp_jax.diffusion import make_schedule

@@ -78,10 +78,12 @@ def null_eps(eps_fn, states):
 
 def reverse_chain(eps_at, sched: Schedule, key: jax.Array, batch: int, action_dim: int, *,
                   clip_denoised: bool = True, sample_variance: str = "beta",
-                  max_action: float = 1.0) -> jax.Array:
+                  max_action: float = 1.0, clip_every_step: bool = False) -> jax.Array:
     """The reverse chain of eq. 15 for any noise predictor ``eps_at(a_t (B, A), t (B,)) ->
     (B, A)``: a^T ~ N(0, I), T reverse steps, clipped to the action bounds. (B, A).
-    Differentiable in eps_at's parameters (DQL's actor loss backpropagates through it)."""
+    ``clip_every_step`` clips each a^{i-1} to the bounds (IDQL's published sampler) instead of
+    only the last. Differentiable in eps_at's parameters (DQL's actor loss backpropagates
+    through it)."""
     k_init, k_steps = jax.random.split(key)
     a = jax.random.normal(k_init, (batch, action_dim))
     step_keys = jax.random.split(k_steps, sched.num_steps)
@@ -93,6 +95,8 @@ def reverse_chain(eps_at, sched: Schedule, key: jax.Array, batch: int, action_di
         noise = jax.random.normal(step_keys[i], a.shape)
         a = reverse_step(sched, a, t_index, eps, noise, clip_denoised=clip_denoised,
                          sample_variance=sample_variance, max_action=max_action)
+        if clip_every_step:
+            a = jnp.clip(a, -max_action, max_action)
         return a, None
 
     a, _ = jax.lax.scan(body, a, jnp.arange(sched.num_steps))

@@ -61,6 +61,7 @@ class IDQLConfig(BaselineConfig):
     cond_dim: int = 128
     dropout_rate: float = 0.1
     actor_ema: float = 0.0      # > 0: candidates come from an EMA of the score network
+    clip_every_step: bool = False   # clip each a^{i-1} to the bounds (the published sampler)
 
     def validate(self) -> None:
         super().validate()
@@ -89,6 +90,9 @@ class IDQLPublishedConfig(IDQLConfig):
     score_net: str = "ln_resnet"
     actor_ema: float = 0.001
     batch_size: int = 512
+    # the published DDPM sampler: eq. 15's mean from the raw eps, each a^{i-1} clipped
+    clip_denoised: bool = False
+    clip_every_step: bool = True
 
 
 @struct.dataclass
@@ -135,7 +139,8 @@ def _make_agent(cfg: IDQLConfig, obs_dim: int, action_dim: int) -> Baseline:
     q_tx, v_tx = adam(cfg.learning_rate), adam(cfg.learning_rate)
     critic_update = iql.make_critic_update(qnet, vnet, q_tx, v_tx, cfg.expectile, cfg.discount,
                                            cfg.target_ema)
-    sampler_kw = dict(clip_denoised=cfg.clip_denoised, sample_variance=cfg.sample_variance,
+    sampler_kw = dict(clip_denoised=cfg.clip_denoised, clip_every_step=cfg.clip_every_step,
+                      sample_variance=cfg.sample_variance,
                       max_action=cfg.max_action)
 
     def eps(params, *args):
