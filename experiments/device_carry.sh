@@ -1,21 +1,35 @@
 #!/usr/bin/env bash
-# Here, after a device_parallel.sh call: puts the resume state of each returned job into
-# .device_carry/, where the GPU runners look for it on a fresh machine (the behaviour runs'
-# ENV_run.tar.gz, the AntMaze expert's ant_expert_state.npz, the controller's
-# controller_success.json). The next call then names ".device_carry" in its carry.
+# Here, between GPU calls: puts run state into .device_carry/, where the GPU runners look for
+# it on a fresh machine (the behaviour runs' ENV_run.tar.gz, the AntMaze expert's
+# ant_expert_state.npz, the controller's controller_success.json). The next call then names
+# ".device_carry" in its carry.
 #
-#   bash experiments/device_carry.sh DIR     # DIR: the call's files (JOB.tar.gz ...)
+#   bash experiments/device_carry.sh DIR [DIR ...]
 #
-# Exit status 2 when DIR holds no job tar.
+# Each DIR is either the files a device_parallel.sh call returned (JOB.tar.gz ...: each job's
+# resume state is taken out) or a behaviour run folder trained elsewhere (one holding
+# ENV_curve.json: its curve, snapshots and newest light checkpoint are packed as
+# ENV_run.tar.gz, what device_behaviour.sh restores). Exit status 2 for a DIR that is neither.
 set -u
-dir=${1:?usage: device_carry.sh DIR}
+[ $# -gt 0 ] || { echo "usage: device_carry.sh DIR [DIR ...]" >&2; exit 2; }
 shopt -s nullglob
-tars=("$dir"/*.tar.gz)
-[ ${#tars[@]} -gt 0 ] || { echo "no job tar (NAME.tar.gz) in $dir" >&2; exit 2; }
 mkdir -p .device_carry
-for t in "${tars[@]}"; do
-  for f in $(tar -tzf "$t" | grep -E '^\./([a-z0-9]+_run\.tar\.gz|ant_expert_state\.npz|controller_success\.json)$'); do
-    tar -xzf "$t" -C .device_carry "$f" && echo "$(basename "$t"): $f"
-  done
+for dir in "$@"; do
+  tars=("$dir"/*.tar.gz)
+  curves=("$dir"/*_curve.json)
+  if [ ${#curves[@]} -eq 1 ] && [ -d "$dir/light" ]; then
+    env=$(basename "${curves[0]}" _curve.json)
+    newest=$(ls "$dir/light" | grep -E '^[0-9]+$' | sort -n | tail -1)
+    tar -czf ".device_carry/${env}_run.tar.gz" -C "$dir" "${env}_curve.json" \
+      "${env}_policies.npz" ${newest:+light/$newest} && echo "$dir: ${env}_run.tar.gz"
+  elif [ ${#tars[@]} -gt 0 ]; then
+    for t in "${tars[@]}"; do
+      for f in $(tar -tzf "$t" | grep -E '^\./([a-z0-9]+_run\.tar\.gz|ant_expert_state\.npz|controller_success\.json)$'); do
+        tar -xzf "$t" -C .device_carry "$f" && echo "$(basename "$t"): $f"
+      done
+    done
+  else
+    echo "$dir: no job tar (NAME.tar.gz) and no behaviour run folder" >&2; exit 2
+  fi
 done
 du -sh .device_carry

@@ -153,7 +153,7 @@ def test_slim_wheels_drops_the_gui_parts_and_their_record_lines(tmp_path):
 
 def test_device_carry_takes_each_jobs_resume_state_and_nothing_else(tmp_path):
     """From two job tars: the run tarball and the expert's state land in .device_carry/, the
-    logs do not; a folder without job tars is exit 2."""
+    logs do not; a run folder is packed as its newest state; a folder of neither is exit 2."""
     import tarfile
     calls = tmp_path / "files"
     calls.mkdir()
@@ -172,10 +172,22 @@ def test_device_carry_takes_each_jobs_resume_state_and_nothing_else(tmp_path):
     carry = tmp_path / ".device_carry"
     assert sorted(f.name for f in carry.iterdir()) == ["ant_expert_state.npz", "hopper_run.tar.gz"]
     assert (carry / "hopper_run.tar.gz").read_text() == "hopper_run.tar.gz"
+    # a behaviour run folder trained elsewhere: curve, snapshots, the newest light checkpoint
+    run = tmp_path / "walker2d_run"
+    for f in ("walker2d_curve.json", "walker2d_policies.npz", "light/44800/a", "light/51200/b",
+              "full/51200/c"):
+        (run / f).parent.mkdir(parents=True, exist_ok=True)
+        (run / f).write_text(f)
+    p = subprocess.run(["bash", script, str(run)], cwd=tmp_path, capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    with tarfile.open(carry / "walker2d_run.tar.gz") as tar:
+        assert sorted(m.name for m in tar.getmembers() if m.isfile()) == [
+            "light/51200/b", "walker2d_curve.json", "walker2d_policies.npz"]
     empty = tmp_path / "empty"
     empty.mkdir()
     p = subprocess.run(["bash", script, str(empty)], cwd=tmp_path, capture_output=True, text=True)
-    assert p.returncode == 2 and p.stderr.strip() == f"no job tar (NAME.tar.gz) in {empty}"
+    assert p.returncode == 2
+    assert p.stderr.strip() == f"{empty}: no job tar (NAME.tar.gz) and no behaviour run folder"
 
 
 def test_runners_exit_with_the_trainers_status(tmp_path):
