@@ -348,7 +348,10 @@ def restore_train_state(directory: str, like: TrainState, *, with_buffer: bool,
     import orbax.checkpoint as ocp
     abstract = like._asdict() if with_buffer else {k: getattr(like, k) for k in _LIGHT}
     like_tree = abstract
-    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype),
+    # onto this process's device: a checkpoint written on another machine (a GPU's, say)
+    # records that machine's devices, and orbax refuses to restore onto them elsewhere
+    here = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=here),
                             _drop_empty(abstract))
     with ocp.CheckpointManager(os.path.abspath(directory)) as mngr:
         step = mngr.latest_step() if step is None else step

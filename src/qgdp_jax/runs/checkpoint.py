@@ -93,7 +93,12 @@ def restore(directory: str, step: int | None = None):
         key = jax.random.split(jax.random.key(0), meta["num_seeds"])
     else:
         key = jax.random.key(0)
-    abstract = jax.eval_shape(init, key)
+    # onto this process's first device (a run over several is sharded again by its driver): a
+    # checkpoint written on another machine records that machine's devices, and orbax refuses
+    # to restore onto them elsewhere
+    here = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=here),
+                            jax.eval_shape(init, key))
     with _manager(directory, create=False) as mngr:
         try:
             out = mngr.restore(step, args=ocp.args.Composite(
