@@ -481,3 +481,36 @@ def test_short_floats_read_back_to_the_same_float32_in_fewer_characters():
     assert json.dumps(training.short_floats(np.float32(2.1457698345184326))) == "2.1457698"
     assert training.short_floats(x[:4].reshape(2, 2)) == [short[:2], short[2:4]]
     assert training.short_floats(np.arange(3)) == [0, 1, 2]  # other dtypes as they are
+
+
+@pytest.mark.long
+def test_baselines_through_the_suite_with_grid_eval_and_the_methods_table(hopper_fixture,
+                                                                           tmp_path):
+    """D4RL-format data -> experiments.suite --algos qgdp,iql,idql_pub -> each baseline trained,
+    checkpointed and scored in the Gymnasium-v5 MJX port -> suite report's methods table with
+    the paper's IDQL number beside the published form's row."""
+    from experiments import suite
+    root = str(tmp_path / "suite")
+    argv = ["run", "--tasks", "hopper-medium", "--variants", "q", "--algos",
+            "qgdp,iql,idql_pub", "--seeds", "2", "--profile", "tiny", "--root", root, "--",
+            "--dataset", hopper_fixture, "--no-progress"]
+    assert suite.main(argv) == 0
+    # IQL has no knob; the tiny profile's IDQL draws 16 candidates, so of N in (16, 64, 256)
+    # only 16 is scored
+    for algo, settings in (("iql", 1), ("idql_pub", 1)):
+        run_dir = os.path.join(root, "hopper-medium", algo, "tiny-seeds2")
+        summary = json.load(open(os.path.join(run_dir, "summary.json")))
+        grid = json.load(open(os.path.join(run_dir, "grid", "grid.json")))
+        assert grid["backend"] == "gym" and grid["reference"] == "d4rl"
+        assert grid["selection"]["full_grid"]["num_pairs"] == settings, algo
+        assert len(grid["per_seed"]) == 2 and summary["seeds"] == 2
+        assert os.path.isdir(os.path.join(run_dir, "checkpoints"))
+    out = tmp_path / "t.md"
+    assert suite.main(["report", "--root", root, "--out", str(out)]) == 0
+    text = out.read_text()
+    for method in ("qgdp-q", "iql", "idql_pub"):
+        assert f"| hopper-medium | {method} |" in text, method
+    # the paper's IDQL on hopper-medium (Table 1: 65.4) beside the published form's row
+    idql_row = next(l for l in text.splitlines() if l.startswith("| hopper-medium | idql_pub |"))
+    assert "65.4" in idql_row
+    assert (tmp_path / "t_methods.png").read_bytes()[:4] == b"\x89PNG"
