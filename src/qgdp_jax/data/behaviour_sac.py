@@ -346,13 +346,11 @@ def restore_train_state(directory: str, like: TrainState, *, with_buffer: bool,
     A light checkpoint keeps ``like``'s empty buffer and fresh envs and sets ``learn_from``
     ``refill_steps`` ahead, so the policy refills the buffer before updates resume."""
     import orbax.checkpoint as ocp
+
+    from qgdp_jax.util.devices import local_abstract
     abstract = like._asdict() if with_buffer else {k: getattr(like, k) for k in _LIGHT}
     like_tree = abstract
-    # onto this process's device: a checkpoint written on another machine (a GPU's, say)
-    # records that machine's devices, and orbax refuses to restore onto them elsewhere
-    here = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=here),
-                            _drop_empty(abstract))
+    abstract = local_abstract(_drop_empty(abstract))
     with ocp.CheckpointManager(os.path.abspath(directory)) as mngr:
         step = mngr.latest_step() if step is None else step
         tree = mngr.restore(step, args=ocp.args.StandardRestore(abstract))

@@ -17,6 +17,7 @@ import orbax.checkpoint as ocp
 
 from qgdp_jax.agent import AgentState, make_agent
 from qgdp_jax.config import QGDPConfig
+from qgdp_jax.util.devices import local_abstract
 
 
 class CheckpointError(RuntimeError):
@@ -93,12 +94,8 @@ def restore(directory: str, step: int | None = None):
         key = jax.random.split(jax.random.key(0), meta["num_seeds"])
     else:
         key = jax.random.key(0)
-    # onto this process's first device (a run over several is sharded again by its driver): a
-    # checkpoint written on another machine records that machine's devices, and orbax refuses
-    # to restore onto them elsewhere
-    here = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=here),
-                            jax.eval_shape(init, key))
+    # onto this process's first device (a run over several is sharded again by its driver)
+    abstract = local_abstract(jax.eval_shape(init, key))
     with _manager(directory, create=False) as mngr:
         try:
             out = mngr.restore(step, args=ocp.args.Composite(

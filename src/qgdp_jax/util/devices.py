@@ -21,6 +21,14 @@ def batch_mesh(devices=None) -> Mesh:
     return Mesh(devs.reshape(-1), (AXIS,))
 
 
+def local_abstract(tree):
+    """Shapes and dtypes of ``tree``'s leaves, placed on this process's first device: the
+    target of a checkpoint restore. A checkpoint written on another machine (a GPU's, say)
+    records that machine's devices, and orbax refuses to restore onto them elsewhere."""
+    here = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=here), tree)
+
+
 def padded_size(n: int, num_devices: int) -> int:
     """Smallest multiple of ``num_devices`` that is >= n."""
     return -(-n // num_devices) * num_devices
