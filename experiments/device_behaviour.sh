@@ -49,10 +49,7 @@ case $mode in
       --min-steps 1000000 --max-steps 8000000 "${extra[@]}" >> "$out/${env}_log.txt" 2>&1
     rc=$?
     echo "[device_behaviour] $env exit $rc at $(date -u +%FT%TZ)" >> "$out/${env}_log.txt"
-    # the newest light checkpoint only (orbax keeps two): what a fresh machine resumes from
-    newest=$(ls "$run/light" 2>/dev/null | grep -E '^[0-9]+$' | sort -n | tail -1)
-    tar -czf "$out/${env}_run.tar.gz" -C "$run" "${env}_curve.json" "${env}_policies.npz" \
-      ${newest:+light/$newest} 2>/dev/null
+    bash "$(dirname "$0")/pack_behaviour_run.sh" "$env" "$run" "$out/${env}_run.tar.gz" 2>/dev/null
     for f in "${env}_policies.npz" "${env}_curve.json"; do
       [ -f "$cache/behaviour_v2/out/$f" ] && cp "$cache/behaviour_v2/out/$f" "$out/"
     done

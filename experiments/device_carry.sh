@@ -19,9 +19,8 @@ for dir in "$@"; do
   curves=("$dir"/*_curve.json)
   if [ ${#curves[@]} -eq 1 ] && [ -d "$dir/light" ]; then
     env=$(basename "${curves[0]}" _curve.json)
-    newest=$(ls "$dir/light" | grep -E '^[0-9]+$' | sort -n | tail -1)
-    tar -czf ".device_carry/${env}_run.tar.gz" -C "$dir" "${env}_curve.json" \
-      "${env}_policies.npz" ${newest:+light/$newest} && echo "$dir: ${env}_run.tar.gz"
+    bash "$(dirname "$0")/pack_behaviour_run.sh" "$env" "$dir" ".device_carry/${env}_run.tar.gz" \
+      && echo "$dir: ${env}_run.tar.gz"
   elif [ ${#tars[@]} -gt 0 ]; then
     for t in "${tars[@]}"; do
       for f in $(tar -tzf "$t" | grep -E '^\./([a-z0-9]+_run\.tar\.gz|ant_expert_state\.npz|controller_success\.json)$'); do

@@ -7,7 +7,7 @@ import subprocess
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPTS = ("device_env.sh", "device_suite.sh", "device_behaviour.sh", "device_antmaze.sh",
-           "device_parallel.sh", "device_carry.sh")
+           "device_parallel.sh", "device_carry.sh", "pack_behaviour_run.sh")
 
 
 def _stand_in_layout(tmp_path, scripts=("device_env.sh", "device_parallel.sh")):
@@ -29,7 +29,7 @@ def test_every_runner_parses_and_sources_the_shared_preamble():
     for name in SCRIPTS:
         path = os.path.join(ROOT, "experiments", name)
         assert subprocess.run(["bash", "-n", path]).returncode == 0, name
-        if name not in ("device_env.sh", "device_carry.sh"):   # the latter runs here
+        if name not in ("device_env.sh", "device_carry.sh", "pack_behaviour_run.sh"):  # helpers
             assert '. "$(dirname "$0")/device_env.sh"' in open(path).read(), name
 
 
@@ -195,7 +195,7 @@ def test_runners_exit_with_the_trainers_status(tmp_path):
     exits 3 (a cut run): each runner exits 3 and logs it, so device_parallel.sh's log shows
     the trainer's status."""
     env = _stand_in_layout(tmp_path)
-    for name in ("device_antmaze.sh", "device_behaviour.sh"):
+    for name in ("device_antmaze.sh", "device_behaviour.sh", "pack_behaviour_run.sh"):
         shutil.copy(os.path.join(ROOT, "experiments", name), tmp_path / "experiments")
     (tmp_path / "bin" / "python").write_text("#!/bin/sh\nexit 3\n")
     (tmp_path / "bin" / "python").chmod(0o755)
