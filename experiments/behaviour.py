@@ -121,7 +121,10 @@ def _score_and_save(env_name, out, env, actor, spec, snaps, snap_steps, curve, c
     t0 = time.time()
     flat = {k: np.stack([s[k] for s in snaps]) for k in snaps[0]}
     key, ks, kr, ke = jax.random.split(key, 4)
-    ev = sac.make_snapshot_evaluator(env, actor, eval_episodes, episode_length)(flat, ks)
+    # all snapshots in few compiled calls: a batched step costs about the same up to ~1000 envs
+    group = max(1, min(len(snaps), 1024 // eval_episodes))
+    ev = sac.make_snapshot_evaluator(env, actor, eval_episodes, episode_length,
+                                     group=group)(flat, ks)
     for row, r in zip(curve, ev):
         row["eval_return"], row["eval_std"] = float(r.mean()), float(r.std())
     snap_eval = ev.mean(1)
@@ -286,7 +289,10 @@ def check_run_dir(run_dir: str, env_name: str, want: dict) -> dict | None:
     prev = read_json(cpath, "--run-dir")
     if not isinstance(prev, dict):
         raise UserError(f"--run-dir {cpath}: not a run record (a JSON object)")
-    have = {k: prev.get(k) for k in _CFG_KEYS} | {"config": prev.get("config")}
+    config = prev.get("config")
+    if isinstance(config, dict):  # a run recorded before a SACConfig field existed had its default
+        config = json.loads(json.dumps(sac.SACConfig()._asdict())) | config
+    have = {k: prev.get(k) for k in _CFG_KEYS} | {"config": config}
     if want != have:
         raise RunSettingsError(f"{run_dir} holds a run with other settings "
                                f"({sorted(k for k in want if want[k] != have[k])}); "
@@ -383,7 +389,22 @@ def train_resumable(env_name: str, physics: str, run_dir: str, out: str, wall_se
             ret_sum = ret_cnt = 0.0
             next_snap = step + snapshot_every
         finished = step >= max_steps
-        if step >= next_eval:
+        ended = sac.finished_evals(m)  # in-loop evaluations (cfg.eval_groups > 0)
+        for frozen_at, r in ended:
+            run["evals"].append(dict(env_steps=frozen_at,
+                                     wall_s=round(wall0 + time.time() - t_train, 2),
+                                     eval_return=float(r.mean()), eval_std=float(r.std()),
+                                     in_loop=True))
+        if ended:
+            pl = sac.plateau([e["env_steps"] for e in run["evals"]],
+                             [e["eval_return"] for e in run["evals"]], plateau_frac, plateau_tol)
+            run["plateau"] = pl
+            _log(f"[{env_name}] step {step} eval of step {ended[-1][0]} "
+                 f"{ended[-1][1].mean():.1f} ± {ended[-1][1].std():.1f} "
+                 f"plateau gain {pl.get('gain', float('nan')):.1f} "
+                 f"({'yes' if pl['reached'] else 'no'})")
+            finished |= pl["reached"] and step >= min_steps
+        if not cfg.eval_groups and step >= next_eval:
             key, ke = jax.random.split(key)
             r = np.asarray(evaluate(sac.round_params(ts.actor), ke))
             run["evals"].append(dict(env_steps=step, wall_s=round(wall0 + time.time() - t_train, 2),
@@ -504,6 +525,11 @@ def main(argv=None):
                    help="snapshot every --snapshot-every env steps up to here (medium-replay)")
     p.add_argument("--eval-every", type=int, default=102_400,
                    help="in-loop evaluation (plateau criterion) every this many env steps")
+    p.add_argument("--eval-groups", type=int, default=0,
+                   help="evaluate in the loop instead: this many groups of --eval-episodes envs "
+                        "ride in the training envs' physics step, each rolling a frozen actor "
+                        "for --episode-length steps, staggered so one ends every "
+                        "episode-length / groups iterations (--eval-every is then unused)")
     p.add_argument("--plateau-frac", type=float, default=0.2)
     p.add_argument("--plateau-tol", type=float, default=0.05)
     p.add_argument("--min-steps", type=int, default=1_000_000,
@@ -519,6 +545,12 @@ def main(argv=None):
         at_least(getattr(a, flag), 1, "--" + flag.replace("_", "-"))
     at_least(a.warmup_steps, 0, "--warmup-steps")
     at_least(a.seed, 0, "--seed")
+    at_least(a.eval_groups, 0, "--eval-groups")
+    if a.eval_groups > a.episode_length:
+        raise UserError(f"--eval-groups {a.eval_groups} exceeds --episode-length "
+                        f"{a.episode_length} (groups start episode-length / groups steps apart)")
+    if a.eval_groups and not a.run_dir:
+        raise UserError("--eval-groups needs --run-dir (the resumable trainer)")
     at_least(min(a.hidden), 1, "--hidden")
     for flag in ("wall_seconds", "lr"):
         finite_positive(getattr(a, flag), "--" + flag.replace("_", "-"))
@@ -542,7 +574,8 @@ def main(argv=None):
     cfg = sac.SACConfig(num_envs=a.num_envs, updates_per_iter=a.updates_per_iter,
                         batch_size=a.batch_size, buffer_size=a.buffer_size,
                         warmup_steps=a.warmup_steps, discount=a.discount, lr=a.lr,
-                        hidden=tuple(a.hidden))
+                        hidden=tuple(a.hidden), eval_groups=a.eval_groups,
+                        eval_envs=a.eval_episodes, eval_length=a.episode_length)
     if a.run_dir:
         output_dir(a.run_dir, "--run-dir")
         check_run_dir(a.run_dir, a.env, run_settings(

@@ -33,12 +33,10 @@ case $mode in
     tail -c 1500 "$out/bench_log.txt" ;;
   train)
     env=$1
-    # per-env settings (docs/datasets_v2.md): UTD 0.25, snapshots every 12,800 env steps
-    case $env in
-      halfcheetah) extra=(--num-envs 64 --updates-per-iter 16 --dense-until 640000) ;;
-      hopper) extra=(--num-envs 128 --updates-per-iter 32 --dense-until 900000) ;;
-      *) extra=(--num-envs 128 --updates-per-iter 32 --dense-until 750000) ;;
-    esac
+    # settings (docs/datasets_v2.md): 1024 envs, UTD 0.25, a snapshot every 13-iteration
+    # chunk (13,312 env steps) up to 1M, 8 in-loop eval groups of 16 episodes
+    extra=(--num-envs 1024 --updates-per-iter 256 --chunk-iters 13 --dense-until 1000000
+           --eval-groups 8)
     run=$cache/behaviour_v2/$env
     if [ ! -f "$run/${env}_curve.json" ] && [ -f ".device_carry/${env}_run.tar.gz" ]; then
       mkdir -p "$run" && tar -xzf ".device_carry/${env}_run.tar.gz" -C "$run"

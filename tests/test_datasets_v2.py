@@ -80,9 +80,17 @@ def _episodes(raw):
     return minari_io.episode_slices(raw["terminals"], raw["timeouts"])
 
 
+def _replay_envs(monkeypatch, n):
+    """The v2 recipe with ENV's medium-replay regenerated on ``n`` streams."""
+    table = recipes.load_recipe("v2")
+    table["envs"][ENV]["medium_replay_num_envs"] = n
+    monkeypatch.setattr(recipes, "load_recipe", lambda recipe: json.loads(json.dumps(table)))
+
+
 def test_v2_reduced_build_sizes_episodes_minari_round_trip(tmp_path, assets, toy_physics,
                                                              monkeypatch):
     root = str(tmp_path)
+    _replay_envs(monkeypatch, 2)  # the artefact's training streams
     kw = dict(KW, assets=assets, recipe="v2")
     rnd = datasets.load_arrays(f"{ENV}-random", 0, root, **kw)
     assert rnd["observations"].shape == (200, 11) and rnd["actions"].shape == (200, 3)
@@ -320,6 +328,82 @@ def test_sac_full_checkpoint_resume_is_exact_and_light_one_refills(tmp_path):
                for a, b in zip(before, jax.tree.leaves(light.critic)))
 
 
+class _FallsAtEnv(_ToyEnv):
+    """Reward 1 per step; the episode ends (terminal) after ``falls_at`` steps, if set."""
+
+    def __init__(self, episode_length, falls_at=None):
+        super().__init__(episode_length)
+        self.falls_at = falls_at
+
+    def step(self, s, a):
+        steps = s.info["steps"] + 1
+        terminal = (jnp.zeros(()) if self.falls_at is None
+                    else (steps >= self.falls_at).astype(jnp.float32))
+        cut = (steps >= self.episode_length).astype(jnp.float32)
+        return s.replace(obs=s.obs + 0.01 * a.sum(), reward=jnp.ones(()),
+                         done=jnp.maximum(terminal, cut),
+                         info={"steps": steps, "terminal": terminal,
+                               "truncation": cut * (1.0 - terminal)})
+
+
+def test_v2_medium_replay_on_the_recipes_streams_not_the_training_runs(tmp_path, assets,
+                                                                       toy_physics, monkeypatch):
+    """The artefact trained on 2 envs; the recipe regenerates on 1 stream: each snapshot
+    interval's 200 env steps run as 200 steps of one stream (not 100 of two), in the same
+    order (uniform, snapshot 0, snapshot 1), and episodes are mapped back to intervals."""
+    _replay_envs(monkeypatch, 1)
+    root = str(tmp_path)
+    beh = datasets.load_behaviour(ENV, assets, "v2")
+    assert int(beh["num_envs"]) == 2
+    plan, n = datasets._plan(ENV, "medium-replay", beh, 200, 2, 1)
+    assert n == 1 and plan == [(None, 200), (0, 200), (1, 200)]
+    rep = datasets.load_arrays(f"{ENV}-medium-replay", 0, root, assets=assets, recipe="v2",
+                               **KW)
+    side = datasets._sidecar_v2(f"{ENV}-medium-replay", 0, root)
+    assert side["recipe"]["num_envs"] == 1 and side["stream_rows"] == [len(rep["rewards"])]
+    assert 0 < len(rep["rewards"]) <= 600
+    curve = str(tmp_path / "curve.json")
+    json.dump({"curve": [{"train_return": 0.0, "train_episodes": 0}] * 3}, open(curve, "w"))
+    rows = datasets.replay_vs_curve(f"{ENV}-medium-replay", 0, root, curve, assets)
+    assert [r["to_env_step"] for r in rows] == [200, 400, 600]
+    assert sum(r["replay_episodes"] for r in rows) == len(_episodes(rep))
+
+
+@pytest.mark.parametrize("falls_at, want", [(None, 10.0), (7, 7.0)])
+def test_in_loop_eval_groups_timing_returns_and_frozen_actor(falls_at, want):
+    """K=2 groups of 3 envs, eval_length 10, 4 training envs: group 1 starts 5 steps in, so its
+    first (partial) episode ends at iteration 5 and is not reported; then one evaluation ends
+    every 5 iterations, each of the actor frozen 10 iterations (40 env steps) earlier, and its
+    returns count rewards until the episode ends (10 steps, or the fall at 7)."""
+    cfg = sac.SACConfig(num_envs=4, updates_per_iter=1, batch_size=8, buffer_size=256,
+                        warmup_steps=8, hidden=(8, 8), eval_groups=2, eval_envs=3,
+                        eval_length=10)
+    init, train_chunk, _ = sac.make_sac(_FallsAtEnv(50, falls_at), 11, 3, cfg)
+    ts = init(jax.random.PRNGKey(0))
+    ts, m = train_chunk(ts, 15)
+    assert np.asarray(m["eval_end"]).shape == (15, 2)
+    got = sac.finished_evals(jax.device_get(m))
+    # group 1 ends invalid at iteration 5 (index 4), frozen there at env step 16, reports at
+    # index 14; group 0 ends invalid at index 9 (frozen at env step 36)
+    assert [f for f, _ in got] == [16]
+    np.testing.assert_array_equal(got[0][1], np.full(3, want))
+    before = jax.device_get(ts.actor)  # train_chunk donates its input
+    ts, m = train_chunk(ts, 5)         # index 19: group 0 reports (frozen at 36), restarts
+    got = sac.finished_evals(jax.device_get(m))
+    assert [f for f, _ in got] == [36]
+    np.testing.assert_array_equal(got[0][1], np.full(3, want))
+    assert list(np.asarray(ts.eval.from_step)) == [76, 56]
+    # group 0's copy (frozen at index 19) is float16-rounded, differs from group 1's (index 14)
+    # and from the actor at the start of this chunk (index 15): it was taken after updates
+    p0 = jax.tree.map(lambda x: np.asarray(x[0]), ts.eval.params)
+    p1 = jax.tree.map(lambda x: np.asarray(x[1]), ts.eval.params)
+    for a in jax.tree.leaves(p0):
+        np.testing.assert_array_equal(a, a.astype(np.float16).astype(np.float32))
+    assert any(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(p0), jax.tree.leaves(p1)))
+    assert any(not np.array_equal(a, np.asarray(b, np.float16).astype(np.float32))
+               for a, b in zip(jax.tree.leaves(p0), jax.tree.leaves(before)))
+
+
 def test_train_resumable_cut_then_resumed_to_done(tmp_path, monkeypatch, toy_physics):
     from experiments import behaviour
     cfg = sac.SACConfig(num_envs=4, updates_per_iter=2, batch_size=8, buffer_size=512,
@@ -348,6 +432,43 @@ def test_train_resumable_cut_then_resumed_to_done(tmp_path, monkeypatch, toy_phy
     assert os.path.getmtime(os.path.join(out, f"{ENV}_policies.npz")) == mtime  # not retrained
     with pytest.raises(behaviour.RunSettingsError, match="other settings"):
         behaviour.train_resumable(ENV, "gym", run, out, 0.0, cfg, **dict(kw, seed=1))
+
+
+def test_train_resumable_with_in_loop_evals(tmp_path, toy_physics):
+    """--eval-groups: the plateau's evaluations come from the eval groups (one every
+    episode_length / K iterations = 40 env steps here, each of the actor frozen 80 env steps
+    before it ended), none from the separate evaluator; a run recorded without the field
+    (its SACConfig default) is still resumed."""
+    from experiments import behaviour
+    cfg = sac.SACConfig(num_envs=4, updates_per_iter=2, batch_size=8, buffer_size=512,
+                        warmup_steps=16, hidden=(8, 8), eval_groups=2, eval_envs=2,
+                        eval_length=20)
+    kw = dict(snapshot_every=40, dense_until=200, eval_every=80, max_steps=400,
+              min_steps=10_000, plateau_frac=0.2, plateau_tol=0.05, chunk_iters=5,
+              eval_episodes=2, ref_episodes=3, episode_length=20, seed=0, refill_steps=8,
+              full_every_s=0.0)
+    run, out = str(tmp_path / "run"), str(tmp_path / "out")
+    assert behaviour.train_resumable(ENV, "gym", run, out, 1e9, cfg, **kw) == "done"
+    curve = json.load(open(os.path.join(out, f"{ENV}_curve.json")))
+    evals = curve["evals"]
+    assert all(e["in_loop"] for e in evals)
+    steps = [e["env_steps"] for e in evals]
+    # group 1 (t starts at 10) first ends invalid at iteration 10 (frozen at env step 36), group 0
+    # at iteration 20 (76); from then on one ends every 10 iterations
+    assert steps == list(range(36, 400 - 80 + 1, 40)) and curve["plateau"]["window"] == 3
+    # the recorded config without the eval fields = one made before they existed (defaults)
+    plain = sac.SACConfig(num_envs=4, updates_per_iter=2, batch_size=8, buffer_size=512,
+                          warmup_steps=16, hidden=(8, 8))
+    run2 = str(tmp_path / "run2")
+    assert behaviour.train_resumable(ENV, "gym", run2, out, 0.0, plain, **kw) == "cut"
+    cpath = os.path.join(run2, f"{ENV}_curve.json")
+    rec = json.load(open(cpath))
+    for k in ("eval_groups", "eval_envs", "eval_length"):
+        rec["config"].pop(k)
+    json.dump(rec, open(cpath, "w"))
+    assert behaviour.train_resumable(ENV, "gym", run2, out + "2", 0.0, plain, **kw) == "cut"
+    with pytest.raises(behaviour.RunSettingsError, match="other settings"):
+        behaviour.train_resumable(ENV, "gym", run2, out + "2", 0.0, cfg, **kw)
 
 
 # ----------------------------------------------------------------------------- Gymnasium

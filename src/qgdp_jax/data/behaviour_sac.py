@@ -80,6 +80,12 @@ class SACConfig(NamedTuple):
     lr: float = 3e-4
     reward_scale: float = 1.0
     hidden: tuple = (256, 256)
+    # in-loop evaluation (``EvalState``): ``eval_groups`` groups of ``eval_envs`` envs, each
+    # rolling a frozen float16-rounded copy of the actor for ``eval_length`` steps inside the
+    # training envs' batched physics call; 0 groups: none (the caller evaluates apart)
+    eval_groups: int = 0
+    eval_envs: int = 16
+    eval_length: int = 1000
 
 
 class Buffer(NamedTuple):
@@ -106,13 +112,33 @@ class TrainState(NamedTuple):
     key: jax.Array
     env_steps: jax.Array
     learn_from: jax.Array  # no updates before this env step (warm-up; refill after a resume)
+    eval: Any = None       # EvalState when cfg.eval_groups > 0
+
+
+class EvalState(NamedTuple):
+    """In-loop evaluation: ``K = eval_groups`` groups of ``E = eval_envs`` envs. Group k rolls
+    ``params[k]`` (the actor frozen, float16-rounded, at env step ``from_step[k]``) for
+    ``eval_length`` steps, then reports its returns and restarts with the current actor. The
+    groups start ``eval_length / K`` steps apart, so one evaluation ends every
+    ``eval_length / K`` iterations. The eval envs ride in the training envs' batched physics
+    step, whose cost barely grows with the batch (docs/datasets_v2.md), so evaluating is
+    almost free; a separate 1000-step rollout costs as much as ~1000 training iterations."""
+    env_state: Any    # (K * E, ...)
+    params: Any       # actor params stacked on a leading K axis
+    ret: jax.Array    # (K, E) returns so far
+    alive: jax.Array  # (K, E) 1 until the episode ends
+    t: jax.Array      # (K,) steps into the group's episode
+    valid: jax.Array  # (K,) False for a group's first, partial episode (after init or resume)
+    from_step: jax.Array  # (K,) env step at which params[k] was frozen
 
 
 def make_sac(env, obs_dim: int, action_dim: int, cfg: SACConfig = SACConfig()):
     """Returns ``(init(key) -> TrainState, train_chunk(state, n_iters) -> (state, metrics), actor)``.
 
     ``train_chunk`` is jitted with ``n_iters`` static; metrics hold per-chunk sums/counts of
-    finished training episodes' returns and the last losses."""
+    finished training episodes' returns and the last losses, and with ``cfg.eval_groups``
+    every iteration's ``eval_end`` (n_iters, K), ``eval_returns`` (n_iters, K, E) and
+    ``eval_from`` (n_iters, K); ``finished_evals`` reads them."""
     actor = Actor(action_dim, cfg.hidden)
     critic = Critic(cfg.hidden)
     a_tx = optax.adam(cfg.lr)
@@ -120,7 +146,46 @@ def make_sac(env, obs_dim: int, action_dim: int, cfg: SACConfig = SACConfig()):
     t_tx = optax.adam(cfg.lr)
     target_entropy = -float(action_dim)
     n = cfg.num_envs
+    k_groups, e_envs = cfg.eval_groups, cfg.eval_envs
+    n_eval = k_groups * e_envs
     v_reset, v_step = jax.vmap(env.reset), jax.vmap(env.step)
+
+    def init_eval(actor_params, key):
+        stride = cfg.eval_length // max(k_groups, 1)
+        return EvalState(
+            env_state=v_reset(jax.random.split(key, n_eval)),
+            params=jax.tree.map(lambda x: jnp.broadcast_to(x, (k_groups,) + x.shape),
+                                round_params(actor_params)),
+            ret=jnp.zeros((k_groups, e_envs)), alive=jnp.ones((k_groups, e_envs)),
+            t=jnp.arange(k_groups, dtype=jnp.int32) * stride,
+            valid=jnp.zeros(k_groups, bool), from_step=jnp.zeros(k_groups, jnp.int32))
+
+    def step_eval(ev: EvalState, obs, actor_params, env_steps, key):
+        """The eval groups' actions for ``obs`` (their envs' observations), and after the
+        batched physics step ``finish(s2, fresh)`` -> (new EvalState, metrics), ``fresh``
+        reset states for the groups that restart."""
+        o = obs.reshape((k_groups, e_envs) + obs.shape[1:])
+        act = jax.vmap(lambda p, x, k: policy_apply(actor, p, x, k))(
+            ev.params, o, jax.random.split(key, k_groups)).reshape((n_eval, -1))
+
+        def finish(s2, fresh):
+            ret = ev.ret + ev.alive * s2.reward.reshape(k_groups, e_envs)
+            alive = ev.alive * (1.0 - s2.done.reshape(k_groups, e_envs))
+            t = ev.t + 1
+            end = t >= cfg.eval_length
+            metrics = dict(eval_end=end & ev.valid, eval_returns=ret, eval_from=ev.from_step)
+            per_env = jnp.repeat(end, e_envs)
+            s3 = jax.tree.map(lambda f, x: jnp.where(
+                per_env.reshape(per_env.shape + (1,) * (x.ndim - 1)), f, x), fresh, s2)
+            now = round_params(actor_params)
+            params = jax.tree.map(lambda old, new: jnp.where(
+                end.reshape(end.shape + (1,) * new.ndim), new[None], old), ev.params, now)
+            ev2 = EvalState(s3, params, jnp.where(end[:, None], 0.0, ret),
+                            jnp.where(end[:, None], 1.0, alive), jnp.where(end, 0, t),
+                            ev.valid | end, jnp.where(end, env_steps, ev.from_step))
+            return ev2, metrics
+
+        return act, finish
 
     def init(key):
         k1, k2, k3, k4 = jax.random.split(key, 4)
@@ -135,7 +200,8 @@ def make_sac(env, obs_dim: int, action_dim: int, cfg: SACConfig = SACConfig()):
                      jnp.zeros((), jnp.int32))
         ts = TrainState(ap, cp, cp, log_alpha, a_tx.init(ap), c_tx.init(cp),
                         t_tx.init(log_alpha), env_state, jnp.zeros(n), buf, k4,
-                        jnp.zeros((), jnp.int32), jnp.asarray(cfg.warmup_steps, jnp.int32))
+                        jnp.zeros((), jnp.int32), jnp.asarray(cfg.warmup_steps, jnp.int32),
+                        init_eval(ap, jax.random.fold_in(k3, 1)) if n_eval else None)
         return jax.tree.map(jnp.copy, ts)  # distinct buffers: train_chunk donates its input
 
     def update(ts: TrainState, key):
@@ -182,7 +248,20 @@ def make_sac(env, obs_dim: int, action_dim: int, cfg: SACConfig = SACConfig()):
         learned = policy_apply(actor, ts.actor, s.obs, ka)
         uniform = jax.random.uniform(ka, learned.shape, minval=-1.0, maxval=1.0)
         act = jnp.where(ts.env_steps < cfg.warmup_steps, uniform, learned)
-        s2 = v_step(s, act)
+        if n_eval:  # one batched physics call for training and eval envs
+            key, ke = jax.random.split(key)
+            ev = ts.eval
+            act_e, finish_eval = step_eval(ev, ev.env_state.obs, ts.actor, ts.env_steps, ke)
+            both = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), s, ev.env_state)
+            s2_both = v_step(both, jnp.concatenate([act, act_e]))
+            s2 = jax.tree.map(lambda x: x[:n], s2_both)
+            fresh_both = v_reset(jax.random.split(kr, n + n_eval))  # one reset call for both
+            fresh = jax.tree.map(lambda x: x[:n], fresh_both)
+            ev, eval_metrics = finish_eval(jax.tree.map(lambda x: x[n:], s2_both),
+                                           jax.tree.map(lambda x: x[n:], fresh_both))
+        else:
+            s2 = v_step(s, act)
+            fresh = v_reset(jax.random.split(kr, n))
         term = s2.info["terminal"]
         b = ts.buffer
         pos = (b.ptr + jnp.arange(n)) % cfg.buffer_size
@@ -193,11 +272,10 @@ def make_sac(env, obs_dim: int, action_dim: int, cfg: SACConfig = SACConfig()):
         done = s2.done > 0
         fin_sum = jnp.where(done, ep_ret, 0.0).sum()
         fin_cnt = done.sum()
-        fresh = v_reset(jax.random.split(kr, n))
         s3 = jax.tree.map(lambda f, x: jnp.where(done.reshape(done.shape + (1,) * (x.ndim - 1)),
                                                  f, x), fresh, s2)
         ts = ts._replace(env_state=s3, ep_return=jnp.where(done, 0.0, ep_ret), buffer=b, key=key,
-                         env_steps=ts.env_steps + n)
+                         env_steps=ts.env_steps + n, eval=ev if n_eval else None)
 
         def learn(ts):
             ts, m = jax.lax.scan(update, ts, jax.random.split(ku, cfg.updates_per_iter))
@@ -210,15 +288,30 @@ def make_sac(env, obs_dim: int, action_dim: int, cfg: SACConfig = SACConfig()):
         ts, m = jax.lax.cond(ts.env_steps >= jnp.maximum(cfg.warmup_steps, ts.learn_from),
                              learn, skip, ts)
         m.update(ret_sum=fin_sum, ret_cnt=fin_cnt)
+        if n_eval:
+            m.update(eval_metrics)
         return ts, m
 
     def train_chunk(ts, n_iters):
         ts, m = jax.lax.scan(iteration, ts, None, length=n_iters)
         out = jax.tree.map(lambda x: x[-1], m)
         out["ret_sum"], out["ret_cnt"] = m["ret_sum"].sum(), m["ret_cnt"].sum()
+        for k in ("eval_end", "eval_returns", "eval_from"):  # every iteration's, (n_iters, K, ...)
+            if k in m:
+                out[k] = m[k]
         return ts, out
 
     return init, jax.jit(train_chunk, static_argnums=1, donate_argnums=0), actor
+
+
+def finished_evals(metrics: dict) -> list[tuple[int, np.ndarray]]:
+    """The in-loop evaluations that ended in a chunk (``train_chunk``'s metrics, on the host):
+    ``[(env step the actor was frozen at, (E,) returns)]`` in the order they ended."""
+    if "eval_end" not in metrics:
+        return []
+    end = np.asarray(metrics["eval_end"])
+    rets, frm = np.asarray(metrics["eval_returns"]), np.asarray(metrics["eval_from"])
+    return [(int(frm[i, k]), rets[i, k]) for i, k in zip(*np.nonzero(end))]
 
 
 def make_evaluator(env, actor: Actor, num_episodes: int, episode_length: int,

@@ -269,15 +269,21 @@ def rollout_segments(env_name: str, segments, num_envs: int, key, hidden=(256, 2
 
 # ----------------------------------------------------------------------------- build / load
 
-def _plan(env_name: str, kind: str, beh: dict | None, transitions: int, num_envs: int):
-    """[(snapshot index or None, steps_per_env)] and the number of parallel envs."""
+def _plan(env_name: str, kind: str, beh: dict | None, transitions: int, num_envs: int,
+          replay_envs: int | None = None):
+    """[(snapshot index or None, steps_per_env)] and the number of parallel envs.
+
+    medium-replay runs on the training run's ``num_envs`` streams, or on ``replay_envs``
+    (v2's recipe): each snapshot interval's env steps are then spread over fewer, longer
+    streams, so that episodes complete even where training ran many envs at once."""
     if kind == "random":
         return [(None, transitions // num_envs)], num_envs
     if kind in ("medium", "expert"):
         idx = beh["medium_index"] if kind == "medium" else beh["expert_index"]
         return [(idx, transitions // num_envs)], num_envs
     if kind == "medium-replay":
-        n, steps, med = beh["num_envs"], beh["snap_steps"], beh["medium_index"]
+        n = int(beh["num_envs"]) if replay_envs is None else int(replay_envs)
+        steps, med = beh["snap_steps"], beh["medium_index"]
         segs = [(None, int(steps[0]) // n)]
         segs += [(i, int(steps[i + 1] - steps[i]) // n) for i in range(med)]
         return [s for s in segs if s[1] > 0], n
@@ -542,7 +548,8 @@ def _build_v2(task, seed, root, *, force, transitions, num_envs, episode_length,
         if transitions % n:
             raise DataError(f"transitions {transitions} must be a multiple of num_envs {n}")
         beh = None if kind == "random" else load_behaviour(env_name, assets, "v2")
-        plan, n = _plan(env_name, kind, beh, transitions, n)
+        plan, n = _plan(env_name, kind, beh, transitions, n,
+                        table["envs"][env_name].get("medium_replay_num_envs"))
         hidden = beh["hidden"] if beh else (256, 256)
         segments = [(None if i is None else snapshot_params(beh, i), t) for i, t in plan]
         key = jax.random.fold_in(jax.random.PRNGKey(seed), envs.TASKS.index(f"{env_name}-{kind}"))
