@@ -121,8 +121,9 @@ def _score_and_save(env_name, out, env, actor, spec, snaps, snap_steps, curve, c
     t0 = time.time()
     flat = {k: np.stack([s[k] for s in snaps]) for k in snaps[0]}
     key, ks, kr, ke = jax.random.split(key, 4)
-    # all snapshots in few compiled calls: a batched step costs about the same up to ~1000 envs
-    group = max(1, min(len(snaps), 1024 // eval_episodes))
+    # all snapshots in one or two compiled calls: a batched step costs about the same from
+    # 128 to 1000+ envs (docs/datasets_v2.md), so a 1000-step rollout is the unit of cost
+    group = max(1, min(len(snaps), 2048 // eval_episodes))
     ev = sac.make_snapshot_evaluator(env, actor, eval_episodes, episode_length,
                                      group=group)(flat, ks)
     for row, r in zip(curve, ev):

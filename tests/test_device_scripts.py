@@ -187,7 +187,14 @@ def test_device_carry_takes_each_jobs_resume_state_and_nothing_else(tmp_path):
     empty.mkdir()
     p = subprocess.run(["bash", script, str(empty)], cwd=tmp_path, capture_output=True, text=True)
     assert p.returncode == 2
-    assert p.stderr.strip() == f"{empty}: no job tar (NAME.tar.gz) and no behaviour run folder"
+    assert p.stderr.strip() == (f"{empty}: not a job tar (NAME.tar.gz), a folder of them or a "
+                                "behaviour run folder")
+    # one job tar named alone: that job's state only
+    shutil.rmtree(carry)
+    p = subprocess.run(["bash", script, str(calls / "antmaze_expert.tar.gz")], cwd=tmp_path,
+                       capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    assert sorted(f.name for f in carry.iterdir()) == ["ant_expert_state.npz"]
 
 
 def test_runners_exit_with_the_trainers_status(tmp_path):
