@@ -10,7 +10,9 @@ without it for a fresh machine) and its partial artefacts in RUN and exits with 
 same command continues it. It stops when the return plateaus (``sac.plateau``: the last 20% of
 env steps added < 5% of the return, on in-loop evaluations every ``--eval-every`` env steps)
 or at ``--max-steps``, then scores the snapshots and writes DIR/ENV_policies.npz and
-DIR/ENV_curve.json (status 0). Snapshots are taken every ``--snapshot-every`` env steps up to
+DIR/ENV_curve.json (status 0). With ``--defer-scoring`` it stops once trained (status 4) and
+``--finalize --run-dir RUN --out DIR`` scores it later, on any machine (e.g. a CPU while the
+GPU trains the next env). Snapshots are taken every ``--snapshot-every`` env steps up to
 ``--dense-until`` (medium-replay is regenerated from them), plus the final (expert) one.
 
 Snapshots are scored after training, in batched rollouts. Writes DIR/ENV_policies.npz (float16
@@ -306,9 +308,12 @@ def train_resumable(env_name: str, physics: str, run_dir: str, out: str, wall_se
                     eval_every: int, max_steps: int, min_steps: int, plateau_frac: float,
                     plateau_tol: float, chunk_iters: int, eval_episodes: int,
                     ref_episodes: int, episode_length: int, seed: int, refill_steps: int,
-                    full_every_s: float, save_every_s: float = 60.0) -> str:
+                    full_every_s: float, save_every_s: float = 60.0,
+                    defer_scoring: bool = False) -> str:
     """SAC until the return plateaus, resumable across calls of ``wall_seconds`` each;
-    returns "done" (artefacts written to ``out``) or "cut" (state left in ``run_dir``)."""
+    returns "done" (artefacts written to ``out``), "cut" (state left in ``run_dir``) or, with
+    ``defer_scoring``, "trained": training is over (final snapshot saved, ``trained`` in the
+    record) and ``score_run`` is left to a later call, e.g. on a CPU (``--finalize --run-dir``)."""
     t_start = time.time()
     recipe = "v2" if physics == "gym" else "v1"
     env = datasets.make_physics_env(env_name, episode_length, physics)
@@ -332,6 +337,13 @@ def train_resumable(env_name: str, physics: str, run_dir: str, out: str, wall_se
         run = prev
         if run.get("done") and os.path.exists(os.path.join(out, f"{env_name}_policies.npz")):
             _log(f"[{env_name}] {run_dir} is finished; artefacts in {out}")
+            return "done"
+        if run.get("trained"):
+            if defer_scoring:
+                _log(f"[{env_name}] {run_dir} is trained; score it with --finalize --run-dir")
+                return "trained"
+            score_run(env_name, run_dir, out, eval_episodes=eval_episodes,
+                      ref_episodes=ref_episodes)
             return "done"
         z = np.load(os.path.join(run_dir, f"{env_name}_policies.npz"))
         n = len(z["snap_steps"])
@@ -439,10 +451,46 @@ def train_resumable(env_name: str, physics: str, run_dir: str, out: str, wall_se
         run["curve"].append(dict(env_steps=step, wall_s=round(wall0 + time.time() - t_train, 2),
                                  train_return=ret_sum / max(ret_cnt, 1),
                                  train_episodes=int(ret_cnt)))
+    run["trained"] = True
+    run["stopped"] = "plateau" if step < max_steps else "max_steps"
+    run["device"] = _device()  # of the call that finished training
     save(False)
-    result = {k: v for k, v in run.items() if k not in ("partial", "curve", "done")}
-    result.update(device=_device(), env_steps=step, stopped="plateau" if step < max_steps
-                  else "max_steps", train_wall_s=run["train_wall_s"])
+    if defer_scoring:
+        _log(f"[{env_name}] trained to env step {step}; score it with --finalize --run-dir")
+        return "trained"
+    score_run(env_name, run_dir, out, eval_episodes=eval_episodes, ref_episodes=ref_episodes,
+              t_start=t_start)
+    return "done"
+
+
+def score_run(env_name: str, run_dir: str, out: str, *, eval_episodes: int, ref_episodes: int,
+              t_start: float | None = None) -> dict:
+    """Score a trained resumable run (``train_resumable``'s record says ``trained``) on this
+    machine: every snapshot (``eval_episodes`` each), the expert's and uniform actions'
+    reference returns (``ref_episodes``), the medium choice, the medium-replay size check;
+    writes ``out``/ENV_policies.npz and ENV_curve.json and marks the run done."""
+    cpath = os.path.join(run_dir, f"{env_name}_curve.json")
+    run = read_json(cpath, "--run-dir")
+    if not (isinstance(run, dict) and run.get("trained")):
+        raise UserError(f"--finalize --run-dir: {run_dir} holds no trained run (its record "
+                        f"says it is still training; resume it without --finalize)")
+    t_start = time.time() if t_start is None else t_start
+    physics, episode_length = run["physics"], int(run["episode_length"])
+    recipe = "v2" if physics == "gym" else "v1"
+    env = datasets.make_physics_env(env_name, episode_length, physics)
+    _, action_dim = datasets.obs_action_dims(env_name, recipe)
+    cfg = sac.SACConfig(**(json.loads(json.dumps(sac.SACConfig()._asdict())) | {
+        k: tuple(v) if isinstance(v, list) else v for k, v in run["config"].items()}))
+    actor = sac.Actor(action_dim, cfg.hidden)
+    z = np.load(os.path.join(run_dir, f"{env_name}_policies.npz"))
+    snap_steps = [int(x) for x in z["snap_steps"]]
+    snaps = [{k[6:]: z[k][i] for k in z.files if k.startswith("actor/")}
+             for i in range(len(snap_steps))]
+    step = int(run["env_steps"])
+    result = {k: v for k, v in run.items() if k not in ("partial", "curve", "done", "trained")}
+    result.update(device=run.get("device", _device()), scored_on=_device(), env_steps=step,
+                  train_wall_s=run["train_wall_s"])
+    key = jax.random.fold_in(jax.random.PRNGKey(int(run["seed"])), 12345)
     res = _score_and_save(env_name, out, env, actor, None, snaps, snap_steps, run["curve"], cfg,
                           result, eval_episodes, ref_episodes, episode_length, key, t_start,
                           action_dim=action_dim)
@@ -450,13 +498,13 @@ def train_resumable(env_name: str, physics: str, run_dir: str, out: str, wall_se
         want = datasets.recipes.load_recipe("v2")["envs"][env_name]["medium_replay_min"]
         res["medium_replay_env_steps"] = res["medium_env_steps"]
         res["medium_replay_meets_d4rl_size"] = bool(res["medium_env_steps"] >= want)
-        if res["medium_env_steps"] < want or res["medium_env_steps"] > dense_until:
+        if res["medium_env_steps"] < want or res["medium_env_steps"] > run["dense_until"]:
             _log(f"[{env_name}] warning: medium point at {res['medium_env_steps']} env steps "
-                 f"(D4RL size {want}, dense snapshots up to {dense_until})")
+                 f"(D4RL size {want}, dense snapshots up to {run['dense_until']})")
         write_json(os.path.join(out, f"{env_name}_curve.json"), res, indent=1)
     run["done"] = True
     write_json(cpath, run, indent=1)
-    return status
+    return res
 
 
 def random_returns(env, action_dim, num_episodes, episode_length, key):
@@ -517,7 +565,11 @@ def main(argv=None):
     p.add_argument("--episode-length", type=int, default=1000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--finalize", action="store_true",
-                   help="no training: add reference scores/medium choice to a cut run in --out")
+                   help="no training: add reference scores/medium choice to a cut run in --out; "
+                        "with --run-dir, score a trained run (see --defer-scoring) into --out")
+    p.add_argument("--defer-scoring", action="store_true",
+                   help="with --run-dir: stop once trained (exit 4) and leave the scoring of the "
+                        "snapshots to a later --finalize --run-dir, e.g. on another machine")
     p.add_argument("--physics", choices=("brax", "gym"), default="brax",
                    help="brax: brax's MJX envs (v1 datasets); gym: Gymnasium-v5 physics "
                         "(qgdp_jax.envs.gym_mjx, v2 datasets; needs --run-dir)")
@@ -569,9 +621,15 @@ def main(argv=None):
     if a.physics != "brax" and not a.run_dir and not a.finalize:
         raise UserError("--physics gym needs --run-dir (the resumable trainer)")
     output_dir(a.out, "--out")
+    if a.finalize and a.run_dir:
+        score_run(a.env, a.run_dir, a.out, eval_episodes=a.eval_episodes,
+                  ref_episodes=a.ref_episodes)
+        return 0
     if a.finalize:
         finalize(a.env, a.out, a.eval_episodes, a.ref_episodes, a.episode_length, a.seed)
         return 0
+    if a.defer_scoring and not a.run_dir:
+        raise UserError("--defer-scoring needs --run-dir (the resumable trainer)")
     cfg = sac.SACConfig(num_envs=a.num_envs, updates_per_iter=a.updates_per_iter,
                         batch_size=a.batch_size, buffer_size=a.buffer_size,
                         warmup_steps=a.warmup_steps, discount=a.discount, lr=a.lr,
@@ -583,7 +641,7 @@ def main(argv=None):
             a.physics, cfg, seed=a.seed, episode_length=a.episode_length,
             chunk_iters=a.chunk_iters, snapshot_every=a.snapshot_every,
             dense_until=a.dense_until, eval_every=a.eval_every))
-        return 0 if _run_resumable(a, cfg) == "done" else 3
+        return {"done": 0, "cut": 3, "trained": 4}[_run_resumable(a, cfg)]
     train(a.env, a.out, a.wall_seconds, a.snapshot_every, a.max_steps, cfg, a.chunk_iters,
           a.eval_episodes, a.ref_episodes, a.episode_length, a.seed)
     return 0
@@ -597,7 +655,8 @@ def _run_resumable(a, cfg):
             min_steps=a.min_steps, plateau_frac=a.plateau_frac, plateau_tol=a.plateau_tol,
             chunk_iters=a.chunk_iters, eval_episodes=a.eval_episodes,
             ref_episodes=a.ref_episodes, episode_length=a.episode_length, seed=a.seed,
-            refill_steps=a.refill_steps, full_every_s=a.full_checkpoint_every)
+            refill_steps=a.refill_steps, full_every_s=a.full_checkpoint_every,
+            defer_scoring=a.defer_scoring)
 
 
 if __name__ == "__main__":

@@ -16,8 +16,10 @@
 # Returns in $OUT: ENV_run.tar.gz (curve, snapshots so far, the newest light checkpoint),
 # ENV_log.txt, card.txt, and once the return has plateaued
 # ENV_policies.npz + ENV_curve.json (copy them to src/qgdp_jax/assets/behaviour_v2/).
-# The runner exits with the trainer's status: 0 done, 3 cut (run the same command again), 124 or
-# 137 stopped by the time limit (the state of its last save stays).
+# The runner exits with the trainer's status: 0 done, 3 cut (run the same command again), 4
+# trained with DEFER_SCORING=1 (no scoring on the card: unpack ENV_run.tar.gz here and run
+# `python -m experiments.behaviour ENV --physics gym --run-dir DIR --out OUT --finalize
+# --eval-episodes 16`), 124 or 137 stopped by the time limit (the state of its last save stays).
 # build: `experiments.datasets info TASKS --recipe v2 --json-out $OUT/v2_info.json` (builds
 # each set, Minari under .device_cache/data/minari; stats and sha256 come back).
 # DETERMINISTIC=1 adds --xla_gpu_deterministic_ops=true to XLA_FLAGS for build (slower).
@@ -37,6 +39,7 @@ case $mode in
     # chunk (13,312 env steps) up to 1M, 8 in-loop eval groups of 16 episodes
     extra=(--num-envs 1024 --updates-per-iter 256 --chunk-iters 13 --dense-until 1000000
            --eval-groups 8)
+    [ "${DEFER_SCORING:-0}" = 1 ] && extra+=(--defer-scoring)
     run=$cache/behaviour_v2/$env
     if [ ! -f "$run/${env}_curve.json" ] && [ -f ".device_carry/${env}_run.tar.gz" ]; then
       mkdir -p "$run" && tar -xzf ".device_carry/${env}_run.tar.gz" -C "$run"

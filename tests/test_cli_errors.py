@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from experiments import (antmaze_expert, behaviour, bench, bench_baselines, bench_grid_eval,
-                         bench_physics, datasets, grid_eval, gym_check, scaling, suite, toy, train)
+                         bench_physics, bench_sac, datasets, grid_eval, gym_check, scaling, suite,
+                         toy, train)
 from experiments.common import output_dir, UserError
 from qgdp_jax.data.d4rl_io import write_d4rl_hdf5
 from qgdp_jax.util.files import writable_dir
@@ -17,7 +18,7 @@ CLIS = {"train": train, "grid_eval": grid_eval, "datasets": datasets, "toy": toy
         "suite": suite, "behaviour": behaviour, "bench": bench, "scaling": scaling,
         "bench_grid_eval": bench_grid_eval, "gym_check": gym_check,
         "bench_physics": bench_physics, "antmaze_expert": antmaze_expert,
-        "bench_baselines": bench_baselines}
+        "bench_baselines": bench_baselines, "bench_sac": bench_sac}
 
 
 def _hopper_arrays(n=20, obs_dim=11, rewards=None):
@@ -193,6 +194,12 @@ CASES = [
     ("behaviour", BEHAVIOUR + ["--plateau-frac", "0"], "--plateau-frac"),
     ("behaviour", BEHAVIOUR + ["--eval-every", "0"], "--eval-every"),
     ("behaviour", ["references", "{root}/empty", "v3"], "v1 or v2"),
+    ("behaviour", BEHAVIOUR + ["--defer-scoring"], "--defer-scoring needs --run-dir"),
+    ("behaviour", BEHAVIOUR + ["--eval-groups", "-1"], "--eval-groups"),
+    ("behaviour", BEHAVIOUR + ["--eval-groups", "2"], "--eval-groups needs --run-dir"),
+    ("behaviour", BEHAVIOUR + ["--eval-groups", "2000"], "exceeds --episode-length"),
+    ("bench_sac", ["--configs", "128x32"], "NUM_ENVS:UPDATES_PER_ITER"),
+    ("bench_sac", ["--configs", "0:32"], "--configs num_envs"),
     # gym_check, bench_physics
     ("gym_check", ["hopper", "--assets", "{root}/empty"], "no behaviour artefact"),
     ("gym_check", ["hopper", "--steps", "0"], "--steps"),

@@ -471,6 +471,44 @@ def test_train_resumable_with_in_loop_evals(tmp_path, toy_physics):
         behaviour.train_resumable(ENV, "gym", run2, out + "2", 0.0, cfg, **kw)
 
 
+def test_deferred_scoring_trains_then_scores_elsewhere(tmp_path, toy_physics):
+    """--defer-scoring: the run stops trained (exit 4) with its final snapshot and no
+    artefact; run again it neither trains nor scores; --finalize --run-dir then scores it
+    (exit 0) into the artefacts a plain run writes; a run still training is refused (exit 2)."""
+    from experiments import behaviour
+    run, out = str(tmp_path / "run"), str(tmp_path / "out")
+    args = [ENV, "--physics", "gym", "--run-dir", run, "--out", out, "--num-envs", "4",
+            "--updates-per-iter", "2", "--batch-size", "8", "--buffer-size", "512",
+            "--warmup-steps", "16", "--hidden", "8", "8", "--snapshot-every", "40",
+            "--dense-until", "200", "--max-steps", "400", "--chunk-iters", "5",
+            "--eval-episodes", "2", "--ref-episodes", "3", "--episode-length", "20",
+            "--eval-groups", "2", "--wall-seconds", "1e9"]
+    assert behaviour.main(args + ["--defer-scoring"]) == 4
+    rec = json.load(open(os.path.join(run, f"{ENV}_curve.json")))
+    assert rec["trained"] and not rec.get("done") and rec["env_steps"] == 400
+    assert rec["stopped"] == "max_steps"
+    assert not os.path.exists(os.path.join(out, f"{ENV}_policies.npz"))
+    z = np.load(os.path.join(run, f"{ENV}_policies.npz"))
+    assert list(z["snap_steps"]) == [20, 60, 100, 140, 180, 400]
+    mtime = os.path.getmtime(os.path.join(run, f"{ENV}_policies.npz"))
+    assert behaviour.main(args + ["--defer-scoring"]) == 4
+    assert os.path.getmtime(os.path.join(run, f"{ENV}_policies.npz")) == mtime  # not retrained
+    assert behaviour.main([ENV, "--physics", "gym", "--run-dir", run, "--out", out,
+                           "--finalize", "--eval-episodes", "2", "--ref-episodes", "3"]) == 0
+    curve = json.load(open(os.path.join(out, f"{ENV}_curve.json")))
+    beh = datasets.load_behaviour(ENV, out)
+    assert beh["snap_steps"][-1] == 400 and curve["env_steps"] == 400
+    assert curve["stopped"] == "max_steps" and "reference" in curve
+    assert all(np.isfinite(r["eval_return"]) for r in curve["curve"])
+    assert json.load(open(os.path.join(run, f"{ENV}_curve.json")))["done"]
+    assert behaviour.main(args) == 0   # done: a plain call reports it and leaves it
+    fresh = str(tmp_path / "fresh")
+    assert behaviour.main([a if a != run else fresh for a in args] + [
+        "--wall-seconds", "1e-6"]) == 3
+    assert behaviour.main([ENV, "--physics", "gym", "--run-dir", fresh, "--out", out,
+                           "--finalize"]) == 2
+
+
 # ----------------------------------------------------------------------------- Gymnasium
 
 @pytest.mark.long

@@ -214,3 +214,25 @@ def test_runners_exit_with_the_trainers_status(tmp_path):
                            env=dict(env, OUT=str(out)), capture_output=True, text=True)
         assert p.returncode == 3, (args, p.stderr)
         assert " exit 3 at " in (out / log).read_text()
+
+
+def test_behaviour_runner_defers_scoring_on_request(tmp_path):
+    """DEFER_SCORING=1: device_behaviour.sh train passes --defer-scoring to the trainer (with
+    the GPU settings: 1024 envs, in-loop eval groups) and exits with its status 4 (trained)."""
+    env = _stand_in_layout(tmp_path)
+    for name in ("device_behaviour.sh", "pack_behaviour_run.sh"):
+        shutil.copy(os.path.join(ROOT, "experiments", name), tmp_path / "experiments")
+    args_file = tmp_path / "args.txt"
+    (tmp_path / "bin" / "python").write_text(f'#!/bin/sh\necho "$@" > {args_file}\nexit 4\n')
+    (tmp_path / "bin" / "python").chmod(0o755)
+    for defer in ("0", "1"):
+        out = tmp_path / f"out{defer}"
+        out.mkdir()
+        p = subprocess.run(["bash", "experiments/device_behaviour.sh", "100", "train", "ant"],
+                           cwd=tmp_path, env=dict(env, OUT=str(out), DEFER_SCORING=defer),
+                           capture_output=True, text=True)
+        assert p.returncode == 4, p.stderr
+        words = args_file.read_text().split()
+        assert words[words.index("--num-envs") + 1] == "1024"
+        assert words[words.index("--eval-groups") + 1] == "8"
+        assert ("--defer-scoring" in words) == (defer == "1")
