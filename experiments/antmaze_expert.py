@@ -6,7 +6,8 @@
 
 ``train`` runs ``sac.make_sac`` on ``antmaze.AntDirectionEnv`` for ``--wall-seconds`` (the
 first chunk's compilation included; a final 1000-step evaluation of the deterministic policy
-follows) and
+follows unless ``--eval-episodes 0``; ``--eval-groups K`` evaluates in the loop instead, at
+almost no cost, as the v2 behaviour runs do) and
 writes DIR/ant_expert.npz (float16 actor, the artefact ``antmaze.load_expert`` reads),
 DIR/ant_expert.json (curve, settings, device, timings) and DIR/ant_expert_state.npz (networks,
 optimizers, temperature, env-step count: ``--resume`` continues from it; the replay buffer is
@@ -90,18 +91,22 @@ def train(a) -> dict:
         raise DataError(f"--resume but no {state_path}")
     os.makedirs(a.out, exist_ok=True)
     dcfg = antmaze.DirectionConfig(resample_every=a.resample_every,
-                                   ctrl_cost_weight=a.ctrl_cost, healthy_reward=a.healthy_reward)
+                                   ctrl_cost_weight=a.ctrl_cost, healthy_reward=a.healthy_reward,
+                                   episode_length=a.episode_length)
     env = antmaze.make_direction_env(dcfg)
     cfg = sac.SACConfig(num_envs=a.num_envs, updates_per_iter=a.updates_per_iter,
                         batch_size=a.batch_size, buffer_size=a.buffer_size,
-                        warmup_steps=a.warmup_steps, lr=a.lr, hidden=tuple(a.hidden))
+                        warmup_steps=a.warmup_steps, lr=a.lr, hidden=tuple(a.hidden),
+                        eval_groups=a.eval_groups, eval_envs=a.eval_group_envs,
+                        eval_length=dcfg.episode_length)
     init, train_chunk, actor = sac.make_sac(env, antmaze.OBS_DIM, antmaze.ACTION_DIM, cfg)
     key = jax.random.PRNGKey(a.seed)
-    curve, wall_before = [], 0.0
+    curve, evals, wall_before = [], [], 0.0
     ts = init(jax.random.fold_in(key, 0))
     if a.resume:
         ts, meta = _load_state(state_path, ts)
         curve, wall_before = meta["curve"], meta["train_wall_s"]
+        evals = meta.get("evals", [])
         # a fresh key stream per resume (the buffer restarts empty anyway)
         ts = ts._replace(key=jax.random.fold_in(key, len(curve) + 1))
         print(f"resumed at {int(ts.env_steps)} env steps", flush=True)
@@ -116,23 +121,32 @@ def train(a) -> dict:
         ret_sum += float(m["ret_sum"])
         ret_cnt += float(m["ret_cnt"])
         wall = time.time() - t0
+        for frozen_at, r in sac.finished_evals(m):  # in-loop evaluations (--eval-groups)
+            evals.append(dict(env_steps=frozen_at, wall_s=round(wall_before + wall, 1),
+                              eval_return=float(r.mean()), eval_std=float(r.std())))
+            print(f"eval of step {frozen_at}: return {r.mean():.1f} +- {r.std():.1f} "
+                  f"({len(r)} episodes, stochastic)", flush=True)
         done = wall > a.wall_seconds or int(ts.env_steps) >= a.max_steps
         if time.time() - last_save > a.save_every_s or done:
             curve.append(dict(env_steps=int(ts.env_steps), wall_s=round(wall_before + wall, 1),
                               train_return=ret_sum / max(ret_cnt, 1.0),
                               train_episodes=int(ret_cnt), alpha=float(m["alpha"]),
-                              q=float(m["q"]), critic_loss=float(m["critic_loss"])))
+                              q=float(m["q"]), critic_loss=float(m["critic_loss"]),
+                              num_envs=cfg.num_envs, updates_per_iter=cfg.updates_per_iter))
             ret_sum = ret_cnt = 0.0
             print(f"step {curve[-1]['env_steps']} wall {curve[-1]['wall_s']}s return "
                   f"{curve[-1]['train_return']:.1f} alpha {curve[-1]['alpha']:.3f}", flush=True)
-            meta = dict(curve=curve, train_wall_s=wall_before + wall)
+            meta = dict(curve=curve, evals=evals, train_wall_s=wall_before + wall)
             _save_state(state_path, ts, meta)
-            result.update(curve=curve, train_wall_s=round(wall_before + wall, 1),
+            result.update(curve=curve, evals=evals, train_wall_s=round(wall_before + wall, 1),
                           env_steps=int(ts.env_steps))
             _save_artefact(a.out, ts, cfg.hidden, result)
             last_save = time.time()
         if done:
             break
+    if a.eval_episodes == 0:  # no separate rollout (a 1000-step one costs ~3 min on a GPU)
+        print(f"done: {int(ts.env_steps)} env steps", flush=True)
+        return result
     ev = sac.make_evaluator(env, actor, a.eval_episodes, dcfg.episode_length,
                             deterministic=True)
     rets = np.asarray(ev(sac.round_params(ts.actor), jax.random.fold_in(key, 99)))
@@ -223,7 +237,14 @@ def main(argv=None) -> int:
     t.add_argument("--resample-every", type=int, default=100)
     t.add_argument("--ctrl-cost", type=float, default=0.1)
     t.add_argument("--healthy-reward", type=float, default=1.0)
-    t.add_argument("--eval-episodes", type=int, default=32)
+    t.add_argument("--eval-episodes", type=int, default=32,
+                   help="episodes of the final deterministic evaluation (0: none)")
+    t.add_argument("--eval-groups", type=int, default=0,
+                   help="in-loop evaluation: groups of --eval-group-envs envs riding in the "
+                        "training physics step, one result every episode-length / groups "
+                        "iterations (sac.EvalState)")
+    t.add_argument("--eval-group-envs", type=int, default=16)
+    t.add_argument("--episode-length", type=int, default=1000)
     t.add_argument("--seed", type=int, default=0)
     e = sub.add_parser("evaluate")
     e.add_argument("--out", required=True)
@@ -244,12 +265,18 @@ def main(argv=None) -> int:
         if v is not None and not 0.0 <= v < float("inf"):
             raise UserError(f"--{name.replace('_', '-')} must be a finite number >= 0, got {v}")
     for name in ("max_steps", "num_envs", "updates_per_iter", "batch_size", "buffer_size",
-                 "chunk_iters", "resample_every", "eval_episodes", "episodes"):
+                 "chunk_iters", "resample_every", "episodes", "eval_group_envs",
+                 "episode_length"):
         if getattr(a, name, None) is not None:
             at_least(getattr(a, name), 1, "--" + name.replace("_", "-"))
     at_least(a.seed, 0, "--seed")
     if a.cmd == "train":
         at_least(a.warmup_steps, 0, "--warmup-steps")
+        at_least(a.eval_episodes, 0, "--eval-episodes")
+        at_least(a.eval_groups, 0, "--eval-groups")
+        if a.eval_groups > a.episode_length:
+            raise UserError(f"--eval-groups {a.eval_groups} exceeds --episode-length "
+                            f"{a.episode_length} (groups start episode-length / groups apart)")
         if min(a.hidden) < 1:
             raise UserError(f"--hidden wants layer widths >= 1, got {a.hidden}")
     elif a.assets is not None:

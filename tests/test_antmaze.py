@@ -16,6 +16,8 @@ import subprocess
 import sys
 from collections import deque
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -192,6 +194,52 @@ def test_relabel_and_stats_constructed():
     # the same definition for a D4RL file's episode returns (experiments.train)
     assert antmaze_data.behaviour_success([0.0, 2.0, 0.0, 1.0]) == 50.0
     assert antmaze_data._chunk_len(1001) == 91
+
+
+class _DirectionStandIn:
+    """The direction task's shapes (29 obs, 8 actions), reward 1 per step, no termination."""
+
+    def __init__(self, episode_length):
+        self.episode_length = episode_length
+
+    def reset(self, rng):
+        from brax.envs.base import State
+        z = jnp.zeros(())
+        return State(pipeline_state=None, obs=0.05 * jax.random.normal(rng, (antmaze.OBS_DIM,)),
+                     reward=z, done=z, metrics={},
+                     info={"steps": z, "truncation": z, "terminal": z})
+
+    def step(self, s, a):
+        steps = s.info["steps"] + 1
+        cut = (steps >= self.episode_length).astype(jnp.float32)
+        obs = 0.9 * s.obs + 0.1 * jnp.concatenate([a, a, a, a[:5]])
+        return s.replace(obs=obs, reward=jnp.ones(()), done=cut,
+                         info={"steps": steps, "terminal": jnp.zeros(()), "truncation": cut})
+
+
+def test_expert_trains_with_in_loop_evals_and_resumes_on_more_envs(tmp_path, monkeypatch):
+    """--eval-groups 2, episode length 10, 4 envs: one evaluation every 5 iterations (20 env
+    steps) after each group's first partial episode, each return 10 (reward 1 per step); a
+    resume on 8 envs keeps the evaluations and records each curve row's envs."""
+    from experiments import antmaze_expert
+    monkeypatch.setattr(antmaze, "make_direction_env",
+                        lambda cfg: _DirectionStandIn(cfg.episode_length))
+    out = str(tmp_path)
+    base = ["train", "--out", out, "--updates-per-iter", "1", "--batch-size", "8",
+            "--warmup-steps", "8", "--hidden", "8", "8", "--chunk-iters", "5",
+            "--episode-length", "10", "--eval-groups", "2", "--eval-episodes", "0",
+            "--wall-seconds", "1e9"]
+    assert antmaze_expert.main(base + ["--num-envs", "4", "--max-steps", "100"]) == 0
+    rec = json.load(open(os.path.join(out, "ant_expert.json")))
+    # group 1 first ends (partial) at iteration 5, frozen at env step 16; group 0 at 10 (36)
+    assert [e["env_steps"] for e in rec["evals"]] == [16, 36, 56]
+    assert all(e["eval_return"] == 10.0 and e["eval_std"] == 0.0 for e in rec["evals"])
+    assert "eval_return_deterministic" not in rec and rec["env_steps"] == 100
+    assert antmaze_expert.main(base + ["--num-envs", "8", "--max-steps", "300", "--resume"]) == 0
+    rec = json.load(open(os.path.join(out, "ant_expert.json")))
+    assert [e["env_steps"] for e in rec["evals"]][:3] == [16, 36, 56]
+    assert len(rec["evals"]) > 3 and rec["evals"][3]["env_steps"] > 100
+    assert {r["num_envs"] for r in rec["curve"]} == {4, 8} and rec["env_steps"] == 300
 
 
 def test_expert_cli_bad_input_exits_2(tmp_path, capsys):
