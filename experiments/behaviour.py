@@ -35,8 +35,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments.common import (ArgumentParser, UserError, at_least, atomic_open, cli_main,
-                                exit_status, finite_positive, input_file, output_dir, read_json,
-                                write_json)
+                                exit_status, finite_positive, input_file, output_dir,
+                                output_file, read_json, write_json)
 from qgdp_jax import envs
 from qgdp_jax.data import behaviour_sac as sac
 from qgdp_jax.data import generated as datasets
@@ -231,34 +231,46 @@ def write_references(assets: str = "src/qgdp_jax/assets", recipe: str = "v1") ->
 
 def plot_curves(assets: str = "src/qgdp_jax/assets/behaviour",
                 out: str = "docs/results/behaviour/training_curves.png") -> str:
-    """Return vs env steps of every ENV_curve.json (batched evals of the float16 snapshots,
-    and the mean return of training episodes finished since the previous snapshot)."""
+    """Return vs env steps of every ENV_curve.json in ``assets`` (a finished artefact folder
+    or a folder of run records): batched evals of the float16 snapshots where scored, the
+    resumable runs' evaluations (in-loop ones at the step their actor was frozen at), and the
+    mean return of training episodes finished since the previous snapshot."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     names = [e for e in envs.ENVS if os.path.exists(os.path.join(assets, f"{e}_curve.json"))]
+    if not names:
+        raise UserError(f"plot: no ENV_curve.json in {assets}")
     fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names), 3.4), squeeze=False)
     for ax, e in zip(axes[0], names):
         with open(os.path.join(assets, f"{e}_curve.json")) as f:
             d = json.load(f)
         c = d["curve"]
         x = [r["env_steps"] for r in c]
-        ax.plot(x, [r["eval_return"] for r in c], "o-",
-                label=f"snapshot eval ({d.get('eval_episodes', 32)} ep)")
+        if any("eval_return" in r for r in c):
+            ax.plot(x, [r.get("eval_return", float("nan")) for r in c], "o-", ms=3,
+                    label=f"snapshot eval ({d.get('eval_episodes', 32)} ep)")
+        ev = d.get("evals") or []
+        if ev:
+            kind = "in-loop eval" if ev[0].get("in_loop") else "eval"
+            ax.plot([r["env_steps"] for r in ev], [r["eval_return"] for r in ev], "D-", ms=4,
+                    label=f"{kind} (actor frozen at this step)")
         tr = [r["train_return"] if r.get("train_episodes", 1) > 0 else float("nan") for r in c]
-        ax.plot(x, tr, "s--", label="training episodes (none finished = gap)")
-        if d.get("medium_index") is not None and d["medium_index"] >= 0:
+        ax.plot(x, tr, "s--", ms=2, alpha=0.6, label="training episodes (none finished = gap)")
+        if d.get("medium_index") is not None and d["medium_index"] >= 0 and "eval_return" in c[0]:
             m = d["medium_index"]
             ax.plot([x[m]], [c[m]["eval_return"]], "r*", ms=14, label="medium snapshot")
-        ax.set_title(f"{e}: {d.get('train_wall_s', float('nan')):.0f} s SAC on "
-                     f"{d.get('device', 'an unrecorded device')}")
+        reached = f", {d['env_steps'] / 1e6:.2f}M steps" if d.get("partial") else ""
+        where = f"\non {d['device']}" if d.get("device") else ""
+        ax.set_title(f"{e}: {d.get('train_wall_s', float('nan')):.0f} s SAC{reached}{where}",
+                     fontsize=9)
         ax.set_xlabel("env steps")
-        ax.set_ylabel("episode return (MJX)")
+        ax.set_ylabel("episode return")
         ax.grid(alpha=0.3)
     for ax in axes[0]:
         ax.legend(fontsize=7)
     fig.tight_layout()
-    os.makedirs(os.path.dirname(out), exist_ok=True)
+    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
     fig.savefig(out, dpi=110)
     return out
 
@@ -531,8 +543,13 @@ def random_returns(env, action_dim, num_episodes, episode_length, key):
 @cli_main
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else argv
-    if argv[:1] == ["plot"]:  # python -m experiments.behaviour plot
-        print(plot_curves())
+    if argv[:1] == ["plot"]:  # python -m experiments.behaviour plot [ASSETS [OUT.png]]
+        if len(argv) > 3:
+            raise UserError(f"plot [ASSETS [OUT.png]]: too many arguments: {' '.join(argv[1:])}")
+        kw = dict(zip(("assets", "out"), argv[1:]))
+        if "out" in kw:
+            output_file(kw["out"], "plot OUT.png")
+        print(plot_curves(**kw))
         return 0
     if argv[:1] == ["references"]:  # python -m experiments.behaviour references [ASSETS [v2]]
         assets = argv[1] if len(argv) > 1 else "src/qgdp_jax/assets"

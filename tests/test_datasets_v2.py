@@ -509,6 +509,34 @@ def test_deferred_scoring_trains_then_scores_elsewhere(tmp_path, toy_physics):
                            "--finalize"]) == 2
 
 
+def test_plot_draws_in_loop_evals_at_their_frozen_steps(tmp_path):
+    """`behaviour plot DIR OUT`: a run record's in-loop evaluations are drawn at the env steps
+    their actors were frozen at, beside the training returns (gaps where none finished); a
+    finished artefact's snapshot scores and medium star too; no record: exit 2."""
+    import matplotlib.pyplot as plt
+    from experiments import behaviour
+    run = {"partial": True, "env_steps": 500, "train_wall_s": 12.0,
+           "curve": [{"env_steps": 100, "train_return": 5.0, "train_episodes": 2},
+                     {"env_steps": 200, "train_return": 0.0, "train_episodes": 0}],
+           "evals": [{"env_steps": 36, "eval_return": 3.0, "in_loop": True},
+                     {"env_steps": 76, "eval_return": 4.0, "in_loop": True}]}
+    done = {"train_wall_s": 9.0, "device": "cpu", "medium_index": 1, "eval_episodes": 16,
+            "curve": [{"env_steps": 10, "train_return": 1.0, "eval_return": 2.0},
+                      {"env_steps": 20, "train_return": 2.0, "eval_return": 6.0}]}
+    json.dump(run, open(tmp_path / "hopper_curve.json", "w"))
+    json.dump(done, open(tmp_path / "walker2d_curve.json", "w"))
+    out = str(tmp_path / "fig" / "curves.png")
+    assert behaviour.main(["plot", str(tmp_path), out]) == 0 and os.path.getsize(out) > 0
+    hop, walk = plt.gcf().axes
+    ev, tr = hop.lines
+    assert list(ev.get_xdata()) == [36, 76] and list(ev.get_ydata()) == [3.0, 4.0]
+    assert tr.get_ydata()[0] == 5.0 and np.isnan(tr.get_ydata()[1])
+    snap, _, star = walk.lines
+    assert list(snap.get_ydata()) == [2.0, 6.0] and list(star.get_xdata()) == [20]
+    plt.close("all")
+    assert behaviour.main(["plot", str(tmp_path / "fig")]) == 2
+
+
 # ----------------------------------------------------------------------------- Gymnasium
 
 @pytest.mark.long
