@@ -114,8 +114,29 @@ def train(env_name: str, out: str, wall_seconds: float, snapshot_every: int, max
                            eval_episodes, ref_episodes, episode_length, key, t_start)
 
 
+def choose_medium(snap_eval, snap_steps, expert_return: float, min_steps: int = 0) -> dict:
+    """The medium snapshot: the one (the expert, last, excluded) whose score is closest to 1/3
+    of the expert's return, among those at or after ``min_steps`` env steps when there are any
+    (v2: the recipe's ``medium_replay_min``, so that medium-replay, the stream up to it, has
+    D4RL's size; a SAC that passes 1/3 earlier then gets a medium above 1/3, as several of
+    D4RL's own do). The unconstrained choice is reported beside it."""
+    cand = np.asarray(snap_eval[:-1], np.float64)
+    if not len(cand):
+        return dict(medium_index=0, medium_rule="only the expert snapshot")
+    dist = np.abs(cand - expert_return / 3.0)
+    free = int(np.argmin(dist))
+    late = np.flatnonzero(np.asarray(snap_steps[:-1]) >= min_steps)
+    if min_steps <= 0 or not len(late) or free in late:
+        return dict(medium_index=free, medium_rule="closest to 1/3 of the expert")
+    med = int(late[np.argmin(dist[late])])
+    return dict(medium_index=med, medium_rule=f"closest to 1/3 of the expert at or after "
+                f"{min_steps} env steps", unconstrained_medium_index=free,
+                unconstrained_medium_ratio=float(cand[free] / expert_return))
+
+
 def _score_and_save(env_name, out, env, actor, spec, snaps, snap_steps, curve, cfg, result,
-                    eval_episodes, ref_episodes, episode_length, key, t_start, action_dim=None):
+                    eval_episodes, ref_episodes, episode_length, key, t_start, action_dim=None,
+                    min_medium_steps: int = 0):
     """Score all snapshots, measure reference returns, pick medium, prune, write artefacts.
 
     Kept in the artefact: snapshots 0..medium (medium-replay regenerates from them) and the
@@ -136,8 +157,8 @@ def _score_and_save(env_name, out, env, actor, spec, snaps, snap_steps, curve, c
     exp_ret = np.asarray(ref_eval(sac.params_from_numpy(snaps[-1]), ke))
     action_dim = spec.action_dim if action_dim is None else action_dim
     rand_ret = np.asarray(random_returns(env, action_dim, ref_episodes, episode_length, kr))
-    cand = snap_eval[:-1]
-    med = int(np.argmin(np.abs(cand - exp_ret.mean() / 3.0))) if len(cand) else 0
+    choice = choose_medium(snap_eval, snap_steps, float(exp_ret.mean()), min_medium_steps)
+    med = choice["medium_index"]
     keep = list(range(med + 1)) + [len(snaps) - 1]
     result.update(
         curve=curve, snapshot_eval_s=round(eval_s, 2), eval_episodes=eval_episodes,
@@ -146,7 +167,7 @@ def _score_and_save(env_name, out, env, actor, spec, snaps, snap_steps, curve, c
                        expert=float(exp_ret.mean()), expert_std=float(exp_ret.std()),
                        episodes=ref_episodes, policy="stochastic tanh-Gaussian (behaviour)",
                        measured_on=_device()),
-        medium_index=med, medium_env_steps=snap_steps[med],
+        **choice, medium_env_steps=snap_steps[med],
         medium_eval_return=float(snap_eval[med]),
         medium_ratio=float(snap_eval[med] / exp_ret.mean()), expert_index=len(keep) - 1,
         snapshots_total=len(snaps), snapshots_kept=keep)
@@ -503,11 +524,12 @@ def score_run(env_name: str, run_dir: str, out: str, *, eval_episodes: int, ref_
     result.update(device=run.get("device", _device()), scored_on=_device(), env_steps=step,
                   train_wall_s=run["train_wall_s"])
     key = jax.random.fold_in(jax.random.PRNGKey(int(run["seed"])), 12345)
+    want = (datasets.recipes.load_recipe("v2")["envs"][env_name]["medium_replay_min"]
+            if physics == "gym" else 0)
     res = _score_and_save(env_name, out, env, actor, None, snaps, snap_steps, run["curve"], cfg,
                           result, eval_episodes, ref_episodes, episode_length, key, t_start,
-                          action_dim=action_dim)
+                          action_dim=action_dim, min_medium_steps=want)
     if physics == "gym":  # does medium-replay reach D4RL's size? (before trimming tails)
-        want = datasets.recipes.load_recipe("v2")["envs"][env_name]["medium_replay_min"]
         res["medium_replay_env_steps"] = res["medium_env_steps"]
         res["medium_replay_meets_d4rl_size"] = bool(res["medium_env_steps"] >= want)
         if res["medium_env_steps"] < want or res["medium_env_steps"] > run["dense_until"]:

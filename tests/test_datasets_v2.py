@@ -289,6 +289,24 @@ def test_plateau_criterion_on_constructed_curves():
     assert sac.plateau(steps, r, tol=0.0477, window=2)["reached"]
 
 
+def test_medium_choice_closest_to_a_third_then_late_enough_for_d4rls_size():
+    from experiments.behaviour import choose_medium
+    steps = [100, 200, 300, 400, 500, 900]         # the last is the expert
+    scores = [50.0, 95.0, 140.0, 210.0, 260.0, 300.0]
+    # expert 300: a third is 100 -> snapshot 1 (95), whatever the floor below 200
+    assert choose_medium(scores, steps, 300.0) == dict(
+        medium_index=1, medium_rule="closest to 1/3 of the expert")
+    assert choose_medium(scores, steps, 300.0, 200)["medium_index"] == 1
+    # the stream must reach 350 env steps: snapshots 3 (210) and 4 (260) qualify -> 3
+    got = choose_medium(scores, steps, 300.0, 350)
+    assert got["medium_index"] == 3 and got["unconstrained_medium_index"] == 1
+    assert got["unconstrained_medium_ratio"] == pytest.approx(95.0 / 300.0)
+    assert "at or after 350 env steps" in got["medium_rule"]
+    # no snapshot that late: the unconstrained choice
+    assert choose_medium(scores, steps, 300.0, 600)["medium_index"] == 1
+    assert choose_medium([7.0], [10], 7.0)["medium_index"] == 0
+
+
 def _toy_sac(n_envs=4):
     cfg = sac.SACConfig(num_envs=n_envs, updates_per_iter=2, batch_size=8, buffer_size=256,
                         warmup_steps=16, hidden=(8, 8))
