@@ -372,16 +372,14 @@ def train_resumable(env_name: str, physics: str, run_dir: str, out: str, wall_se
             _log(f"[{env_name}] {run_dir} is finished; artefacts in {out}")
             return "done"
         if run.get("trained"):
-            if defer_scoring:
+            if defer_scoring or run.get("snapshots_held_back"):
                 _log(f"[{env_name}] {run_dir} is trained; score it with --finalize --run-dir")
                 return "trained"
             score_run(env_name, run_dir, out, eval_episodes=eval_episodes,
                       ref_episodes=ref_episodes)
             return "done"
-        z = np.load(os.path.join(run_dir, f"{env_name}_policies.npz"))
-        n = len(z["snap_steps"])
-        snaps = [{k[6:]: z[k][i] for k in z.files if k.startswith("actor/")} for i in range(n)]
-        snap_steps = [int(x) for x in z["snap_steps"]]
+        held = run.get("snapshots_held_back")  # kept on the home machine (hold_snapshots)
+        snap_steps, snaps = read_snapshots(os.path.join(run_dir, f"{env_name}_policies.npz"))
         full_step, light_step = sac.latest_checkpoint(full_dir), sac.latest_checkpoint(light_dir)
         if full_step is not None and full_step >= (light_step or -1):
             ts = sac.restore_train_state(full_dir, ts, with_buffer=True)
@@ -395,12 +393,15 @@ def train_resumable(env_name: str, physics: str, run_dir: str, out: str, wall_se
         step0 = int(ts.env_steps)
         keep = [i for i, s in enumerate(snap_steps) if s <= step0]
         snaps, snap_steps = [snaps[i] for i in keep], [snap_steps[i] for i in keep]
-        run["curve"] = [r for r in run["curve"] if r["env_steps"] <= step0][:len(snaps)]
+        n_rows = len(snaps) + (held["count"] if held else 0)  # one curve row per snapshot
+        run["curve"] = [r for r in run["curve"] if r["env_steps"] <= step0][:n_rows]
         run["evals"] = [r for r in run["evals"] if r["env_steps"] <= step0]
         _log(f"[{env_name}] resumed at env step {step0} ({run['resumes'][-1]['kind']})")
     run["calls"] = run.get("calls", 0) + 1
     step = int(ts.env_steps)
-    next_snap = (snap_steps[-1] + snapshot_every) if snap_steps else cfg.warmup_steps
+    held = run.get("snapshots_held_back")
+    last_snap = max(snap_steps[-1] if snap_steps else -1, held["last_step"] if held else -1)
+    next_snap = (last_snap + snapshot_every) if last_snap >= 0 else cfg.warmup_steps
     next_eval = (run["evals"][-1]["env_steps"] + eval_every) if run["evals"] else eval_every
     ret_sum = ret_cnt = 0.0
     t_train = time.time()
@@ -488,8 +489,9 @@ def train_resumable(env_name: str, physics: str, run_dir: str, out: str, wall_se
     run["stopped"] = "plateau" if step < max_steps else "max_steps"
     run["device"] = _device()  # of the call that finished training
     save(False)
-    if defer_scoring:
-        _log(f"[{env_name}] trained to env step {step}; score it with --finalize --run-dir")
+    if defer_scoring or held:  # held-back snapshots: scoring needs them, on the home machine
+        _log(f"[{env_name}] trained to env step {step}; score it with --finalize --run-dir"
+             + (" after `unhold`" if held else ""))
         return "trained"
     score_run(env_name, run_dir, out, eval_episodes=eval_episodes, ref_episodes=ref_episodes,
               t_start=t_start)
@@ -507,6 +509,10 @@ def score_run(env_name: str, run_dir: str, out: str, *, eval_episodes: int, ref_
     if not (isinstance(run, dict) and run.get("trained")):
         raise UserError(f"--finalize --run-dir: {run_dir} holds no trained run (its record "
                         f"says it is still training; resume it without --finalize)")
+    if run.get("snapshots_held_back"):
+        raise UserError(f"--finalize --run-dir: {run_dir}'s snapshots are held back "
+                        f"elsewhere; put them back first: python -m experiments.behaviour "
+                        f"unhold {env_name} {run_dir} HELD.npz")
     t_start = time.time() if t_start is None else t_start
     physics, episode_length = run["physics"], int(run["episode_length"])
     recipe = "v2" if physics == "gym" else "v1"
@@ -515,10 +521,7 @@ def score_run(env_name: str, run_dir: str, out: str, *, eval_episodes: int, ref_
     cfg = sac.SACConfig(**(json.loads(json.dumps(sac.SACConfig()._asdict())) | {
         k: tuple(v) if isinstance(v, list) else v for k, v in run["config"].items()}))
     actor = sac.Actor(action_dim, cfg.hidden)
-    z = np.load(os.path.join(run_dir, f"{env_name}_policies.npz"))
-    snap_steps = [int(x) for x in z["snap_steps"]]
-    snaps = [{k[6:]: z[k][i] for k in z.files if k.startswith("actor/")}
-             for i in range(len(snap_steps))]
+    snap_steps, snaps = read_snapshots(os.path.join(run_dir, f"{env_name}_policies.npz"))
     step = int(run["env_steps"])
     result = {k: v for k, v in run.items() if k not in ("partial", "curve", "done", "trained")}
     result.update(device=run.get("device", _device()), scored_on=_device(), env_steps=step,
@@ -539,6 +542,81 @@ def score_run(env_name: str, run_dir: str, out: str, *, eval_episodes: int, ref_
     run["done"] = True
     write_json(cpath, run, indent=1)
     return res
+
+
+def read_snapshots(path: str) -> tuple[list[int], list[dict]]:
+    """(env steps, float16 actor dicts) of an ENV_policies.npz; ([], []) if there is none."""
+    if not os.path.exists(path):
+        return [], []
+    try:
+        z = np.load(path)
+        steps = [int(x) for x in z["snap_steps"]]
+        return steps, [{k[6:]: z[k][i] for k in z.files if k.startswith("actor/")}
+                       for i in range(len(steps))]
+    except (OSError, ValueError, KeyError) as e:
+        raise UserError(f"{path}: not a snapshot file ({e})") from None
+
+
+def _union(a: tuple[list, list], b: tuple[list, list]) -> tuple[list[int], list[dict]]:
+    by_step = dict(zip(*a)) | dict(zip(*b))
+    steps = sorted(by_step)
+    return steps, [by_step[t] for t in steps]
+
+
+def _run_record(env_name: str, run_dir: str) -> dict:
+    run = read_json(os.path.join(run_dir, f"{env_name}_curve.json"), "RUN")
+    if not isinstance(run, dict) or "curve" not in run:
+        raise UserError(f"{run_dir}: no {env_name} run record (ENV_curve.json with a curve)")
+    return run
+
+
+def hold_snapshots(env_name: str, run_dir: str, held: str) -> dict:
+    """Move a resumable run's snapshots out of ``run_dir`` into ``held`` (merged with what it
+    holds, by env step) and note them in the record: a run whose dense snapshots (10-13 MB)
+    stay on the home machine travels to a fresh GPU machine as its light checkpoint and
+    record (~3 MB). Training then goes on there; scoring needs them back (``unhold``)."""
+    run = _run_record(env_name, run_dir)
+    path = os.path.join(run_dir, f"{env_name}_policies.npz")
+    steps, snaps = _union(read_snapshots(held), read_snapshots(path))
+    if not steps:
+        raise UserError(f"hold: {run_dir} and {held} hold no snapshots")
+    cfg = sac.SACConfig(**{k: tuple(v) if isinstance(v, list) else v
+                           for k, v in run["config"].items()})
+    os.makedirs(os.path.dirname(os.path.abspath(held)), exist_ok=True)
+    _write_snapshots(held, steps, snaps, cfg)
+    if os.path.exists(path):
+        os.remove(path)
+    run["snapshots_held_back"] = dict(count=len(steps), last_step=steps[-1])
+    write_json(os.path.join(run_dir, f"{env_name}_curve.json"), run, indent=1)
+    return run["snapshots_held_back"]
+
+
+def unhold_snapshots(env_name: str, run_dir: str, held: str) -> int:
+    """Inverse of ``hold_snapshots``: ``held``'s snapshots and those taken since (in
+    ``run_dir``) back into ``run_dir``, one per curve row as the record has them."""
+    run = _run_record(env_name, run_dir)
+    if not run.get("snapshots_held_back"):
+        raise UserError(f"unhold: {run_dir}'s record holds no held-back snapshots")
+    input_file(held, "unhold HELD.npz")
+    path = os.path.join(run_dir, f"{env_name}_policies.npz")
+    steps, snaps = _union(read_snapshots(held), read_snapshots(path))
+    rows = [r["env_steps"] for r in run["curve"]]
+    if steps != rows:
+        raise UserError(f"unhold: {held} and {run_dir} give snapshots at {len(steps)} env steps, "
+                        f"the record's curve has {len(rows)} rows (another run's file?)")
+    run.pop("snapshots_held_back")
+    cfg = sac.SACConfig(**{k: tuple(v) if isinstance(v, list) else v
+                           for k, v in run["config"].items()})
+    _save(run_dir, env_name, snaps, steps, [float("nan")] * len(snaps), -1, cfg, run)
+    return len(steps)
+
+
+def _write_snapshots(path, steps, snaps, cfg):
+    arrays = {name: np.stack([s[name] for s in snaps]) for name in snaps[0]}
+    with atomic_open(path, "wb") as f:
+        np.savez_compressed(f, snap_steps=np.asarray(steps, np.int64),
+                            num_envs=np.int64(cfg.num_envs), hidden=np.asarray(cfg.hidden, np.int64),
+                            **{f"actor/{k}": v for k, v in arrays.items()})
 
 
 def random_returns(env, action_dim, num_episodes, episode_length, key):
@@ -572,6 +650,15 @@ def main(argv=None):
         if "out" in kw:
             output_file(kw["out"], "plot OUT.png")
         print(plot_curves(**kw))
+        return 0
+    if argv[:1] in (["hold"], ["unhold"]):  # python -m experiments.behaviour hold ENV RUN HELD
+        if len(argv) != 4 or argv[1] not in envs.ENVS:
+            raise UserError(f"{argv[0]} ENV RUN_DIR HELD.npz (ENV one of {', '.join(envs.ENVS)})"
+                            f", got {' '.join(argv[1:])!r}")
+        if argv[0] == "hold":
+            print(json.dumps(hold_snapshots(*argv[1:])))
+        else:
+            print(f"{unhold_snapshots(*argv[1:])} snapshots back in {argv[2]}")
         return 0
     if argv[:1] == ["references"]:  # python -m experiments.behaviour references [ASSETS [v2]]
         assets = argv[1] if len(argv) > 1 else "src/qgdp_jax/assets"

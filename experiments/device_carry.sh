@@ -4,7 +4,13 @@
 # ant_expert_state.npz, the controller's controller_success.json). The next call then names
 # ".device_carry" in its carry.
 #
-#   bash experiments/device_carry.sh DIR|JOB.tar.gz [...]
+#   bash experiments/device_carry.sh [--slim] DIR|JOB.tar.gz [...]
+#
+# --slim: each behaviour run travels without its snapshots (`python -m experiments.behaviour
+# hold`): they are merged into .device_held/ENV_policies.npz here (not carried) and the run
+# tarball keeps its record and light checkpoint (~3 MB instead of 12-13), so all four runs fit
+# one call. Training goes on on the card; before scoring, put them back into the returned run
+# (`python -m experiments.behaviour unhold ENV RUN .device_held/ENV_policies.npz`).
 #
 # Each DIR is either the files a device_parallel.sh call returned (JOB.tar.gz ...: each job's
 # resume state is taken out) or a behaviour run folder trained elsewhere (one holding
@@ -14,20 +20,38 @@
 # a warm machine keeps the runs it has, so later calls can carry the others one by one).
 # Exit status 2 for an argument that is none of these.
 set -u
-[ $# -gt 0 ] || { echo "usage: device_carry.sh DIR [DIR ...]" >&2; exit 2; }
+slim=0; [ "${1:-}" = --slim ] && { slim=1; shift; }
+[ $# -gt 0 ] || { echo "usage: device_carry.sh [--slim] DIR|JOB.tar.gz [...]" >&2; exit 2; }
 shopt -s nullglob
 mkdir -p .device_carry
+here=$(dirname "$0")
+py=${PYTHON:-python3}; [ -z "${PYTHON:-}" ] && [ -x .venv/bin/python ] && py=.venv/bin/python
+slim_run() {   # .device_carry/ENV_run.tar.gz without its snapshots (held in .device_held/)
+  local env=$1 tmp
+  tmp=$(mktemp -d)
+  tar -xzf ".device_carry/${env}_run.tar.gz" -C "$tmp" &&
+    "$py" -m experiments.behaviour hold "$env" "$tmp" ".device_held/${env}_policies.npz" > /dev/null &&
+    bash "$here/pack_behaviour_run.sh" "$env" "$tmp" ".device_carry/${env}_run.tar.gz" &&
+    echo "  ${env}: snapshots held in .device_held/${env}_policies.npz"
+  local rc=$?
+  rm -rf "$tmp"
+  return $rc
+}
 for dir in "$@"; do
   if [ -f "$dir" ] && [[ $dir == *.tar.gz ]]; then tars=("$dir"); curves=()
   else tars=("$dir"/*.tar.gz); curves=("$dir"/*_curve.json); fi
   if [ ${#curves[@]} -eq 1 ] && [ -d "$dir/light" ]; then
     env=$(basename "${curves[0]}" _curve.json)
-    bash "$(dirname "$0")/pack_behaviour_run.sh" "$env" "$dir" ".device_carry/${env}_run.tar.gz" \
+    bash "$here/pack_behaviour_run.sh" "$env" "$dir" ".device_carry/${env}_run.tar.gz" \
       && echo "$dir: ${env}_run.tar.gz"
+    [ $slim = 1 ] && { slim_run "$env" || exit 2; }
   elif [ ${#tars[@]} -gt 0 ]; then
     for t in "${tars[@]}"; do
       for f in $(tar -tzf "$t" | grep -E '^\./([a-z0-9]+_run\.tar\.gz|ant_expert_state\.npz|controller_success\.json)$'); do
         tar -xzf "$t" -C .device_carry "$f" && echo "$(basename "$t"): $f"
+        if [ $slim = 1 ] && [[ $f == *_run.tar.gz ]]; then
+          e=$(basename "$f" _run.tar.gz); slim_run "$e" || exit 2
+        fi
       done
     done
   else

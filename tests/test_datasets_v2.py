@@ -18,6 +18,7 @@ import pytest
 from brax.envs.base import State
 
 from experiments import datasets as cli
+from experiments.common import UserError
 from qgdp_jax.data import d4rl_io
 from qgdp_jax.data import generated as datasets
 from qgdp_jax.data import minari_io
@@ -525,6 +526,52 @@ def test_deferred_scoring_trains_then_scores_elsewhere(tmp_path, toy_physics):
         "--wall-seconds", "1e-6"]) == 3
     assert behaviour.main([ENV, "--physics", "gym", "--run-dir", fresh, "--out", out,
                            "--finalize"]) == 2
+
+
+def test_held_back_snapshots_train_on_and_come_back_as_if_never_held(tmp_path, toy_physics):
+    """A run cut at 100 env steps, its snapshots moved out (`hold`), resumed (full checkpoint)
+    to the end: it takes the later snapshots on the same grid, stops `trained` (scoring needs
+    the held ones: refused until `unhold`), and after `unhold` its snapshots equal, leaf by
+    leaf, those of the same run never held; then it scores."""
+    from experiments import behaviour
+    cfg = sac.SACConfig(num_envs=4, updates_per_iter=2, batch_size=8, buffer_size=512,
+                        warmup_steps=16, hidden=(8, 8))
+    kw = dict(snapshot_every=40, dense_until=300, eval_every=80, max_steps=400,
+              min_steps=10_000, plateau_frac=0.2, plateau_tol=0.05, chunk_iters=5,
+              eval_episodes=2, ref_episodes=3, episode_length=20, seed=0, refill_steps=8,
+              full_every_s=0.0)
+    runs = {}
+    for name in ("plain", "held"):
+        run = str(tmp_path / name)
+        assert behaviour.train_resumable(ENV, "gym", run, str(tmp_path / "o"), 0.0, cfg,
+                                         **kw) == "cut"
+        runs[name] = run
+    held_npz = str(tmp_path / "home" / f"{ENV}_policies.npz")
+    assert behaviour.main(["hold", ENV, runs["held"], held_npz]) == 0
+    assert not os.path.exists(os.path.join(runs["held"], f"{ENV}_policies.npz"))
+    rec = json.load(open(os.path.join(runs["held"], f"{ENV}_curve.json")))
+    assert rec["snapshots_held_back"] == {"count": 1, "last_step": 20}
+    assert behaviour.train_resumable(ENV, "gym", runs["plain"], str(tmp_path / "o1"), 1e9, cfg,
+                                     defer_scoring=True, **kw) == "trained"
+    assert behaviour.train_resumable(ENV, "gym", runs["held"], str(tmp_path / "o2"), 1e9, cfg,
+                                     **kw) == "trained"   # held: never scores on the card
+    with pytest.raises(UserError, match="held back"):
+        behaviour.score_run(ENV, runs["held"], str(tmp_path / "o2"), eval_episodes=2,
+                            ref_episodes=3)
+    shard, _ = behaviour.read_snapshots(os.path.join(runs["held"], f"{ENV}_policies.npz"))
+    assert shard == [60, 100, 140, 180, 220, 260, 300, 400]   # the grid goes on from 20
+    assert behaviour.main(["unhold", ENV, runs["held"], str(tmp_path / "missing.npz")]) == 2
+    assert behaviour.main(["unhold", ENV, runs["held"], held_npz]) == 0
+    a_steps, a = behaviour.read_snapshots(os.path.join(runs["plain"], f"{ENV}_policies.npz"))
+    b_steps, b = behaviour.read_snapshots(os.path.join(runs["held"], f"{ENV}_policies.npz"))
+    assert a_steps == b_steps == [20] + shard
+    for x, y in zip(a, b):
+        assert x.keys() == y.keys()
+        for k in x:
+            np.testing.assert_array_equal(x[k], y[k])
+    assert behaviour.main(["unhold", ENV, runs["held"], held_npz]) == 2   # nothing held now
+    behaviour.score_run(ENV, runs["held"], str(tmp_path / "o2"), eval_episodes=2, ref_episodes=3)
+    assert datasets.load_behaviour(ENV, str(tmp_path / "o2"))["snap_steps"][-1] == 400
 
 
 def test_plot_draws_in_loop_evals_at_their_frozen_steps(tmp_path):

@@ -4,6 +4,7 @@ import hashlib
 import os
 import shutil
 import subprocess
+import sys
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPTS = ("device_env.sh", "device_suite.sh", "device_behaviour.sh", "device_antmaze.sh",
@@ -236,3 +237,43 @@ def test_behaviour_runner_defers_scoring_on_request(tmp_path):
         assert words[words.index("--num-envs") + 1] == "1024"
         assert words[words.index("--eval-groups") + 1] == "8"
         assert ("--defer-scoring" in words) == (defer == "1")
+
+
+def test_device_carry_slim_holds_the_snapshots_here(tmp_path):
+    """--slim: the run tarball in .device_carry/ keeps its record and newest light checkpoint,
+    its snapshots go to .device_held/ENV_policies.npz (merged with what is there), and the
+    record says how many are held and the last one's step."""
+    import json
+    import tarfile
+    import numpy as np
+    from experiments import behaviour
+    from qgdp_jax.data import behaviour_sac as sac
+    run = tmp_path / "hopper_run"
+    (run / "light" / "60").mkdir(parents=True)
+    (run / "light" / "60" / "x").write_text("ckpt")
+    steps = [20, 40, 60]
+    snaps = [{"Dense_0/kernel": np.full((2, 2), i, np.float16)} for i in range(3)]
+    cfg = sac.SACConfig()
+    behaviour._write_snapshots(str(run / "hopper_policies.npz"), steps, snaps, cfg)
+    rec = dict(config=json.loads(json.dumps(cfg._asdict())), env_steps=60,
+               curve=[{"env_steps": t} for t in steps])
+    (run / "hopper_curve.json").write_text(json.dumps(rec))
+    calls = tmp_path / "files"
+    calls.mkdir()
+    job = tmp_path / "job"
+    job.mkdir()
+    subprocess.run(["bash", os.path.join(ROOT, "experiments", "pack_behaviour_run.sh"), "hopper",
+                    str(run), str(job / "hopper_run.tar.gz")], check=True)
+    with tarfile.open(calls / "behaviour_train_hopper.tar.gz", "w:gz") as tar:
+        tar.add(job, arcname=".")
+    env = dict(os.environ, PYTHON=sys.executable, PYTHONPATH=f"{ROOT}:{ROOT}/src")
+    p = subprocess.run(["bash", os.path.join(ROOT, "experiments", "device_carry.sh"), "--slim",
+                        str(calls)], cwd=tmp_path, env=env, capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    with tarfile.open(tmp_path / ".device_carry" / "hopper_run.tar.gz") as tar:
+        names = sorted(m.name for m in tar.getmembers() if m.isfile())
+        carried = json.load(tar.extractfile("hopper_curve.json"))
+    assert names == ["hopper_curve.json", "light/60/x"]
+    assert carried["snapshots_held_back"] == {"count": 3, "last_step": 60}
+    got_steps, got = behaviour.read_snapshots(str(tmp_path / ".device_held" / "hopper_policies.npz"))
+    assert got_steps == steps and [int(s["Dense_0/kernel"][0, 0]) for s in got] == [0, 1, 2]
