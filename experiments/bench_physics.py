@@ -8,14 +8,13 @@ envs (finished envs are not reset, which does not change the cost of a step).
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 
 import jax
 
 from experiments.common import (ArgumentParser, at_least, cli_main, exit_status, output_file,
-                                write_json)
+                                record_rows)
 from qgdp_jax import envs
 from qgdp_jax.data import generated as datasets
 
@@ -69,16 +68,8 @@ def main(argv=None) -> int:
     at_least(a.steps, 1, "--steps")
     if a.json_out:
         output_file(a.json_out, "--json-out")
-    d = jax.devices()[0]
-    rows = []
-    for e in a.envs:
-        for b in a.batch:
-            for ph in a.physics:
-                rows.append(dict(steps_per_second(e, ph, b, a.steps),
-                                 device=f"{d} ({d.device_kind})"))
-                print(json.dumps(rows[-1]), flush=True)
-                if a.json_out:
-                    write_json(a.json_out, rows, indent=1)
+    record_rows((steps_per_second(e, ph, b, a.steps)
+                 for e in a.envs for b in a.batch for ph in a.physics), a.json_out)
     return 0
 
 

@@ -11,14 +11,13 @@ chunk's cost is its physics plus its updates, as in a training run past its warm
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 
 import jax
 
 from experiments.common import (ArgumentParser, UserError, at_least, cli_main, exit_status,
-                                output_file, write_json)
+                                output_file, record_rows)
 from qgdp_jax import envs
 from qgdp_jax.data import behaviour_sac as sac
 from qgdp_jax.data import generated as datasets
@@ -76,15 +75,8 @@ def main(argv=None) -> int:
     at_least(a.repeats, 1, "--repeats")
     if a.json_out:
         output_file(a.json_out, "--json-out")
-    d = jax.devices()[0]
-    rows = []
-    for e in a.envs:
-        for n, u in configs:
-            rows.append(dict(chunk_throughput(e, n, u, a.iters, a.repeats),
-                             device=f"{d} ({d.device_kind})"))
-            print(json.dumps(rows[-1]), flush=True)
-            if a.json_out:
-                write_json(a.json_out, rows, indent=1)
+    record_rows((chunk_throughput(e, n, u, a.iters, a.repeats)
+                 for e in a.envs for n, u in configs), a.json_out)
     return 0
 
 

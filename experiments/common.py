@@ -179,3 +179,18 @@ def write_json(path: str, obj, indent: int = 2, default=None) -> None:
     (``default`` as in ``json.dump``). The object is encoded before the file is opened, so one
     that cannot be encoded leaves the earlier file intact."""
     write_text(path, json.dumps(obj, indent=indent, default=default) + "\n")
+
+
+def record_rows(results, json_out: str | None = None) -> list[dict]:
+    """A benchmark's rows: each result (an iterable of dicts, computed lazily) gets the JAX
+    device's name, is printed as one JSON line, and the rows so far are rewritten to
+    ``json_out`` after each, so a run cut by a time limit keeps what it measured."""
+    import jax
+    d = jax.devices()[0]
+    rows = []
+    for r in results:
+        rows.append(dict(r, device=f"{d} ({d.device_kind})"))
+        print(json.dumps(rows[-1]), flush=True)
+        if json_out:
+            write_json(json_out, rows, indent=1)
+    return rows

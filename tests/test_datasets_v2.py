@@ -423,14 +423,22 @@ def test_in_loop_eval_groups_timing_returns_and_frozen_actor(falls_at, want):
                for a, b in zip(jax.tree.leaves(p0), jax.tree.leaves(before)))
 
 
-def test_train_resumable_cut_then_resumed_to_done(tmp_path, monkeypatch, toy_physics):
-    from experiments import behaviour
-    cfg = sac.SACConfig(num_envs=4, updates_per_iter=2, batch_size=8, buffer_size=512,
-                        warmup_steps=16, hidden=(8, 8))
+def _resumable(**cfg_over):
+    """The toy resumable run's SAC config and train_resumable keywords (4 envs, 20-step
+    episodes, a snapshot every 40 env steps up to 200, 400 steps)."""
+    cfg = sac.SACConfig(**dict(dict(num_envs=4, updates_per_iter=2, batch_size=8,
+                                    buffer_size=512, warmup_steps=16, hidden=(8, 8)),
+                               **cfg_over))
     kw = dict(snapshot_every=40, dense_until=200, eval_every=80, max_steps=400,
               min_steps=10_000, plateau_frac=0.2, plateau_tol=0.05, chunk_iters=5,
               eval_episodes=2, ref_episodes=3, episode_length=20, seed=0, refill_steps=8,
               full_every_s=0.0)
+    return cfg, kw
+
+
+def test_train_resumable_cut_then_resumed_to_done(tmp_path, monkeypatch, toy_physics):
+    from experiments import behaviour
+    cfg, kw = _resumable()
     run, out = str(tmp_path / "run"), str(tmp_path / "out")
     assert behaviour.train_resumable(ENV, "gym", run, out, 0.0, cfg, **kw) == "cut"
     assert sac.latest_checkpoint(os.path.join(run, "full")) == 20
@@ -459,13 +467,7 @@ def test_train_resumable_with_in_loop_evals(tmp_path, toy_physics):
     before it ended), none from the separate evaluator; a run recorded without the field
     (its SACConfig default) is still resumed."""
     from experiments import behaviour
-    cfg = sac.SACConfig(num_envs=4, updates_per_iter=2, batch_size=8, buffer_size=512,
-                        warmup_steps=16, hidden=(8, 8), eval_groups=2, eval_envs=2,
-                        eval_length=20)
-    kw = dict(snapshot_every=40, dense_until=200, eval_every=80, max_steps=400,
-              min_steps=10_000, plateau_frac=0.2, plateau_tol=0.05, chunk_iters=5,
-              eval_episodes=2, ref_episodes=3, episode_length=20, seed=0, refill_steps=8,
-              full_every_s=0.0)
+    cfg, kw = _resumable(eval_groups=2, eval_envs=2, eval_length=20)
     run, out = str(tmp_path / "run"), str(tmp_path / "out")
     assert behaviour.train_resumable(ENV, "gym", run, out, 1e9, cfg, **kw) == "done"
     curve = json.load(open(os.path.join(out, f"{ENV}_curve.json")))
@@ -476,8 +478,7 @@ def test_train_resumable_with_in_loop_evals(tmp_path, toy_physics):
     # at iteration 20 (76); from then on one ends every 10 iterations
     assert steps == list(range(36, 400 - 80 + 1, 40)) and curve["plateau"]["window"] == 3
     # the recorded config without the eval fields = one made before they existed (defaults)
-    plain = sac.SACConfig(num_envs=4, updates_per_iter=2, batch_size=8, buffer_size=512,
-                          warmup_steps=16, hidden=(8, 8))
+    plain, _ = _resumable()
     run2 = str(tmp_path / "run2")
     assert behaviour.train_resumable(ENV, "gym", run2, out, 0.0, plain, **kw) == "cut"
     cpath = os.path.join(run2, f"{ENV}_curve.json")
@@ -534,12 +535,8 @@ def test_held_back_snapshots_train_on_and_come_back_as_if_never_held(tmp_path, t
     the held ones: refused until `unhold`), and after `unhold` its snapshots equal, leaf by
     leaf, those of the same run never held; then it scores."""
     from experiments import behaviour
-    cfg = sac.SACConfig(num_envs=4, updates_per_iter=2, batch_size=8, buffer_size=512,
-                        warmup_steps=16, hidden=(8, 8))
-    kw = dict(snapshot_every=40, dense_until=300, eval_every=80, max_steps=400,
-              min_steps=10_000, plateau_frac=0.2, plateau_tol=0.05, chunk_iters=5,
-              eval_episodes=2, ref_episodes=3, episode_length=20, seed=0, refill_steps=8,
-              full_every_s=0.0)
+    cfg, kw = _resumable()
+    kw["dense_until"] = 300
     runs = {}
     for name in ("plain", "held"):
         run = str(tmp_path / name)
