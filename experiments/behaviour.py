@@ -183,15 +183,9 @@ def _score_and_save(env_name, out, env, actor, spec, snaps, snap_steps, curve, c
 def _save(out, env_name, snaps, snap_steps, snap_eval, med, cfg, result):
     """Write ENV_policies.npz and ENV_curve.json (called at every snapshot, so a killed run
     still leaves its latest state). Both writes create ``out``."""
-    arrays = {name: np.stack([s[name] for s in snaps]) for name in snaps[0]}
-    with atomic_open(os.path.join(out, f"{env_name}_policies.npz"), "wb") as f:
-        np.savez_compressed(f, snap_steps=np.asarray(snap_steps, np.int64),
-                            snap_eval=np.asarray(snap_eval, np.float64),
-                            medium_index=np.int64(med), expert_index=np.int64(len(snaps) - 1),
-                            num_envs=np.int64(cfg.num_envs),
-                            warmup_steps=np.int64(cfg.warmup_steps),
-                            hidden=np.asarray(cfg.hidden, np.int64),
-                            **{f"actor/{k}": v for k, v in arrays.items()})
+    _write_snapshots(os.path.join(out, f"{env_name}_policies.npz"), snap_steps, snaps, cfg,
+                     snap_eval=np.asarray(snap_eval, np.float64), medium_index=np.int64(med),
+                     expert_index=np.int64(len(snaps) - 1))
     write_json(os.path.join(out, f"{env_name}_curve.json"), result, indent=1)
 
 
@@ -205,23 +199,17 @@ def finalize(env_name: str, out: str, eval_episodes: int, ref_episodes: int,
     if not (isinstance(result, dict) and result.get("partial")):
         raise UserError(f"--finalize: {path} is already complete (not a partial save); "
                         "--finalize completes a cut run's partial save")
-    try:
-        z = dict(np.load(path))
-    except (OSError, ValueError) as e:
-        raise UserError(f"--finalize: {path} is not a readable .npz ({e})") from None
+    snap_steps, snaps = read_snapshots(path, "--finalize")
     env = envs.make_env(env_name, episode_length)
     spec = envs.env_spec(env_name)
-    cfg = sac.SACConfig(**{k: tuple(v) if isinstance(v, list) else v
-                           for k, v in result["config"].items()})
+    cfg = record_config(result["config"])
     actor = sac.Actor(spec.action_dim, cfg.hidden)
-    n = len(z["snap_steps"])
-    snaps = [{k[6:]: v[i] for k, v in z.items() if k.startswith("actor/")} for i in range(n)]
     result.pop("partial")
     result.update(finalized_separately=True, finalized_on=_device())
     key = jax.random.fold_in(jax.random.PRNGKey(seed), 12345)
-    return _score_and_save(env_name, out, env, actor, spec, snaps,
-                           [int(s) for s in z["snap_steps"]], result["curve"], cfg, result,
-                           eval_episodes, ref_episodes, episode_length, key, time.time())
+    return _score_and_save(env_name, out, env, actor, spec, snaps, snap_steps, result["curve"],
+                           cfg, result, eval_episodes, ref_episodes, episode_length, key,
+                           time.time())
 
 
 
@@ -366,6 +354,7 @@ def train_resumable(env_name: str, physics: str, run_dir: str, out: str, wall_se
     prev = check_run_dir(run_dir, env_name, run_settings(
         physics, cfg, seed=seed, episode_length=episode_length, chunk_iters=chunk_iters,
         snapshot_every=snapshot_every, dense_until=dense_until, eval_every=eval_every))
+    held = None  # snapshots kept on the home machine (hold_snapshots)
     if prev is not None:
         run = prev
         if run.get("done") and os.path.exists(os.path.join(out, f"{env_name}_policies.npz")):
@@ -378,7 +367,7 @@ def train_resumable(env_name: str, physics: str, run_dir: str, out: str, wall_se
             score_run(env_name, run_dir, out, eval_episodes=eval_episodes,
                       ref_episodes=ref_episodes)
             return "done"
-        held = run.get("snapshots_held_back")  # kept on the home machine (hold_snapshots)
+        held = run.get("snapshots_held_back")
         snap_steps, snaps = read_snapshots(os.path.join(run_dir, f"{env_name}_policies.npz"))
         full_step, light_step = sac.latest_checkpoint(full_dir), sac.latest_checkpoint(light_dir)
         if full_step is not None and full_step >= (light_step or -1):
@@ -399,7 +388,6 @@ def train_resumable(env_name: str, physics: str, run_dir: str, out: str, wall_se
         _log(f"[{env_name}] resumed at env step {step0} ({run['resumes'][-1]['kind']})")
     run["calls"] = run.get("calls", 0) + 1
     step = int(ts.env_steps)
-    held = run.get("snapshots_held_back")
     last_snap = max(snap_steps[-1] if snap_steps else -1, held["last_step"] if held else -1)
     next_snap = (last_snap + snapshot_every) if last_snap >= 0 else cfg.warmup_steps
     next_eval = (run["evals"][-1]["env_steps"] + eval_every) if run["evals"] else eval_every
@@ -518,8 +506,7 @@ def score_run(env_name: str, run_dir: str, out: str, *, eval_episodes: int, ref_
     recipe = "v2" if physics == "gym" else "v1"
     env = datasets.make_physics_env(env_name, episode_length, physics)
     _, action_dim = datasets.obs_action_dims(env_name, recipe)
-    cfg = sac.SACConfig(**(json.loads(json.dumps(sac.SACConfig()._asdict())) | {
-        k: tuple(v) if isinstance(v, list) else v for k, v in run["config"].items()}))
+    cfg = record_config(run["config"])
     actor = sac.Actor(action_dim, cfg.hidden)
     snap_steps, snaps = read_snapshots(os.path.join(run_dir, f"{env_name}_policies.npz"))
     step = int(run["env_steps"])
@@ -544,8 +531,15 @@ def score_run(env_name: str, run_dir: str, out: str, *, eval_episodes: int, ref_
     return res
 
 
-def read_snapshots(path: str) -> tuple[list[int], list[dict]]:
-    """(env steps, float16 actor dicts) of an ENV_policies.npz; ([], []) if there is none."""
+def record_config(config: dict) -> sac.SACConfig:
+    """The SACConfig a run record's ``config`` describes (JSON lists back to tuples; fields
+    the record predates take their defaults)."""
+    return sac.SACConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in config.items()})
+
+
+def read_snapshots(path: str, what: str | None = None) -> tuple[list[int], list[dict]]:
+    """(env steps, float16 actor dicts) of an ENV_policies.npz; ([], []) if there is none.
+    An unreadable file is a UserError naming ``what`` (the flag) and the path."""
     if not os.path.exists(path):
         return [], []
     try:
@@ -554,7 +548,8 @@ def read_snapshots(path: str) -> tuple[list[int], list[dict]]:
         return steps, [{k[6:]: z[k][i] for k in z.files if k.startswith("actor/")}
                        for i in range(len(steps))]
     except (OSError, ValueError, KeyError) as e:
-        raise UserError(f"{path}: not a snapshot file ({e})") from None
+        raise UserError(f"{what + ': ' if what else ''}{path} is not a readable .npz "
+                        f"({e})") from None
 
 
 def _union(a: tuple[list, list], b: tuple[list, list]) -> tuple[list[int], list[dict]]:
@@ -580,8 +575,7 @@ def hold_snapshots(env_name: str, run_dir: str, held: str) -> dict:
     steps, snaps = _union(read_snapshots(held), read_snapshots(path))
     if not steps:
         raise UserError(f"hold: {run_dir} and {held} hold no snapshots")
-    cfg = sac.SACConfig(**{k: tuple(v) if isinstance(v, list) else v
-                           for k, v in run["config"].items()})
+    cfg = record_config(run["config"])
     os.makedirs(os.path.dirname(os.path.abspath(held)), exist_ok=True)
     _write_snapshots(held, steps, snaps, cfg)
     if os.path.exists(path):
@@ -605,17 +599,21 @@ def unhold_snapshots(env_name: str, run_dir: str, held: str) -> int:
         raise UserError(f"unhold: {held} and {run_dir} give snapshots at {len(steps)} env steps, "
                         f"the record's curve has {len(rows)} rows (another run's file?)")
     run.pop("snapshots_held_back")
-    cfg = sac.SACConfig(**{k: tuple(v) if isinstance(v, list) else v
-                           for k, v in run["config"].items()})
+    cfg = record_config(run["config"])
     _save(run_dir, env_name, snaps, steps, [float("nan")] * len(snaps), -1, cfg, run)
     return len(steps)
 
 
-def _write_snapshots(path, steps, snaps, cfg):
+def _write_snapshots(path, steps, snaps, cfg, **extra):
+    """float16 actor snapshots stacked on a leading axis, their env steps and the run's
+    num_envs / warm-up / hidden (the layout ``read_snapshots`` and ``load_behaviour`` read),
+    plus ``extra`` arrays (an artefact's scores and medium/expert indices)."""
     arrays = {name: np.stack([s[name] for s in snaps]) for name in snaps[0]}
     with atomic_open(path, "wb") as f:
-        np.savez_compressed(f, snap_steps=np.asarray(steps, np.int64),
-                            num_envs=np.int64(cfg.num_envs), hidden=np.asarray(cfg.hidden, np.int64),
+        np.savez_compressed(f, snap_steps=np.asarray(steps, np.int64), **extra,
+                            num_envs=np.int64(cfg.num_envs),
+                            warmup_steps=np.int64(cfg.warmup_steps),
+                            hidden=np.asarray(cfg.hidden, np.int64),
                             **{f"actor/{k}": v for k, v in arrays.items()})
 
 

@@ -13,7 +13,8 @@
 # included). On a fresh machine the run is restored from .device_carry/ENV_run.tar.gz (the
 # ENV_run.tar.gz an earlier call sent back: light checkpoint without the buffer, partial
 # artefacts; the buffer is refilled by the policy for --refill-steps before updates resume).
-# Returns in $OUT: ENV_run.tar.gz (curve, snapshots so far, the newest light checkpoint),
+# Returns in $OUT: ENV_run.tar.gz (curve, snapshots so far unless held back, the newest light
+# checkpoint),
 # ENV_log.txt, card.txt, and once the return has plateaued
 # ENV_policies.npz + ENV_curve.json (copy them to src/qgdp_jax/assets/behaviour_v2/).
 # The runner exits with the trainer's status: 0 done, 3 cut (run the same command again), 4

@@ -132,6 +132,18 @@ class EvalState(NamedTuple):
     from_step: jax.Array  # (K,) env step at which params[k] was frozen
 
 
+def where_rows(mask, on, off):
+    """Per leading-axis row: ``on``'s rows where ``mask`` (shape = the leading axes) is true,
+    else ``off``'s; pytrees of arrays whose leading axes are ``mask``'s (``on`` may broadcast)."""
+    return jax.tree.map(lambda a, b: jnp.where(
+        mask.reshape(mask.shape + (1,) * (b.ndim - mask.ndim)), a, b), on, off)
+
+
+def split_rows(tree, n: int):
+    """(the first ``n`` rows, the rest) of every leaf."""
+    return jax.tree.map(lambda x: x[:n], tree), jax.tree.map(lambda x: x[n:], tree)
+
+
 def make_sac(env, obs_dim: int, action_dim: int, cfg: SACConfig = SACConfig()):
     """Returns ``(init(key) -> TrainState, train_chunk(state, n_iters) -> (state, metrics), actor)``.
 
@@ -174,12 +186,9 @@ def make_sac(env, obs_dim: int, action_dim: int, cfg: SACConfig = SACConfig()):
             t = ev.t + 1
             end = t >= cfg.eval_length
             metrics = dict(eval_end=end & ev.valid, eval_returns=ret, eval_from=ev.from_step)
-            per_env = jnp.repeat(end, e_envs)
-            s3 = jax.tree.map(lambda f, x: jnp.where(
-                per_env.reshape(per_env.shape + (1,) * (x.ndim - 1)), f, x), fresh, s2)
-            now = round_params(actor_params)
-            params = jax.tree.map(lambda old, new: jnp.where(
-                end.reshape(end.shape + (1,) * new.ndim), new[None], old), ev.params, now)
+            s3 = where_rows(jnp.repeat(end, e_envs), fresh, s2)
+            now = jax.tree.map(lambda x: x[None], round_params(actor_params))
+            params = where_rows(end, now, ev.params)
             ev2 = EvalState(s3, params, jnp.where(end[:, None], 0.0, ret),
                             jnp.where(end[:, None], 1.0, alive), jnp.where(end, 0, t),
                             ev.valid | end, jnp.where(end, env_steps, ev.from_step))
@@ -254,11 +263,10 @@ def make_sac(env, obs_dim: int, action_dim: int, cfg: SACConfig = SACConfig()):
             act_e, finish_eval = step_eval(ev, ev.env_state.obs, ts.actor, ts.env_steps, ke)
             both = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), s, ev.env_state)
             s2_both = v_step(both, jnp.concatenate([act, act_e]))
-            s2 = jax.tree.map(lambda x: x[:n], s2_both)
-            fresh_both = v_reset(jax.random.split(kr, n + n_eval))  # one reset call for both
-            fresh = jax.tree.map(lambda x: x[:n], fresh_both)
-            ev, eval_metrics = finish_eval(jax.tree.map(lambda x: x[n:], s2_both),
-                                           jax.tree.map(lambda x: x[n:], fresh_both))
+            s2, s2_eval = split_rows(s2_both, n)
+            # one reset call for both
+            fresh, fresh_eval = split_rows(v_reset(jax.random.split(kr, n + n_eval)), n)
+            ev, eval_metrics = finish_eval(s2_eval, fresh_eval)
         else:
             s2 = v_step(s, act)
             fresh = v_reset(jax.random.split(kr, n))
@@ -272,8 +280,7 @@ def make_sac(env, obs_dim: int, action_dim: int, cfg: SACConfig = SACConfig()):
         done = s2.done > 0
         fin_sum = jnp.where(done, ep_ret, 0.0).sum()
         fin_cnt = done.sum()
-        s3 = jax.tree.map(lambda f, x: jnp.where(done.reshape(done.shape + (1,) * (x.ndim - 1)),
-                                                 f, x), fresh, s2)
+        s3 = where_rows(done, fresh, s2)
         ts = ts._replace(env_state=s3, ep_return=jnp.where(done, 0.0, ep_ret), buffer=b, key=key,
                          env_steps=ts.env_steps + n, eval=ev if n_eval else None)
 

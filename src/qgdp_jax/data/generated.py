@@ -197,8 +197,7 @@ def _rollout_fn(env_name: str, episode_length: int, num_envs: int, hidden: tuple
                   terminals=s2.info["terminal"], timeouts=s2.info["truncation"])
         done = s2.done > 0
         fresh = v_reset(jax.random.split(kr, num_envs))
-        s3 = jax.tree.map(lambda f, x: jnp.where(done.reshape(done.shape + (1,) * (x.ndim - 1)),
-                                                 f, x), fresh, s2)
+        s3 = sac.where_rows(done, fresh, s2)   # finished envs reset in place
         return (params, use_policy, s3), tr
 
     @jax.jit
