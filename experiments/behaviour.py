@@ -330,11 +330,14 @@ def train_resumable(env_name: str, physics: str, run_dir: str, out: str, wall_se
                     plateau_tol: float, chunk_iters: int, eval_episodes: int,
                     ref_episodes: int, episode_length: int, seed: int, refill_steps: int,
                     full_every_s: float, save_every_s: float = 60.0,
-                    defer_scoring: bool = False) -> str:
+                    defer_scoring: bool = False, score_seconds: float = 0.0) -> str:
     """SAC until the return plateaus, resumable across calls of ``wall_seconds`` each;
     returns "done" (artefacts written to ``out``), "cut" (state left in ``run_dir``) or, with
     ``defer_scoring``, "trained": training is over (final snapshot saved, ``trained`` in the
-    record) and ``score_run`` is left to a later call, e.g. on a CPU (``--finalize --run-dir``)."""
+    record) and ``score_run`` is left to a later call, e.g. on a CPU (``--finalize --run-dir``).
+    A run trained with less than ``score_seconds`` of ``wall_seconds`` left saves itself
+    trained and returns "cut": the scoring would outlast the call, and the same command
+    scores it first thing next time."""
     t_start = time.time()
     recipe = "v2" if physics == "gym" else "v1"
     env = datasets.make_physics_env(env_name, episode_length, physics)
@@ -481,6 +484,10 @@ def train_resumable(env_name: str, physics: str, run_dir: str, out: str, wall_se
         _log(f"[{env_name}] trained to env step {step}; score it with --finalize --run-dir"
              + (" after `unhold`" if held else ""))
         return "trained"
+    if time.time() - t_start + score_seconds > wall_seconds:
+        _log(f"[{env_name}] trained to env step {step}; too little time left to score it "
+             f"(--score-seconds {score_seconds:g}): the same command scores it")
+        return "cut"
     score_run(env_name, run_dir, out, eval_episodes=eval_episodes, ref_episodes=ref_episodes,
               t_start=t_start)
     return "done"
@@ -694,6 +701,10 @@ def main(argv=None):
     p.add_argument("--defer-scoring", action="store_true",
                    help="with --run-dir: stop once trained (exit 4) and leave the scoring of the "
                         "snapshots to a later --finalize --run-dir, e.g. on another machine")
+    p.add_argument("--score-seconds", type=float, default=0.0,
+                   help="with --run-dir: a run trained with less than this left of "
+                        "--wall-seconds is saved trained and scored by the next call (exit 3) "
+                        "instead of scored past the call's end")
     p.add_argument("--physics", choices=("brax", "gym"), default="brax",
                    help="brax: brax's MJX envs (v1 datasets); gym: Gymnasium-v5 physics "
                         "(qgdp_jax.envs.gym_mjx, v2 datasets; needs --run-dir)")
@@ -780,7 +791,7 @@ def _run_resumable(a, cfg):
             chunk_iters=a.chunk_iters, eval_episodes=a.eval_episodes,
             ref_episodes=a.ref_episodes, episode_length=a.episode_length, seed=a.seed,
             refill_steps=a.refill_steps, full_every_s=a.full_checkpoint_every,
-            defer_scoring=a.defer_scoring)
+            defer_scoring=a.defer_scoring, score_seconds=a.score_seconds)
 
 
 if __name__ == "__main__":

@@ -461,6 +461,24 @@ def test_train_resumable_cut_then_resumed_to_done(tmp_path, monkeypatch, toy_phy
         behaviour.train_resumable(ENV, "gym", run, out, 0.0, cfg, **dict(kw, seed=1))
 
 
+def test_scoring_waits_for_the_next_call_when_too_little_time_is_left(tmp_path, toy_physics):
+    """A run that finishes training with less than --score-seconds of its wall time left
+    saves itself trained and returns "cut" with no artefact; the next call scores it
+    without training on."""
+    from experiments import behaviour
+    cfg, kw = _resumable()
+    run, out = str(tmp_path / "run"), str(tmp_path / "out")
+    assert behaviour.train_resumable(ENV, "gym", run, out, 1e6, cfg, score_seconds=2e6,
+                                     **kw) == "cut"
+    rec = json.load(open(os.path.join(run, f"{ENV}_curve.json")))
+    assert rec["trained"] and rec["env_steps"] == 400 and not rec.get("done")
+    assert not os.path.exists(out)
+    assert behaviour.train_resumable(ENV, "gym", run, out, 1e6, cfg, score_seconds=2e6,
+                                     **kw) == "done"   # scoring first: no time check
+    curve = json.load(open(os.path.join(out, f"{ENV}_curve.json")))
+    assert curve["env_steps"] == 400 and curve["calls"] == 1 and "reference" in curve
+
+
 def test_train_resumable_with_in_loop_evals(tmp_path, toy_physics):
     """--eval-groups: the plateau's evaluations come from the eval groups (one every
     episode_length / K iterations = 40 env steps here, each of the actor frozen 80 env steps
