@@ -31,7 +31,6 @@ import sys
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from experiments.common import (ArgumentParser, UserError, at_least, atomic_open, cli_main,
@@ -108,7 +107,7 @@ def train(env_name: str, out: str, wall_seconds: float, snapshot_every: int, max
     train_wall = time.time() - t_train
     timing = dict(device=_device(), compile_and_first_chunk_s=round(compile_s, 2),
                   train_wall_s=round(train_wall, 2), env_steps=step)
-    return _score_and_save(env_name, out, env, actor, spec, snaps, snap_steps, curve, cfg,
+    return _score_and_save(env_name, out, env, actor, snaps, snap_steps, curve, cfg,
                            dict(env=env_name, seed=seed, config=cfg._asdict(),
                                 chunk_iters=chunk_iters, episode_length=episode_length, **timing),
                            eval_episodes, ref_episodes, episode_length, key, t_start)
@@ -134,8 +133,8 @@ def choose_medium(snap_eval, snap_steps, expert_return: float, min_steps: int = 
                 unconstrained_medium_ratio=float(cand[free] / expert_return))
 
 
-def _score_and_save(env_name, out, env, actor, spec, snaps, snap_steps, curve, cfg, result,
-                    eval_episodes, ref_episodes, episode_length, key, t_start, action_dim=None,
+def _score_and_save(env_name, out, env, actor, snaps, snap_steps, curve, cfg, result,
+                    eval_episodes, ref_episodes, episode_length, key, t_start,
                     min_medium_steps: int = 0):
     """Score all snapshots, measure reference returns, pick medium, prune, write artefacts.
 
@@ -143,20 +142,19 @@ def _score_and_save(env_name, out, env, actor, spec, snaps, snap_steps, curve, c
     expert; the curve JSON keeps every snapshot's score."""
     t0 = time.time()
     flat = {k: np.stack([s[k] for s in snaps]) for k in snaps[0]}
-    key, ks, kr, ke = jax.random.split(key, 4)
+    key, ks = jax.random.split(key)
     # all snapshots in one or two compiled calls: a batched step costs about the same from
     # 128 to 1000+ envs (docs/datasets_v2.md), so a 1000-step rollout is the unit of cost
-    group = max(1, min(len(snaps), 2048 // eval_episodes))
-    ev = sac.make_snapshot_evaluator(env, actor, eval_episodes, episode_length,
-                                     group=group)(flat, ks)
+    n_rows = len(snaps) + 2 * -(-ref_episodes // eval_episodes)   # + expert and random rows
+    group = max(1, min(n_rows, 2048 // eval_episodes))
+    evaluator = sac.make_snapshot_evaluator(env, actor, eval_episodes, episode_length,
+                                            group=group)
+    ev, exp_ret, rand_ret = sac.score_with_references(evaluator, flat, ks, eval_episodes,
+                                                      ref_episodes)
     for row, r in zip(curve, ev):
         row["eval_return"], row["eval_std"] = float(r.mean()), float(r.std())
     snap_eval = ev.mean(1)
     eval_s = time.time() - t0
-    ref_eval = sac.make_evaluator(env, actor, ref_episodes, episode_length)
-    exp_ret = np.asarray(ref_eval(sac.params_from_numpy(snaps[-1]), ke))
-    action_dim = spec.action_dim if action_dim is None else action_dim
-    rand_ret = np.asarray(random_returns(env, action_dim, ref_episodes, episode_length, kr))
     choice = choose_medium(snap_eval, snap_steps, float(exp_ret.mean()), min_medium_steps)
     med = choice["medium_index"]
     keep = list(range(med + 1)) + [len(snaps) - 1]
@@ -207,7 +205,7 @@ def finalize(env_name: str, out: str, eval_episodes: int, ref_episodes: int,
     result.pop("partial")
     result.update(finalized_separately=True, finalized_on=_device())
     key = jax.random.fold_in(jax.random.PRNGKey(seed), 12345)
-    return _score_and_save(env_name, out, env, actor, spec, snaps, snap_steps, result["curve"],
+    return _score_and_save(env_name, out, env, actor, snaps, snap_steps, result["curve"],
                            cfg, result, eval_episodes, ref_episodes, episode_length, key,
                            time.time())
 
@@ -523,9 +521,9 @@ def score_run(env_name: str, run_dir: str, out: str, *, eval_episodes: int, ref_
     key = jax.random.fold_in(jax.random.PRNGKey(int(run["seed"])), 12345)
     want = (datasets.recipes.load_recipe("v2")["envs"][env_name]["medium_replay_min"]
             if physics == "gym" else 0)
-    res = _score_and_save(env_name, out, env, actor, None, snaps, snap_steps, run["curve"], cfg,
+    res = _score_and_save(env_name, out, env, actor, snaps, snap_steps, run["curve"], cfg,
                           result, eval_episodes, ref_episodes, episode_length, key, t_start,
-                          action_dim=action_dim, min_medium_steps=want)
+                          min_medium_steps=want)
     if physics == "gym":  # does medium-replay reach D4RL's size? (before trimming tails)
         res["medium_replay_env_steps"] = res["medium_env_steps"]
         res["medium_replay_meets_d4rl_size"] = bool(res["medium_env_steps"] >= want)
@@ -622,27 +620,6 @@ def _write_snapshots(path, steps, snaps, cfg, **extra):
                             warmup_steps=np.int64(cfg.warmup_steps),
                             hidden=np.asarray(cfg.hidden, np.int64),
                             **{f"actor/{k}": v for k, v in arrays.items()})
-
-
-def random_returns(env, action_dim, num_episodes, episode_length, key):
-    v_reset, v_step = jax.vmap(env.reset), jax.vmap(env.step)
-
-    @jax.jit
-    def run(key):
-        k0, k1 = jax.random.split(key)
-        s = v_reset(jax.random.split(k0, num_episodes))
-
-        def body(carry, k):
-            s, ret, alive = carry
-            a = jax.random.uniform(k, (num_episodes, action_dim), minval=-1.0, maxval=1.0)
-            s = v_step(s, a)
-            return (s, ret + alive * s.reward, alive * (1.0 - s.done)), None
-
-        (s, ret, _), _ = jax.lax.scan(body, (s, jnp.zeros(num_episodes), jnp.ones(num_episodes)),
-                                      jax.random.split(k1, episode_length))
-        return ret
-
-    return run(key)
 
 
 @cli_main

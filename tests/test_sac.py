@@ -45,6 +45,38 @@ def test_snapshot_evaluator_matches_single_rollouts():
     assert not np.allclose(got[0], got[1])  # distinct snapshots really were evaluated apart
 
 
+def test_references_ride_in_the_snapshot_rollout():
+    """score_with_references: the snapshot rows are the plain snapshot evaluation; the expert
+    rows are rollouts of the last snapshot; the random rows do not depend on the params
+    (uniform actions) and equal a hand-rolled uniform rollout with the same keys."""
+    env, actor = _LineEnv(), sac.Actor(2, (8,))
+    snaps = [sac.params_to_numpy(actor.init(jax.random.PRNGKey(i), jnp.zeros((1, 2))))
+             for i in range(3)]
+    flat = {k: np.stack([s[k] for s in snaps]) for k in snaps[0]}
+    key = jax.random.PRNGKey(3)
+    ev = sac.make_snapshot_evaluator(env, actor, 4, 3, group=16)
+    got, expert, rand = sac.score_with_references(ev, flat, key, 4, 6)   # 2 rows each
+    assert got.shape == (3, 4) and expert.shape == (6,) and rand.shape == (6,)
+    keys = jax.random.split(jax.random.fold_in(key, 0), 16)
+    single = sac.make_evaluator(env, actor, 4, 3)
+    for i in range(3):
+        np.testing.assert_allclose(got[i], single(sac.params_from_numpy(snaps[i]), keys[i]),
+                                   rtol=1e-5, atol=1e-5)
+    last = sac.params_from_numpy(snaps[-1])
+    want_expert = np.concatenate([single(last, keys[3]), single(last, keys[4])])[:6]
+    np.testing.assert_allclose(expert, want_expert, rtol=1e-5, atol=1e-5)
+    first = sac.params_from_numpy(snaps[0])
+    for r, k in ((0, keys[5]), (1, keys[6])):
+        np.testing.assert_allclose(rand[4 * r:4 * r + 4][: 6 - 4 * r],
+                                   np.asarray(single(first, k, True))[: 6 - 4 * r], atol=1e-6)
+    # by hand: reward = the first action component, uniform in [-1, 1], 3 steps
+    k0, k1 = jax.random.split(keys[5])
+    by_hand = sum(jax.random.uniform(jax.random.split(k)[1], (4, 2), jnp.float32, -1.0, 1.0)[:, 0]
+                  for k in jax.random.split(k1, 3))
+    np.testing.assert_allclose(rand[:4], by_hand, rtol=1e-5, atol=1e-6)
+    assert not np.allclose(expert[:4], rand[:4])
+
+
 def test_behaviour_save_round_trips_and_a_failed_save_keeps_the_earlier_artefact(tmp_path,
                                                                                   monkeypatch):
     # experiments.behaviour._save writes ENV_policies.npz through atomic_open at every snapshot:

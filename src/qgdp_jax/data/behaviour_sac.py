@@ -323,17 +323,21 @@ def finished_evals(metrics: dict) -> list[tuple[int, np.ndarray]]:
 
 def make_evaluator(env, actor: Actor, num_episodes: int, episode_length: int,
                    deterministic: bool = False):
-    """``evaluate(params, key) -> (num_episodes,)`` returns of the first episode in each of
-    ``num_episodes`` parallel envs (stochastic behaviour policy unless ``deterministic``)."""
+    """``evaluate(params, key, uniform=False) -> (num_episodes,)`` returns of the first episode
+    in each of ``num_episodes`` parallel envs (stochastic behaviour policy unless
+    ``deterministic``; with ``uniform`` true, a traced flag, actions uniform in [-1, 1]
+    instead: the random reference, run in the same compiled rollout as the policies)."""
     v_reset, v_step = jax.vmap(env.reset), jax.vmap(env.step)
 
-    def evaluate(params, key):
+    def evaluate(params, key, uniform=False):
         k0, k1 = jax.random.split(key)
         s = v_reset(jax.random.split(k0, num_episodes))
 
         def body(carry, k):
             s, ret, alive = carry
-            a = policy_apply(actor, params, s.obs, None if deterministic else k)
+            kp, ku = jax.random.split(k)
+            a = policy_apply(actor, params, s.obs, None if deterministic else kp)
+            a = jnp.where(uniform, jax.random.uniform(ku, a.shape, a.dtype, -1.0, 1.0), a)
             s = v_step(s, a)
             ret = ret + alive * s.reward
             alive = alive * (1.0 - s.done)
@@ -374,26 +378,46 @@ def round_params(params, dtype=jnp.float16):
 
 def make_snapshot_evaluator(env, actor: Actor, num_episodes: int, episode_length: int,
                             group: int = 16):
-    """``evaluate_snapshots(flat_snaps, key) -> (S, num_episodes)`` returns of ``S`` stacked
-    float16 snapshots (``params_to_numpy`` dicts stacked on axis 0), ``group`` snapshots x
-    ``num_episodes`` envs per compiled call (one compile; the last group is padded).
+    """``evaluate_snapshots(flat_snaps, key, uniform=None) -> (S, num_episodes)`` returns of
+    ``S`` stacked float16 snapshots (``params_to_numpy`` dicts stacked on axis 0), ``group``
+    snapshots x ``num_episodes`` envs per compiled call (one compile; the last group is
+    padded); ``uniform`` (S,) bool marks rows rolled with uniform random actions instead.
 
     Evaluating after training, in batches, replaces one 1000-step rollout per snapshot inside
     the training loop (which cost as much wall time as the SAC updates at fine snapshot grids)."""
     single = make_evaluator(env, actor, num_episodes, episode_length)
     batched = jax.jit(jax.vmap(single))
 
-    def evaluate_snapshots(flat_snaps: dict, key) -> np.ndarray:
+    def evaluate_snapshots(flat_snaps: dict, key, uniform=None) -> np.ndarray:
         s = len(next(iter(flat_snaps.values())))
+        uniform = np.zeros(s, bool) if uniform is None else np.asarray(uniform, bool)
         out = []
         for start in range(0, s, group):
             idx = np.minimum(np.arange(start, start + group), s - 1)
             p = params_from_numpy({k: v[idx] for k, v in flat_snaps.items()})
             keys = jax.random.split(jax.random.fold_in(key, start), group)
-            out.append(np.asarray(batched(p, keys))[: s - start])
+            out.append(np.asarray(batched(p, keys, uniform[idx]))[: s - start])
         return np.concatenate(out, 0)
 
     return evaluate_snapshots
+
+
+def score_with_references(evaluate_snapshots, flat_snaps: dict, key, num_episodes: int,
+                          ref_episodes: int):
+    """Snapshot scores and the reference returns from one batched rollout: the S snapshots,
+    then ceil(ref_episodes / num_episodes) rows of the last snapshot (the expert) and as many
+    of uniform random actions, all rolled together (a batched physics step costs about the
+    same for 128 or 2000 envs, so three rollouts become one).
+
+    Returns ``(snapshot_returns (S, num_episodes), expert (ref_episodes,), random
+    (ref_episodes,))``."""
+    s = len(next(iter(flat_snaps.values())))
+    n_ref = -(-ref_episodes // num_episodes)
+    rows = {k: np.concatenate([v, np.repeat(v[-1:], 2 * n_ref, 0)]) for k, v in flat_snaps.items()}
+    uniform = np.r_[np.zeros(s + n_ref, bool), np.ones(n_ref, bool)]
+    ev = evaluate_snapshots(rows, key, uniform)
+    return (ev[:s], ev[s:s + n_ref].ravel()[:ref_episodes],
+            ev[s + n_ref:].ravel()[:ref_episodes])
 
 
 # ----------------------------------------------------------------------------- resumable runs
