@@ -77,6 +77,25 @@ def assets(tmp_path_factory):
     return str(d)
 
 
+def test_rollout_segments_of_any_length_carry_episodes_across_segments(toy_physics):
+    """Segments of 13 and 37 steps per stream (no multiple of CHUNK = 50; a v2 medium-replay
+    interval is 104 steps per stream at 128 streams) give 50 rows per stream, and the
+    episodes run on across the boundary: every time limit falls exactly 20 steps after the
+    stream's previous episode end, and the stream's last row ends an episode."""
+    out = datasets.rollout_segments(ENV, [(None, 13), (None, 37)], 2, jax.random.PRNGKey(0),
+                                    episode_length=20, physics="gym")
+    assert out["observations"].shape == (2 * 50, 11)
+    for stream in range(2):
+        term = out["terminals"][stream * 50:(stream + 1) * 50]
+        tout = out["timeouts"][stream * 50:(stream + 1) * 50]
+        ends = np.flatnonzero(term | tout)
+        assert ends[-1] == 49
+        starts = np.r_[0, ends[:-1] + 1]
+        for st, e in zip(starts[:-1], ends[:-1]):   # all but the stream's cut-off last one
+            assert term[e] or (tout[e] and e - st + 1 == 20)
+        assert any(st <= 12 < e for st, e in zip(starts, ends))   # one spans the boundary
+
+
 def _episodes(raw):
     return minari_io.episode_slices(raw["terminals"], raw["timeouts"])
 

@@ -176,7 +176,8 @@ def make_physics_env(env_name: str, episode_length: int, physics: str = "brax"):
 @functools.lru_cache(maxsize=None)
 def _rollout_fn(env_name: str, episode_length: int, num_envs: int, hidden: tuple,
                 physics: str = "brax"):
-    """jit(chunk): (params, use_policy, state, key) -> (state, transitions (CHUNK, N, ...))."""
+    """jit(chunk): (params, use_policy, state, key, length=CHUNK) -> (state, transitions
+    (length, N, ...)); ``length`` is static (one compile per distinct length)."""
     import jax
     import jax.numpy as jnp
     from qgdp_jax.data import behaviour_sac as sac
@@ -200,10 +201,10 @@ def _rollout_fn(env_name: str, episode_length: int, num_envs: int, hidden: tuple
         s3 = sac.where_rows(done, fresh, s2)   # finished envs reset in place
         return (params, use_policy, s3), tr
 
-    @jax.jit
-    def chunk(params, use_policy, state, key):
+    @functools.partial(jax.jit, static_argnames="length")
+    def chunk(params, use_policy, state, key, length=CHUNK):
         (_, _, state), tr = jax.lax.scan(step, (params, use_policy, state),
-                                         jax.random.split(key, CHUNK))
+                                         jax.random.split(key, length))
         return state, tr
 
     @jax.jit
@@ -211,6 +212,19 @@ def _rollout_fn(env_name: str, episode_length: int, num_envs: int, hidden: tuple
         return v_reset(jax.random.split(key, num_envs))
 
     return reset, chunk
+
+
+def _progress(verbose: bool, line, every: int = 10 * CHUNK):
+    """progress(done, total) for rollout_segments: prints ``line(done, total)`` each time
+    ``done`` passes a multiple of ``every`` steps per stream, and at the end."""
+    last = [0]
+
+    def progress(done, total):
+        if verbose and (done // every > last[0] or done == total):
+            last[0] = done // every
+            print(line(done, total), flush=True)
+
+    return progress
 
 
 def rollout_segments(env_name: str, segments, num_envs: int, key, hidden=(256, 256),
@@ -235,15 +249,15 @@ def rollout_segments(env_name: str, segments, num_envs: int, key, hidden=(256, 2
     total = sum(t for _, t in segments)
     done_steps = 0
     for params, steps in segments:
-        if steps % CHUNK:
-            raise DataError(f"segment length {steps} is not a multiple of {CHUNK}")
         use = jnp.asarray(params is not None)
         p = dummy if params is None else params
-        for _ in range(steps // CHUNK):
+        # CHUNK-step scans, then one shorter scan for a remainder (v2 medium-replay: a snapshot
+        # interval of 13,312 env steps over 128 streams is 104 steps per stream)
+        for length in [CHUNK] * (steps // CHUNK) + ([steps % CHUNK] if steps % CHUNK else []):
             key, k = jax.random.split(key)
-            state, tr = chunk(p, use, state, k)
+            state, tr = chunk(p, use, state, k, length)
             parts.append(jax.device_get(tr))
-            done_steps += CHUNK
+            done_steps += length
             if progress:
                 progress(done_steps, total)
     out = {}
@@ -334,11 +348,8 @@ def build(task: str, seed: int = 0, root: str | None = None, *, force: bool = Fa
     key = jax.random.fold_in(jax.random.PRNGKey(seed), envs.TASKS.index(f"{env_name}-{kind}"))
     t0 = time.time()
 
-    def progress(done, total):
-        if verbose and (done % (10 * CHUNK) == 0 or done == total):
-            print(f"{task}: {done * n}/{total * n} transitions, {time.time() - t0:.0f}s",
-                  flush=True)
-
+    progress = _progress(verbose, lambda done, total: f"{task}: {done * n}/{total * n} "
+                         f"transitions, {time.time() - t0:.0f}s")
     arrays = rollout_segments(env_name, segments, n, key, hidden, episode_length, progress)
     _write(path, arrays, dict(task=str(task), seed=seed, num_envs=n,
                               artefact_sha256=beh["sha256"] if beh else "",
@@ -553,11 +564,8 @@ def _build_v2(task, seed, root, *, force, transitions, num_envs, episode_length,
         segments = [(None if i is None else snapshot_params(beh, i), t) for i, t in plan]
         key = jax.random.fold_in(jax.random.PRNGKey(seed), envs.TASKS.index(f"{env_name}-{kind}"))
 
-        def progress(done, total):
-            if verbose and (done % (10 * CHUNK) == 0 or done == total):
-                print(f"{task} (v2): {done * n}/{total * n} env steps, {time.time() - t0:.0f}s",
-                      flush=True)
-
+        progress = _progress(verbose, lambda done, total: f"{task} (v2): {done * n}/"
+                             f"{total * n} env steps, {time.time() - t0:.0f}s")
         arrays = rollout_segments(env_name, segments, n, key, hidden, episode_length, progress,
                                   physics="gym", complete_only=kind == "medium-replay")
     stream_rows = arrays.pop("stream_rows", None)
