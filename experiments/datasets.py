@@ -230,6 +230,8 @@ def main(argv=None) -> int:
         out = _real_info(a)
     elif len(a.task) == 1:
         out = datasets.info(a.task[0], a.seed, a.data_dir, build_missing=not a.no_build, **kw)
+        if a.json_out:
+            write_json(a.json_out, [out], indent=1)
     else:
         out = []
         for t in a.task:

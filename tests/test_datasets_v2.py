@@ -216,6 +216,12 @@ def test_v2_build_that_misses_the_committed_sha256_is_refused(tmp_path, assets, 
     assert cli.main(argv + ["--accept-sha256-mismatch"]) == 0
     side = datasets.provenance(f"{ENV}-random", 0, root, "v2")
     assert side["recipe_check"] == "accepted-mismatch"
+    # info of one task writes its --json-out too (a list of one row, as for several tasks)
+    out = str(tmp_path / "one.json")
+    assert cli.main(["info", f"{ENV}-random", "--recipe", "v2", "--no-build",
+                     "--transitions", "200", "--json-out", out]) == 0
+    rows = json.load(open(out))
+    assert [r["task"] for r in rows] == [f"{ENV}-random"] and rows[0]["recipe"] == "v2"
 
 
 def test_v1_and_v2_both_build_and_load(tmp_path, assets, toy_physics):
@@ -246,9 +252,11 @@ def test_record_sha256_writes_the_recipe_and_refuses_to_change_a_digest(tmp_path
     row = dict(task="hopper-random", seed=0, recipe="v2", platform="cpu-AVX2",
                layout="100envs", sha256="ab" * 32)
     json.dump([row], open(tmp_path / "info.json", "w"))
+    before = json.load(open(path))["sha256"]
     assert cli.main(["record-sha256", str(tmp_path / "info.json"), "--recipe-file", path]) == 0
     table = json.load(open(path))
-    assert table["sha256"] == {"hopper-random-seed0": {"cpu-AVX2/100envs": "ab" * 32}}
+    assert table["sha256"] == dict(before, **{"hopper-random-seed0":
+                                              {"cpu-AVX2/100envs": "ab" * 32}})
     assert recipes.committed_sha256(table, "hopper-random", 0, "cpu-AVX2", "100envs") == "ab" * 32
     assert recipes.check_committed(table, "hopper-random", 0, "cpu-AVX2", "100envs",
                                    "ab" * 32) == "match"
