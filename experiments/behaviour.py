@@ -143,14 +143,11 @@ def _score_and_save(env_name, out, env, actor, snaps, snap_steps, curve, cfg, re
     t0 = time.time()
     flat = {k: np.stack([s[k] for s in snaps]) for k in snaps[0]}
     key, ks = jax.random.split(key)
-    # all snapshots in one or two compiled calls: a batched step costs about the same from
-    # 128 to 1000+ envs (docs/datasets_v2.md), so a 1000-step rollout is the unit of cost
-    n_rows = len(snaps) + 2 * -(-ref_episodes // eval_episodes)   # + expert and random rows
-    group = max(1, min(n_rows, 2048 // eval_episodes))
-    evaluator = sac.make_snapshot_evaluator(env, actor, eval_episodes, episode_length,
-                                            group=group)
-    ev, exp_ret, rand_ret = sac.score_with_references(evaluator, flat, ks, eval_episodes,
-                                                      ref_episodes)
+    # all snapshots and both references in one or two compiled calls: a batched step costs
+    # about the same from 128 to 1000+ envs (docs/datasets_v2.md), so a 1000-step rollout is
+    # the unit of cost
+    ev, exp_ret, rand_ret = sac.score_with_references(env, actor, flat, ks, eval_episodes,
+                                                      ref_episodes, episode_length)
     for row, r in zip(curve, ev):
         row["eval_return"], row["eval_std"] = float(r.mean()), float(r.std())
     snap_eval = ev.mean(1)

@@ -54,10 +54,10 @@ def test_references_ride_in_the_snapshot_rollout():
              for i in range(3)]
     flat = {k: np.stack([s[k] for s in snaps]) for k in snaps[0]}
     key = jax.random.PRNGKey(3)
-    ev = sac.make_snapshot_evaluator(env, actor, 4, 3, group=16)
-    got, expert, rand = sac.score_with_references(ev, flat, key, 4, 6)   # 2 rows each
+    # 3 snapshot rows + 2 expert + 2 random rows of 4 envs, one group of 7 (max_envs 28)
+    got, expert, rand = sac.score_with_references(env, actor, flat, key, 4, 6, 3, max_envs=28)
     assert got.shape == (3, 4) and expert.shape == (6,) and rand.shape == (6,)
-    keys = jax.random.split(jax.random.fold_in(key, 0), 16)
+    keys = jax.random.split(jax.random.fold_in(key, 0), 7)
     single = sac.make_evaluator(env, actor, 4, 3)
     for i in range(3):
         np.testing.assert_allclose(got[i], single(sac.params_from_numpy(snaps[i]), keys[i]),

@@ -402,12 +402,13 @@ def make_snapshot_evaluator(env, actor: Actor, num_episodes: int, episode_length
     return evaluate_snapshots
 
 
-def score_with_references(evaluate_snapshots, flat_snaps: dict, key, num_episodes: int,
-                          ref_episodes: int):
+def score_with_references(env, actor: Actor, flat_snaps: dict, key, num_episodes: int,
+                          ref_episodes: int, episode_length: int, max_envs: int = 2048):
     """Snapshot scores and the reference returns from one batched rollout: the S snapshots,
     then ceil(ref_episodes / num_episodes) rows of the last snapshot (the expert) and as many
-    of uniform random actions, all rolled together (a batched physics step costs about the
-    same for 128 or 2000 envs, so three rollouts become one).
+    of uniform random actions, all rolled together, up to ``max_envs`` envs per compiled call
+    (a batched physics step costs about the same for 128 or 2000 envs, so three rollouts
+    become one).
 
     Returns ``(snapshot_returns (S, num_episodes), expert (ref_episodes,), random
     (ref_episodes,))``."""
@@ -415,7 +416,9 @@ def score_with_references(evaluate_snapshots, flat_snaps: dict, key, num_episode
     n_ref = -(-ref_episodes // num_episodes)
     rows = {k: np.concatenate([v, np.repeat(v[-1:], 2 * n_ref, 0)]) for k, v in flat_snaps.items()}
     uniform = np.r_[np.zeros(s + n_ref, bool), np.ones(n_ref, bool)]
-    ev = evaluate_snapshots(rows, key, uniform)
+    group = max(1, min(len(uniform), max_envs // num_episodes))
+    ev = make_snapshot_evaluator(env, actor, num_episodes, episode_length, group)(rows, key,
+                                                                                  uniform)
     return (ev[:s], ev[s:s + n_ref].ravel()[:ref_episodes],
             ev[s + n_ref:].ravel()[:ref_episodes])
 

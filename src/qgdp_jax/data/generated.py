@@ -217,11 +217,12 @@ def _rollout_fn(env_name: str, episode_length: int, num_envs: int, hidden: tuple
 def _progress(verbose: bool, line, every: int = 10 * CHUNK):
     """progress(done, total) for rollout_segments: prints ``line(done, total)`` each time
     ``done`` passes a multiple of ``every`` steps per stream, and at the end."""
-    last = [0]
+    last = 0
 
     def progress(done, total):
-        if verbose and (done // every > last[0] or done == total):
-            last[0] = done // every
+        nonlocal last
+        if verbose and (done // every > last or done == total):
+            last = done // every
             print(line(done, total), flush=True)
 
     return progress
