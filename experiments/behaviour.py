@@ -13,7 +13,8 @@ or at ``--max-steps``, then scores the snapshots and writes DIR/ENV_policies.npz
 DIR/ENV_curve.json (status 0). With ``--defer-scoring`` it stops once trained (status 4) and
 ``--finalize --run-dir RUN --out DIR`` scores it later, on any machine (e.g. a CPU while the
 GPU trains the next env). Snapshots are taken every ``--snapshot-every`` env steps up to
-``--dense-until`` (medium-replay is regenerated from them), plus the final (expert) one.
+``--dense-until`` (medium-replay is regenerated from them), then every ``--eval-every``,
+plus the final one; the expert is the highest-scored of them (``choose_expert``).
 
 Snapshots are scored after training, in batched rollouts. Writes DIR/ENV_policies.npz (float16
 actor snapshots 0..medium plus the expert, stacked on a leading axis, their env steps and
@@ -113,9 +114,18 @@ def train(env_name: str, out: str, wall_seconds: float, snapshot_every: int, max
                            eval_episodes, ref_episodes, episode_length, key, t_start)
 
 
+def choose_expert(snap_eval) -> int:
+    """The expert snapshot: the highest-scored one. A SAC actor is unsteady from one update to
+    the next (walker2d's last actor scored 3,532 +- 2,095 where its snapshots of the plateau
+    score 4,400-4,560 +- 20-55, docs/datasets_v2.md), so the last one is not taken on trust;
+    its reference return is then measured again, over fresh episodes."""
+    return int(np.argmax(np.asarray(snap_eval, np.float64)))
+
+
 def choose_medium(snap_eval, snap_steps, expert_return: float, min_steps: int = 0) -> dict:
-    """The medium snapshot: the one (the expert, last, excluded) whose score is closest to 1/3
-    of the expert's return, among those at or after ``min_steps`` env steps when there are any
+    """The medium snapshot: the one (the expert, last, excluded: pass the snapshots up to the
+    expert) whose score is closest to 1/3 of the expert's return, among those at or after
+    ``min_steps`` env steps when there are any
     (v2: the recipe's ``medium_replay_min``, so that medium-replay, the stream up to it, has
     D4RL's size; a SAC that passes 1/3 earlier then gets a medium above 1/3, as several of
     D4RL's own do). The unconstrained choice is reported beside it."""
@@ -124,7 +134,7 @@ def choose_medium(snap_eval, snap_steps, expert_return: float, min_steps: int = 
         return dict(medium_index=0, medium_rule="only the expert snapshot")
     dist = np.abs(cand - expert_return / 3.0)
     free = int(np.argmin(dist))
-    late = np.flatnonzero(np.asarray(snap_steps[:-1]) >= min_steps)
+    late = np.flatnonzero(np.asarray(snap_steps[:len(cand)]) >= min_steps)
     if min_steps <= 0 or not len(late) or free in late:
         return dict(medium_index=free, medium_rule="closest to 1/3 of the expert")
     med = int(late[np.argmin(dist[late])])
@@ -136,41 +146,71 @@ def choose_medium(snap_eval, snap_steps, expert_return: float, min_steps: int = 
 def _score_and_save(env_name, out, env, actor, snaps, snap_steps, curve, cfg, result,
                     eval_episodes, ref_episodes, episode_length, key, t_start,
                     min_medium_steps: int = 0):
-    """Score all snapshots, measure reference returns, pick medium, prune, write artefacts.
-
-    Kept in the artefact: snapshots 0..medium (medium-replay regenerates from them) and the
-    expert; the curve JSON keeps every snapshot's score."""
+    """Score all snapshots and measure reference returns, then pick expert and medium, prune
+    and write the artefacts (``select_and_save``)."""
     t0 = time.time()
     flat = {k: np.stack([s[k] for s in snaps]) for k in snaps[0]}
     key, ks = jax.random.split(key)
     # all snapshots and both references in one or two compiled calls: a batched step costs
     # about the same from 128 to 1000+ envs (docs/datasets_v2.md), so a 1000-step rollout is
     # the unit of cost
-    ev, exp_ret, rand_ret = sac.score_with_references(env, actor, flat, ks, eval_episodes,
-                                                      ref_episodes, episode_length)
+    ev, last_ret, rand_ret = sac.score_with_references(env, actor, flat, ks, eval_episodes,
+                                                       ref_episodes, episode_length)
     for row, r in zip(curve, ev):
         row["eval_return"], row["eval_std"] = float(r.mean()), float(r.std())
-    snap_eval = ev.mean(1)
-    eval_s = time.time() - t0
-    choice = choose_medium(snap_eval, snap_steps, float(exp_ret.mean()), min_medium_steps)
+    refs = dict(random=float(rand_ret.mean()), random_std=float(rand_ret.std()),
+                expert=float(last_ret.mean()), expert_std=float(last_ret.std()),
+                episodes=ref_episodes, policy="stochastic tanh-Gaussian (behaviour)",
+                measured_on=_device())
+    result.update(snapshot_eval_s=round(time.time() - t0, 2), eval_episodes=eval_episodes)
+    return select_and_save(env_name, out, env, actor, snaps, snap_steps, curve, cfg, result,
+                           refs, episode_length, key, t_start, min_medium_steps)
+
+
+def select_and_save(env_name, out, env, actor, snaps, snap_steps, curve, cfg, result, refs,
+                    episode_length, key, t_start, min_medium_steps: int = 0):
+    """Given every snapshot's score (``curve`` rows' ``eval_return``) and ``refs``, the
+    reference returns of the last snapshot and of uniform actions (``reference`` of a run
+    record: random, random_std, expert, expert_std, episodes, ...): the expert
+    (``choose_expert``; unless it is the last snapshot its reference is measured again over
+    ``refs["episodes"]`` fresh episodes, and the last one's is kept as
+    ``last_actor_reference``), the medium (``choose_medium`` among the snapshots before the
+    expert), and the artefact: snapshots 0..medium (medium-replay regenerates from them) and
+    the expert; the curve JSON keeps every snapshot's score."""
+    snap_eval = np.asarray([row["eval_return"] for row in curve], np.float64)
+    exp = choose_expert(snap_eval)
+    refs = dict(refs)
+    if exp != len(snaps) - 1:
+        t0 = time.time()
+        one = {k: np.asarray(v)[None] for k, v in snaps[exp].items()}
+        exp_ret = sac.make_snapshot_evaluator(env, actor, int(refs["episodes"]),
+                                              episode_length, 1)(
+            one, jax.random.fold_in(key, exp), np.zeros(1, bool))[0]
+        result.update(last_actor_reference=dict(
+            env_steps=snap_steps[-1], expert=refs["expert"], expert_std=refs["expert_std"],
+            episodes=refs["episodes"], measured_on=refs.get("measured_on")),
+            expert_reference_s=round(time.time() - t0, 2))
+        refs.update(expert=float(exp_ret.mean()), expert_std=float(exp_ret.std()),
+                    expert_measured_on=_device())
+    choice = choose_medium(snap_eval[:exp + 1], snap_steps[:exp + 1], refs["expert"],
+                           min_medium_steps)
     med = choice["medium_index"]
-    keep = list(range(med + 1)) + [len(snaps) - 1]
+    keep = list(range(med + 1)) + [exp]
     result.update(
-        curve=curve, snapshot_eval_s=round(eval_s, 2), eval_episodes=eval_episodes,
-        total_wall_s=round(time.time() - t_start, 2),
-        reference=dict(random=float(rand_ret.mean()), random_std=float(rand_ret.std()),
-                       expert=float(exp_ret.mean()), expert_std=float(exp_ret.std()),
-                       episodes=ref_episodes, policy="stochastic tanh-Gaussian (behaviour)",
-                       measured_on=_device()),
+        curve=curve, total_wall_s=round(time.time() - t_start, 2), reference=refs,
+        expert_rule="the highest-scored snapshot", expert_env_steps=snap_steps[exp],
+        expert_eval_return=float(snap_eval[exp]),
         **choice, medium_env_steps=snap_steps[med],
         medium_eval_return=float(snap_eval[med]),
-        medium_ratio=float(snap_eval[med] / exp_ret.mean()), expert_index=len(keep) - 1,
+        medium_ratio=float(snap_eval[med] / refs["expert"]), expert_index=len(keep) - 1,
         snapshots_total=len(snaps), snapshots_kept=keep)
     _save(out, env_name, [snaps[i] for i in keep], [snap_steps[i] for i in keep],
           [float(snap_eval[i]) for i in keep], med, cfg, result)
-    _log(f"[{env_name}] done: expert {exp_ret.mean():.1f} random {rand_ret.mean():.1f} "
-         f"medium idx {med} ({snap_eval[med]:.1f}, ratio {result['medium_ratio']:.3f}) "
-         f"steps {result.get('env_steps')} snapshots {len(snaps)} eval {eval_s:.0f}s")
+    _log(f"[{env_name}] done: expert {refs['expert']:.1f} (snapshot {exp} at "
+         f"{snap_steps[exp]}) random {refs['random']:.1f} medium idx {med} "
+         f"({snap_eval[med]:.1f}, ratio {result['medium_ratio']:.3f}) "
+         f"steps {result.get('env_steps')} snapshots {len(snaps)} "
+         f"eval {result.get('snapshot_eval_s', 0):.0f}s")
     return result
 
 
@@ -298,6 +338,14 @@ def run_settings(physics: str, cfg: sac.SACConfig, *, seed: int, episode_length:
                 eval_every=eval_every, config=json.loads(json.dumps(cfg._asdict())))
 
 
+def next_snapshot(step: int, snapshot_every: int, dense_until: int, sparse_every: int) -> int:
+    """The env step of the snapshot after one at ``step``: every ``snapshot_every`` up to
+    ``dense_until`` (the stream medium-replay regenerates), then every ``sparse_every`` (the
+    candidates for the expert, ``choose_expert``)."""
+    dense = step + snapshot_every
+    return dense if dense <= dense_until else step + sparse_every
+
+
 def check_run_dir(run_dir: str, env_name: str, want: dict) -> dict | None:
     """The run recorded in ``run_dir`` (None if it holds none yet), checked against ``want``
     (``run_settings``) before anything is built or written: RunSettingsError if it was made
@@ -387,7 +435,8 @@ def train_resumable(env_name: str, physics: str, run_dir: str, out: str, wall_se
     run["calls"] = run.get("calls", 0) + 1
     step = int(ts.env_steps)
     last_snap = max(snap_steps[-1] if snap_steps else -1, held["last_step"] if held else -1)
-    next_snap = (last_snap + snapshot_every) if last_snap >= 0 else cfg.warmup_steps
+    next_snap = (next_snapshot(last_snap, snapshot_every, dense_until, eval_every)
+                 if last_snap >= 0 else cfg.warmup_steps)
     next_eval = (run["evals"][-1]["env_steps"] + eval_every) if run["evals"] else eval_every
     ret_sum = ret_cnt = 0.0
     t_train = time.time()
@@ -412,7 +461,7 @@ def train_resumable(env_name: str, physics: str, run_dir: str, out: str, wall_se
         m = jax.device_get(m)
         ret_sum += float(m["ret_sum"])
         ret_cnt += float(m["ret_cnt"])
-        if step >= next_snap and step <= dense_until:
+        if step >= next_snap:
             snaps.append(sac.params_to_numpy(sac.round_params(ts.actor)))
             snap_steps.append(step)
             run["curve"].append(dict(env_steps=step, wall_s=round(wall0 + time.time() - t_train, 2),
@@ -420,7 +469,7 @@ def train_resumable(env_name: str, physics: str, run_dir: str, out: str, wall_se
                                      train_episodes=int(ret_cnt), alpha=float(m["alpha"]),
                                      q=float(m["q"]), critic_loss=float(m["critic_loss"])))
             ret_sum = ret_cnt = 0.0
-            next_snap = step + snapshot_every
+            next_snap = next_snapshot(step, snapshot_every, dense_until, eval_every)
         finished = step >= max_steps
         ended = sac.finished_evals(m)  # in-loop evaluations (cfg.eval_groups > 0)
         for frozen_at, r in ended:
@@ -684,14 +733,18 @@ def main(argv=None):
                         "(qgdp_jax.envs.gym_mjx, v2 datasets; needs --run-dir)")
     p.add_argument("--run-dir", help="resumable run folder (orbax checkpoints, partial artefacts)")
     p.add_argument("--dense-until", type=int, default=600_000,
-                   help="snapshot every --snapshot-every env steps up to here (medium-replay)")
+                   help="snapshot every --snapshot-every env steps up to here (medium-replay), "
+                        "every --eval-every after it")
     p.add_argument("--eval-every", type=int, default=102_400,
-                   help="in-loop evaluation (plateau criterion) every this many env steps")
+                   help="evaluation (plateau criterion) every this many env steps, unless "
+                        "--eval-groups; past --dense-until, a snapshot (expert candidate) "
+                        "every this many env steps too")
     p.add_argument("--eval-groups", type=int, default=0,
                    help="evaluate in the loop instead: this many groups of --eval-episodes envs "
                         "ride in the training envs' physics step, each rolling a frozen actor "
                         "for --episode-length steps, staggered so one ends every "
-                        "episode-length / groups iterations (--eval-every is then unused)")
+                        "episode-length / groups iterations (--eval-every then only spaces "
+                        "the snapshots past --dense-until)")
     p.add_argument("--plateau-frac", type=float, default=0.2)
     p.add_argument("--plateau-tol", type=float, default=0.05)
     p.add_argument("--min-steps", type=int, default=1_000_000,

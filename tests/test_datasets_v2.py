@@ -476,10 +476,14 @@ def test_train_resumable_cut_then_resumed_to_done(tmp_path, monkeypatch, toy_phy
     curve = json.load(open(os.path.join(out, f"{ENV}_curve.json")))
     assert curve["resumes"][0] == {"env_steps": 20, "kind": "full"} and curve["calls"] == 2
     assert curve["stopped"] == "max_steps" and curve["env_steps"] == 400
-    # dense snapshots every 40 steps from the warm-up up to 200, plus the final (expert) one
-    assert [r["env_steps"] for r in curve["curve"]] == [20, 60, 100, 140, 180, 400]
+    # dense snapshots every 40 steps from the warm-up up to 200, then one every eval_every
+    # (80), plus the final one
+    assert [r["env_steps"] for r in curve["curve"]] == [20, 60, 100, 140, 180, 260, 340, 400]
     assert [e["env_steps"] for e in curve["evals"]] == [80, 160, 240, 320, 400]
-    assert beh["snap_steps"][-1] == 400 and beh["num_envs"] == 4
+    # the expert is the highest-scored snapshot, the artefact's last
+    best = max(curve["curve"], key=lambda r: r["eval_return"])["env_steps"]
+    assert curve["expert_env_steps"] == best and beh["snap_steps"][-1] == best
+    assert beh["num_envs"] == 4
     assert curve["medium_replay_meets_d4rl_size"] is False
     mtime = os.path.getmtime(os.path.join(out, f"{ENV}_policies.npz"))
     assert behaviour.train_resumable(ENV, "gym", run, out, 1e9, cfg, **kw) == "done"
@@ -554,7 +558,7 @@ def test_deferred_scoring_trains_then_scores_elsewhere(tmp_path, toy_physics):
     assert rec["stopped"] == "max_steps"
     assert not os.path.exists(os.path.join(out, f"{ENV}_policies.npz"))
     z = np.load(os.path.join(run, f"{ENV}_policies.npz"))
-    assert list(z["snap_steps"]) == [20, 60, 100, 140, 180, 400]
+    assert list(z["snap_steps"]) == [20, 60, 100, 140, 180, 400]   # --eval-every 102,400
     mtime = os.path.getmtime(os.path.join(run, f"{ENV}_policies.npz"))
     assert behaviour.main(args + ["--defer-scoring"]) == 4
     assert os.path.getmtime(os.path.join(run, f"{ENV}_policies.npz")) == mtime  # not retrained
@@ -562,7 +566,7 @@ def test_deferred_scoring_trains_then_scores_elsewhere(tmp_path, toy_physics):
                            "--finalize", "--eval-episodes", "2", "--ref-episodes", "3"]) == 0
     curve = json.load(open(os.path.join(out, f"{ENV}_curve.json")))
     beh = datasets.load_behaviour(ENV, out)
-    assert beh["snap_steps"][-1] == 400 and curve["env_steps"] == 400
+    assert beh["snap_steps"][-1] == curve["expert_env_steps"] and curve["env_steps"] == 400
     assert curve["stopped"] == "max_steps" and "reference" in curve
     assert all(np.isfinite(r["eval_return"]) for r in curve["curve"])
     assert json.load(open(os.path.join(run, f"{ENV}_curve.json")))["done"]
@@ -601,7 +605,8 @@ def test_held_back_snapshots_train_on_and_come_back_as_if_never_held(tmp_path, t
         behaviour.score_run(ENV, runs["held"], str(tmp_path / "o2"), eval_episodes=2,
                             ref_episodes=3)
     shard, _ = behaviour.read_snapshots(os.path.join(runs["held"], f"{ENV}_policies.npz"))
-    assert shard == [60, 100, 140, 180, 220, 260, 300, 400]   # the grid goes on from 20
+    # the grid goes on from 20: every 40 up to 300, then every 80 (eval_every), the final one
+    assert shard == [60, 100, 140, 180, 220, 260, 300, 380, 400]
     assert behaviour.main(["unhold", ENV, runs["held"], str(tmp_path / "missing.npz")]) == 2
     assert behaviour.main(["unhold", ENV, runs["held"], held_npz]) == 0
     a_steps, a = behaviour.read_snapshots(os.path.join(runs["plain"], f"{ENV}_policies.npz"))
@@ -612,8 +617,60 @@ def test_held_back_snapshots_train_on_and_come_back_as_if_never_held(tmp_path, t
         for k in x:
             np.testing.assert_array_equal(x[k], y[k])
     assert behaviour.main(["unhold", ENV, runs["held"], held_npz]) == 2   # nothing held now
-    behaviour.score_run(ENV, runs["held"], str(tmp_path / "o2"), eval_episodes=2, ref_episodes=3)
-    assert datasets.load_behaviour(ENV, str(tmp_path / "o2"))["snap_steps"][-1] == 400
+    got = behaviour.score_run(ENV, runs["held"], str(tmp_path / "o2"), eval_episodes=2,
+                              ref_episodes=3)
+    assert (datasets.load_behaviour(ENV, str(tmp_path / "o2"))["snap_steps"][-1]
+            == got["expert_env_steps"])
+
+
+def test_next_snapshot_dense_then_sparse():
+    from experiments.behaviour import next_snapshot
+    assert next_snapshot(20, 40, 200, 80) == 60
+    assert next_snapshot(160, 40, 200, 80) == 200      # the last dense one, at dense_until
+    assert next_snapshot(180, 40, 200, 80) == 260      # 220 is past dense_until
+    assert next_snapshot(260, 40, 200, 80) == 340
+
+
+def test_expert_is_the_best_snapshot_and_its_reference_is_measured_again(tmp_path,
+                                                                          toy_physics):
+    """select_and_save with the middle snapshot scored highest: it is the artefact's expert
+    (leaf by leaf), its reference is rolled again (ref episodes, not the last actor's numbers,
+    which are kept as last_actor_reference), and the medium is picked among the snapshots
+    before it; with the last scored highest nothing is rolled and the references stay."""
+    from experiments import behaviour
+    cfg, kw = _resumable()
+    run, out = str(tmp_path / "run"), str(tmp_path / "out")
+    assert behaviour.train_resumable(ENV, "gym", run, out, 1e9, cfg, defer_scoring=True,
+                                     **kw) == "trained"
+    steps, snaps = behaviour.read_snapshots(os.path.join(run, f"{ENV}_policies.npz"))
+    assert len(steps) == 8
+    env = datasets.make_physics_env(ENV, 20, "gym")
+    actor = sac.Actor(datasets.obs_action_dims(ENV, "v2")[1], cfg.hidden)
+    refs = dict(random=-1.0, random_std=0.5, expert=1e6, expert_std=1.0, episodes=3,
+                measured_on="elsewhere")
+    scores = [1.0, 2.0, 3.0, 9.0, 4.0, 8.0, 6.0, 5.0]   # best: index 3 (140 env steps)
+    curve = [dict(env_steps=t, eval_return=r) for t, r in zip(steps, scores)]
+    res = behaviour.select_and_save(ENV, out, env, actor, snaps, steps, curve, cfg, {}, refs,
+                                    20, jax.random.PRNGKey(0), 0.0)
+    assert res["expert_env_steps"] == 140 and res["expert_eval_return"] == 9.0
+    assert res["last_actor_reference"] == dict(env_steps=400, expert=1e6, expert_std=1.0,
+                                               episodes=3, measured_on="elsewhere")
+    assert res["reference"]["expert"] != 1e6 and np.isfinite(res["reference"]["expert"])
+    assert res["reference"]["random"] == -1.0
+    # medium among 20..100 (scores 1, 2, 3): closest to a third of the new expert return
+    third = res["reference"]["expert"] / 3
+    assert res["medium_index"] == int(np.argmin(np.abs(np.array([1.0, 2.0, 3.0]) - third)))
+    beh = datasets.load_behaviour(ENV, out)
+    assert list(beh["snap_steps"]) == steps[:res["medium_index"] + 1] + [140]
+    kept_steps, kept = behaviour.read_snapshots(os.path.join(out, f"{ENV}_policies.npz"))
+    for k in snaps[3]:
+        np.testing.assert_array_equal(kept[-1][k], snaps[3][k])
+    scores[-1] = 10.0
+    curve = [dict(env_steps=t, eval_return=r) for t, r in zip(steps, scores)]
+    res = behaviour.select_and_save(ENV, str(tmp_path / "o3"), env, actor, snaps, steps, curve,
+                                    cfg, {}, refs, 20, jax.random.PRNGKey(0), 0.0)
+    assert res["expert_env_steps"] == 400 and res["reference"] == refs
+    assert "last_actor_reference" not in res
 
 
 def test_plot_draws_in_loop_evals_at_their_frozen_steps(tmp_path):
