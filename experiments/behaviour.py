@@ -570,15 +570,54 @@ def score_run(env_name: str, run_dir: str, out: str, *, eval_episodes: int, ref_
     res = _score_and_save(env_name, out, env, actor, snaps, snap_steps, run["curve"], cfg,
                           result, eval_episodes, ref_episodes, episode_length, key, t_start,
                           min_medium_steps=want)
-    if physics == "gym":  # does medium-replay reach D4RL's size? (before trimming tails)
-        res["medium_replay_env_steps"] = res["medium_env_steps"]
-        res["medium_replay_meets_d4rl_size"] = bool(res["medium_env_steps"] >= want)
-        if res["medium_env_steps"] < want or res["medium_env_steps"] > run["dense_until"]:
-            _log(f"[{env_name}] warning: medium point at {res['medium_env_steps']} env steps "
-                 f"(D4RL size {want}, dense snapshots up to {run['dense_until']})")
-        write_json(os.path.join(out, f"{env_name}_curve.json"), res, indent=1)
+    if physics == "gym":
+        _check_medium_replay(env_name, out, res, want)
     run["done"] = True
     write_json(cpath, run, indent=1)
+    return res
+
+
+def _check_medium_replay(env_name: str, out: str, res: dict, want: int):
+    """Does medium-replay (the stream up to the medium) reach D4RL's size ``want`` (before
+    each stream's unfinished tail is trimmed)? Noted in ``out``/ENV_curve.json."""
+    res["medium_replay_env_steps"] = res["medium_env_steps"]
+    res["medium_replay_meets_d4rl_size"] = bool(res["medium_env_steps"] >= want)
+    if res["medium_env_steps"] < want or res["medium_env_steps"] > res["dense_until"]:
+        _log(f"[{env_name}] warning: medium point at {res['medium_env_steps']} env steps "
+             f"(D4RL size {want}, dense snapshots up to {res['dense_until']})")
+    write_json(os.path.join(out, f"{env_name}_curve.json"), res, indent=1)
+
+
+def reselect(env_name: str, policies: str, scored: str, out: str) -> dict:
+    """The artefact of a v2 run already scored under the last-actor rule, by the current one
+    (``select_and_save``): ``policies``, the run's ENV_policies.npz with every snapshot (its
+    run folder's, before pruning), and ``scored``, the ENV_curve.json its scoring wrote (every
+    snapshot's score, the references). Only the expert's reference is rolled (when it is not
+    the last actor); the snapshot scores are the recorded ones."""
+    res = read_json(input_file(scored, "reselect SCORED.json"), "reselect SCORED.json")
+    if not (isinstance(res, dict) and "reference" in res and res.get("physics") == "gym"):
+        raise UserError(f"reselect: {scored} is not a scored v2 run record (physics gym, "
+                        f"with reference returns)")
+    snap_steps, snaps = read_snapshots(input_file(policies, "reselect POLICIES.npz"),
+                                       "reselect POLICIES.npz")
+    curve = res["curve"]
+    if snap_steps != [r["env_steps"] for r in curve]:
+        raise UserError(f"reselect: {policies} holds {len(snap_steps)} snapshots, {scored}'s "
+                        f"curve {len(curve)} rows at other env steps (a pruned artefact?)")
+    episode_length = int(res["episode_length"])
+    env = datasets.make_physics_env(env_name, episode_length, "gym")
+    cfg = record_config(res["config"])
+    actor = sac.Actor(datasets.obs_action_dims(env_name, "v2")[1], cfg.hidden)
+    for k in ("last_actor_reference", "expert_reference_s", "unconstrained_medium_index",
+              "unconstrained_medium_ratio"):
+        res.pop(k, None)
+    res["reselected_on"] = _device()
+    key = jax.random.fold_in(jax.random.PRNGKey(int(res["seed"])), 12345)
+    want = datasets.recipes.load_recipe("v2")["envs"][env_name]["medium_replay_min"]
+    res = select_and_save(env_name, out, env, actor, snaps, snap_steps, curve, cfg, res,
+                          res["reference"], episode_length, jax.random.split(key)[0],
+                          time.time() - float(res.get("total_wall_s", 0.0)), want)
+    _check_medium_replay(env_name, out, res, want)
     return res
 
 
@@ -687,6 +726,15 @@ def main(argv=None):
             print(json.dumps(hold_snapshots(*argv[1:])))
         else:
             print(f"{unhold_snapshots(*argv[1:])} snapshots back in {argv[2]}")
+        return 0
+    if argv[:1] == ["reselect"]:  # python -m experiments.behaviour reselect ENV NPZ JSON OUT
+        if len(argv) != 5 or argv[1] not in envs.ENVS:
+            raise UserError(f"reselect ENV POLICIES.npz SCORED.json OUT_DIR (ENV one of "
+                            f"{', '.join(envs.ENVS)}), got {' '.join(argv[1:])!r}")
+        output_dir(argv[4], "reselect OUT_DIR")
+        res = reselect(*argv[1:])
+        print(json.dumps({k: res[k] for k in ("expert_env_steps", "reference", "medium_index",
+                                               "medium_env_steps", "medium_ratio")}, indent=1))
         return 0
     if argv[:1] == ["references"]:  # python -m experiments.behaviour references [ASSETS [v2]]
         assets = argv[1] if len(argv) > 1 else "src/qgdp_jax/assets"

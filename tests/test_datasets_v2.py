@@ -740,3 +740,33 @@ def test_sac_checkpoint_round_trips_zero_size_arrays(tmp_path):
     assert jax.tree.structure(back) == jax.tree.structure(ts)
     for a, b in zip(jax.tree.leaves(ts), jax.tree.leaves(back)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_reselect_from_the_full_snapshots_reproduces_the_scored_artefact(tmp_path,
+                                                                         toy_physics):
+    """`behaviour reselect ENV RUN/POLICIES.npz OUT/CURVE.json DIR` of a run scored under the
+    current rule writes the same artefact (kept env steps, medium, expert leaf by leaf)
+    without rolling the snapshots again; a pruned artefact or a non-run JSON is one line,
+    exit 2, and nothing is written."""
+    from experiments import behaviour
+    cfg, kw = _resumable()
+    run, out, again = str(tmp_path / "run"), str(tmp_path / "out"), str(tmp_path / "again")
+    assert behaviour.train_resumable(ENV, "gym", run, out, 1e9, cfg, **kw) == "done"
+    full, scored = os.path.join(run, f"{ENV}_policies.npz"), os.path.join(out, f"{ENV}_curve.json")
+    assert behaviour.main(["reselect", ENV, full, scored, again]) == 0
+    a, b = json.load(open(scored)), json.load(open(os.path.join(again, f"{ENV}_curve.json")))
+    for k in ("expert_env_steps", "medium_index", "medium_env_steps", "snapshots_kept"):
+        assert a[k] == b[k], k
+    assert b["reselected_on"] and b["medium_replay_meets_d4rl_size"] is False
+    x_steps, x = behaviour.read_snapshots(os.path.join(out, f"{ENV}_policies.npz"))
+    y_steps, y = behaviour.read_snapshots(os.path.join(again, f"{ENV}_policies.npz"))
+    assert x_steps == y_steps
+    for p, q in zip(x, y):
+        for k in p:
+            np.testing.assert_array_equal(p[k], q[k])
+    bad = str(tmp_path / "bad")
+    pruned = os.path.join(out, f"{ENV}_policies.npz")
+    assert behaviour.main(["reselect", ENV, pruned, scored, bad]) == 2
+    assert behaviour.main(["reselect", ENV, full, os.path.join(run, f"{ENV}_curve.json"),
+                           bad]) == 2   # the run record: not scored
+    assert not os.path.exists(os.path.join(bad, f"{ENV}_policies.npz"))
