@@ -304,6 +304,9 @@ def plot_curves(assets: str = "src/qgdp_jax/assets/behaviour",
         if d.get("medium_index") is not None and d["medium_index"] >= 0 and "eval_return" in c[0]:
             m = d["medium_index"]
             ax.plot([x[m]], [c[m]["eval_return"]], "r*", ms=14, label="medium snapshot")
+        if d.get("expert_env_steps") in x and "eval_return" in c[0]:
+            k = x.index(d["expert_env_steps"])
+            ax.plot([x[k]], [c[k]["eval_return"]], "k^", ms=9, label="expert snapshot")
         reached = f", {d['env_steps'] / 1e6:.2f}M steps" if d.get("partial") else ""
         where = f"\non {d['device']}" if d.get("device") else ""
         ax.set_title(f"{e}: {d.get('train_wall_s', float('nan')):.0f} s SAC{reached}{where}",
@@ -312,7 +315,7 @@ def plot_curves(assets: str = "src/qgdp_jax/assets/behaviour",
         ax.set_ylabel("episode return")
         ax.grid(alpha=0.3)
     for ax in axes[0]:
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
     os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
     fig.savefig(out, dpi=110)
