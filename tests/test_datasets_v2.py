@@ -188,10 +188,13 @@ def test_v2_build_that_misses_the_committed_sha256_is_refused(tmp_path, assets, 
     table = recipes.load_recipe("v2")
     key = f"{recipes.platform_key()}/2envs"
 
-    def committed(value):
+    def committed(value, episode_length=KW["episode_length"]):
+        """A recipe of this test's build size that commits ``value`` for it."""
         t = json.loads(json.dumps(table))
         t["sha256"] = {f"{ENV}-random-seed0": {key: value}}
+        t.update(transitions=KW["transitions"], episode_length=episode_length)
         monkeypatch.setattr(recipes, "load_recipe", lambda r: t)
+        return t
 
     committed(digest)   # the committed digest is reproduced: accepted, marked as a match
     datasets.build(f"{ENV}-random", 0, root, force=True, **kw)
@@ -204,6 +207,14 @@ def test_v2_build_that_misses_the_committed_sha256_is_refused(tmp_path, assets, 
     after = {n: open(os.path.join(dp, n), "rb").read()
              for dp, _, names in os.walk(folder) for n in names}
     assert after == before  # nothing was written
+    # a build of another size than the recipe's is not compared with its digests (the same
+    # stream layout, other data): built, unrecorded, under a layout of its own
+    t = committed("0" * 64)
+    t["transitions"] = 1_000_000
+    datasets.build(f"{ENV}-random", 0, root, force=True, **kw)
+    side = datasets.provenance(f"{ENV}-random", 0, root, "v2")
+    assert side["recipe_check"] == "unrecorded" and side["layout"] == "2envs-custom"
+    committed("0" * 64, episode_length=1000)
     monkeypatch.setenv("QGDP_DATA_DIR", root)
     monkeypatch.setattr(datasets, "default_num_envs", lambda: 2)
     argv = ["build", f"{ENV}-random", "--recipe", "v2", "--force", "--transitions", "200"]
@@ -249,18 +260,19 @@ def test_record_sha256_writes_the_recipe_and_refuses_to_change_a_digest(tmp_path
     path = str(tmp_path / "v2.json")
     with open(recipes.recipe_path("v2")) as f:
         open(path, "w").write(f.read())
-    row = dict(task="hopper-random", seed=0, recipe="v2", platform="cpu-AVX2",
+    row = dict(task="hopper-random", seed=7,   # a seed no committed digest names
+               recipe="v2", platform="cpu-AVX2",
                layout="100envs", sha256="ab" * 32)
     json.dump([row], open(tmp_path / "info.json", "w"))
     before = json.load(open(path))["sha256"]
     assert cli.main(["record-sha256", str(tmp_path / "info.json"), "--recipe-file", path]) == 0
     table = json.load(open(path))
-    assert table["sha256"] == dict(before, **{"hopper-random-seed0":
+    assert table["sha256"] == dict(before, **{"hopper-random-seed7":
                                               {"cpu-AVX2/100envs": "ab" * 32}})
-    assert recipes.committed_sha256(table, "hopper-random", 0, "cpu-AVX2", "100envs") == "ab" * 32
-    assert recipes.check_committed(table, "hopper-random", 0, "cpu-AVX2", "100envs",
+    assert recipes.committed_sha256(table, "hopper-random", 7, "cpu-AVX2", "100envs") == "ab" * 32
+    assert recipes.check_committed(table, "hopper-random", 7, "cpu-AVX2", "100envs",
                                    "ab" * 32) == "match"
-    assert recipes.check_committed(table, "hopper-random", 0, "gpu-H100", "1000envs",
+    assert recipes.check_committed(table, "hopper-random", 7, "gpu-H100", "1000envs",
                                    "cd" * 32) == "unrecorded"
     json.dump([dict(row, sha256="cd" * 32)], open(tmp_path / "info.json", "w"))
     assert cli.main(["record-sha256", str(tmp_path / "info.json"), "--recipe-file", path]) == 2

@@ -528,8 +528,26 @@ def info_json(task: str, **kw) -> str:
 _V2_SIDECAR = "qgdp_recipe.json"  # beside data/ in the Minari folder: recipe, digests, build
 
 
-def _v2_layout(n: int) -> str:
-    return f"{n}envs"
+def _v2_layout(n: int, recipe_build: bool = True) -> str:
+    """The stream layout a digest is committed under; ``-custom`` for a build that is not the
+    recipe's own (``_is_recipe_build``), whose digest the recipe never commits."""
+    return f"{n}envs" if recipe_build else f"{n}envs-custom"
+
+
+def _is_recipe_build(table: dict, env_name: str, kind: str, transitions: int,
+                     episode_length: int, beh: dict | None) -> bool:
+    """Is a v2 build the one the recipe's digests are of: the recipe's episode length and size
+    (medium-replay's size is its medium point's, whatever ``transitions``), rolled from the
+    package's own artefact? A reduced build, or one from other artefacts, is not compared
+    with them (it would be refused as a mismatch under the same stream layout)."""
+    if episode_length != table["episode_length"]:
+        return False
+    if kind != "medium-replay" and transitions != table["transitions"]:
+        return False
+    if beh is None:   # random: no artefact
+        return True
+    own = artefact_path(env_name, None, "v2")
+    return os.path.exists(own) and beh["sha256"] == sha256_file(own)
 
 
 def _build_v2(task, seed, root, *, force, transitions, num_envs, episode_length, assets,
@@ -572,11 +590,13 @@ def _build_v2(task, seed, root, *, force, transitions, num_envs, episode_length,
     stream_rows = arrays.pop("stream_rows", None)
     digest = recipes.content_sha256(arrays)
     platform = recipes.platform_key()
-    check = recipes.check_committed(table, task, seed, platform, _v2_layout(n), digest,
-                                    accept_mismatch)
+    own = _is_recipe_build(table, env_name, kind, transitions, episode_length, beh)
+    layout = _v2_layout(n, own)
+    check = (recipes.check_committed(table, task, seed, platform, layout, digest,
+                                     accept_mismatch) if own else "unrecorded")
     if check != "match" and verbose:
         print(f"{task} (v2): {check}: sha256 {digest} is not the committed one for "
-              f"{platform}/{_v2_layout(n)}", flush=True)
+              f"{platform}/{layout}", flush=True)
     try:
         lo, hi = envs.reference_scores(env_name, "mjx_v2")
         ref = dict(random=lo, expert=hi)
@@ -595,7 +615,7 @@ def _build_v2(task, seed, root, *, force, transitions, num_envs, episode_length,
                             physics=table["physics"], episode_length=episode_length,
                             artefact_sha256=beh["sha256"] if beh else "",
                             transitions_requested=transitions),
-                content_sha256=digest, platform=platform, layout=_v2_layout(n),
+                content_sha256=digest, platform=platform, layout=layout,
                 recipe_check=check, transitions=int(len(arrays["rewards"])),
                 stream_rows=None if stream_rows is None else [int(x) for x in stream_rows],
                 built_on=str(jax.devices()[0]), seconds=round(time.time() - t0, 2))
