@@ -204,6 +204,12 @@ def select_and_save(env_name, out, env, actor, snaps, snap_steps, curve, cfg, re
         medium_eval_return=float(snap_eval[med]),
         medium_ratio=float(snap_eval[med] / refs["expert"]), expert_index=len(keep) - 1,
         snapshots_total=len(snaps), snapshots_kept=keep)
+    if min_medium_steps > 0:  # v2: does medium-replay reach D4RL's size? (before trimming tails)
+        result.update(medium_replay_env_steps=snap_steps[med],
+                      medium_replay_meets_d4rl_size=bool(snap_steps[med] >= min_medium_steps))
+        if snap_steps[med] < min_medium_steps or snap_steps[med] > result["dense_until"]:
+            _log(f"[{env_name}] warning: medium point at {snap_steps[med]} env steps (D4RL "
+                 f"size {min_medium_steps}, dense snapshots up to {result['dense_until']})")
     _save(out, env_name, [snaps[i] for i in keep], [snap_steps[i] for i in keep],
           [float(snap_eval[i]) for i in keep], med, cfg, result)
     _log(f"[{env_name}] done: expert {refs['expert']:.1f} (snapshot {exp} at "
@@ -573,22 +579,9 @@ def score_run(env_name: str, run_dir: str, out: str, *, eval_episodes: int, ref_
     res = _score_and_save(env_name, out, env, actor, snaps, snap_steps, run["curve"], cfg,
                           result, eval_episodes, ref_episodes, episode_length, key, t_start,
                           min_medium_steps=want)
-    if physics == "gym":
-        _check_medium_replay(env_name, out, res, want)
     run["done"] = True
     write_json(cpath, run, indent=1)
     return res
-
-
-def _check_medium_replay(env_name: str, out: str, res: dict, want: int):
-    """Does medium-replay (the stream up to the medium) reach D4RL's size ``want`` (before
-    each stream's unfinished tail is trimmed)? Noted in ``out``/ENV_curve.json."""
-    res["medium_replay_env_steps"] = res["medium_env_steps"]
-    res["medium_replay_meets_d4rl_size"] = bool(res["medium_env_steps"] >= want)
-    if res["medium_env_steps"] < want or res["medium_env_steps"] > res["dense_until"]:
-        _log(f"[{env_name}] warning: medium point at {res['medium_env_steps']} env steps "
-             f"(D4RL size {want}, dense snapshots up to {res['dense_until']})")
-    write_json(os.path.join(out, f"{env_name}_curve.json"), res, indent=1)
 
 
 def reselect(env_name: str, policies: str, scored: str, out: str) -> dict:
@@ -617,11 +610,11 @@ def reselect(env_name: str, policies: str, scored: str, out: str) -> dict:
     res["reselected_on"] = _device()
     key = jax.random.fold_in(jax.random.PRNGKey(int(res["seed"])), 12345)
     want = datasets.recipes.load_recipe("v2")["envs"][env_name]["medium_replay_min"]
-    res = select_and_save(env_name, out, env, actor, snaps, snap_steps, curve, cfg, res,
-                          res["reference"], episode_length, jax.random.split(key)[0],
-                          time.time() - float(res.get("total_wall_s", 0.0)), want)
-    _check_medium_replay(env_name, out, res, want)
-    return res
+    # the key _score_and_save hands on after its scoring split; t_start such that
+    # total_wall_s adds this reselection to the run's recorded total
+    return select_and_save(env_name, out, env, actor, snaps, snap_steps, curve, cfg, res,
+                           res["reference"], episode_length, jax.random.split(key)[0],
+                           time.time() - float(res.get("total_wall_s", 0.0)), want)
 
 
 def record_config(config: dict) -> sac.SACConfig:
