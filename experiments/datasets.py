@@ -152,6 +152,7 @@ def _validate(a) -> None:
 @cli_main
 def main(argv=None) -> int:
     recipes.pin_cpu_isa(strict=False)  # before anything starts JAX: XLA reads its flags once
+    recipes.pin_gpu_determinism(strict=False)  # same bytes on every run of a GPU build
     p = ArgumentParser(description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="cmd", required=True)
     b = sub.add_parser("build", help="generate TASK into the cache")

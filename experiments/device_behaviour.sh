@@ -23,7 +23,7 @@
 # --eval-episodes 16`), 124 or 137 stopped by the time limit (the state of its last save stays).
 # build: `experiments.datasets info TASKS --recipe v2 --json-out $OUT/v2_info.json` (builds
 # each set, Minari under .device_cache/data/minari; stats and sha256 come back).
-# DETERMINISTIC=1 adds --xla_gpu_deterministic_ops=true to XLA_FLAGS for build (slower).
+# The datasets CLI itself turns on --xla_gpu_deterministic_ops (recipes.pin_gpu_determinism).
 set -u
 budget=$1; mode=$2; shift 2
 . "$(dirname "$0")/device_env.sh"   # wheels, PYTHONPATH, caches, $out, card.txt
@@ -59,7 +59,6 @@ case $mode in
     done
     tail -c 1500 "$out/${env}_log.txt" ;;
   build)
-    [ "${DETERMINISTIC:-0}" = 1 ] && export XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_deterministic_ops=true"
     timeout -k 15 -s INT "$((budget - 30))" python -m experiments.datasets info "$@" --recipe v2 \
       --json-out "$out/v2_info.json" > "$out/build_log.txt" 2>&1
     rc=$?

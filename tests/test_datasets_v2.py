@@ -278,6 +278,14 @@ def test_record_sha256_writes_the_recipe_and_refuses_to_change_a_digest(tmp_path
     assert cli.main(["record-sha256", str(tmp_path / "info.json"), "--recipe-file", path]) == 2
     assert "already commits" in capsys.readouterr().err
     assert json.load(open(path)) == table
+    for platform, layout in (("cpu-native", "100envs"), ("gpu-NVIDIA_H100-nondeterministic",
+                                                         "1000envs"), ("cpu-AVX2", "2envs-custom")):
+        json.dump([dict(row, seed=8, platform=platform, layout=layout)],
+                  open(tmp_path / "info.json", "w"))
+        assert cli.main(["record-sha256", str(tmp_path / "info.json"),
+                         "--recipe-file", path]) == 2
+        assert "not reproducible by another build" in capsys.readouterr().err
+        assert json.load(open(path)) == table
 
 
 def test_content_sha256_and_isa_cap_parsing(monkeypatch):
@@ -292,21 +300,32 @@ def test_content_sha256_and_isa_cap_parsing(monkeypatch):
     assert recipes.isa_cap("--foo=1") is None
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_max_isa=SSE4_2")
     assert recipes.pin_cpu_isa() == "SSE4_2"  # an explicit cap wins
+    assert recipes.gpu_deterministic("--xla_gpu_deterministic_ops=true")
+    assert recipes.gpu_deterministic("--xla_gpu_deterministic_ops")
+    assert not recipes.gpu_deterministic("--xla_gpu_deterministic_ops=true "
+                                         "--xla_gpu_deterministic_ops=false")  # the last wins
+    assert not recipes.gpu_deterministic("--xla_cpu_max_isa=AVX2")
+    monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_deterministic_ops=false")
+    assert recipes.pin_gpu_determinism() is False  # an explicit choice wins, even after JAX
 
 
 def test_pin_cpu_isa_sets_the_flag_before_jax_starts():
     code = ("import os; os.environ.pop('XLA_FLAGS', None)\n"
             "from qgdp_jax.data import recipes\n"
-            "print(recipes.pin_cpu_isa(), os.environ['XLA_FLAGS'])\n"
+            "print(recipes.pin_cpu_isa(), recipes.pin_gpu_determinism(), os.environ['XLA_FLAGS'])\n"
             "import jax; jax.numpy.ones(1).block_until_ready()\n"
             "print(recipes.platform_key())\n"
             "os.environ.pop('XLA_FLAGS')\n"
-            "try:\n    recipes.pin_cpu_isa()\nexcept RuntimeError as e:\n    print('late', e)\n")
+            "try:\n    recipes.pin_cpu_isa()\nexcept RuntimeError as e:\n    print('late', e)\n"
+            "try:\n    recipes.pin_gpu_determinism()\nexcept RuntimeError as e:\n"
+            "    print('late', e)\n")
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
                          timeout=300).stdout.splitlines()
-    assert out[0] == "AVX2 --xla_cpu_max_isa=AVX2" and out[1] == "cpu-AVX2"
+    assert out[0] == "AVX2 True --xla_cpu_max_isa=AVX2 --xla_gpu_deterministic_ops=true"
+    assert out[1] == "cpu-AVX2"
     assert out[2].startswith("late pin_cpu_isa: JAX is already initialised")
+    assert out[3].startswith("late pin_gpu_determinism: JAX is already initialised")
 
 
 # ----------------------------------------------------------------------------- behaviour SAC

@@ -38,6 +38,7 @@ RECIPES = ("v1", "v2")
 DEFAULT_RECIPE = "v1"
 CPU_ISA = "AVX2"
 _ISA_FLAG = "--xla_cpu_max_isa"
+_GPU_DET_FLAG = "--xla_gpu_deterministic_ops"
 CONTENT_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals",
                 "timeouts")
 
@@ -94,14 +95,50 @@ def pin_cpu_isa(isa: str = CPU_ISA, strict: bool = True) -> str | None:
     return isa
 
 
+def gpu_deterministic(flags: str | None = None) -> bool:
+    """Whether ``flags`` (default ``$XLA_FLAGS``) turn on ``--xla_gpu_deterministic_ops``
+    (the last occurrence wins, as in XLA)."""
+    flags = os.environ.get("XLA_FLAGS", "") if flags is None else flags
+    on = False
+    for tok in flags.split():
+        if tok == _GPU_DET_FLAG:
+            on = True
+        elif tok.startswith(_GPU_DET_FLAG + "="):
+            on = tok.split("=", 1)[1].lower() in ("true", "1")
+    return on
+
+
+def pin_gpu_determinism(strict: bool = True) -> bool:
+    """Add ``--xla_gpu_deterministic_ops=true`` to ``XLA_FLAGS`` unless the flag is already
+    given (an explicit ``=false`` wins); returns whether it is in force. GPU scatter-adds and
+    reductions otherwise run in an order that changes from run to run, so the same build on
+    the same card gives other bytes; the flag leaves CPU programs unchanged. Like
+    ``pin_cpu_isa`` it must run before JAX's backends exist (else raises, or with
+    ``strict=False`` returns the flag's current state)."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if any(t == _GPU_DET_FLAG or t.startswith(_GPU_DET_FLAG + "=") for t in flags.split()):
+        return gpu_deterministic(flags)
+    from jax._src import xla_bridge
+    if xla_bridge.backends_are_initialized():
+        if not strict:
+            return False
+        raise RuntimeError(f"pin_gpu_determinism: JAX is already initialised; set "
+                           f"XLA_FLAGS={_GPU_DET_FLAG}=true before the first JAX computation")
+    os.environ["XLA_FLAGS"] = (flags + f" {_GPU_DET_FLAG}=true").strip()
+    return True
+
+
 def platform_key() -> str:
     """Which platform class a build's bytes belong to: ``cpu-AVX2`` (capped), ``cpu-native``
-    (uncapped: machine-dependent), or ``gpu-<device kind>``."""
+    (uncapped: machine-dependent), ``gpu-<device kind>`` (deterministic GPU ops), or
+    ``gpu-<device kind>-nondeterministic`` (bytes that change from run to run: never compared
+    with a committed digest)."""
     import jax
     d = jax.devices()[0]
     if d.platform == "cpu":
         return f"cpu-{isa_cap() or 'native'}"
-    return f"{d.platform}-{d.device_kind.replace(' ', '_')}"
+    key = f"{d.platform}-{d.device_kind.replace(' ', '_')}"
+    return key if gpu_deterministic() else key + "-nondeterministic"
 
 
 # ----------------------------------------------------------------------------- fingerprints
@@ -140,10 +177,18 @@ def check_committed(table: dict, task: str, seed: int, platform: str, layout: st
         f"nothing was written (pass --accept-sha256-mismatch to keep it)")
 
 
+def recordable(platform: str, layout: str) -> bool:
+    """Whether a build on ``platform`` with ``layout`` gives bytes another build reproduces."""
+    return (platform != "cpu-native" and not platform.endswith("-nondeterministic")
+            and not layout.endswith("-custom"))
+
+
 def record_sha256(rows: list, path: str | None = None) -> dict:
     """Write the content sha256 of built v2 sets (``datasets info --recipe v2`` rows: task,
     seed, platform, layout, sha256) into the recipe file (default: the package's v2.json);
-    an entry that is already there with another digest is an error, not overwritten."""
+    an entry that is already there with another digest is an error, not overwritten, and so is
+    a row whose bytes no other build would reproduce (``cpu-native``, a nondeterministic GPU
+    build, a ``-custom`` layout). Nothing is written unless every row is accepted."""
     path = path or recipe_path("v2")
     with open(path) as f:
         table = json.load(f)
@@ -155,6 +200,9 @@ def record_sha256(rows: list, path: str | None = None) -> dict:
                             f"with {', '.join(need)}; got {str(r)[:60]!r}")
         if r.get("recipe") != "v2":
             raise DataError(f"{r.get('task')}: not a v2 row (recipe {r.get('recipe')!r})")
+        if not recordable(r["platform"], r["layout"]):
+            raise DataError(f"{r['task']}: {r['platform']}/{r['layout']} bytes are not "
+                            f"reproducible by another build; not recorded")
         slot = shas.setdefault(f"{r['task']}-seed{r['seed']}", {})
         k = f"{r['platform']}/{r['layout']}"
         if slot.get(k, r["sha256"]) != r["sha256"]:
