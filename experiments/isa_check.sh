@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Same bytes on every CPU: build one small dataset under several XLA CPU instruction-set caps
-# and print the sha256 of each (v1: the hdf5 file; v2: the content digest).
+# and print the content sha256 of each (recipes.content_sha256 of the six D4RL arrays: a v1
+# hdf5 file's own bytes also depend on the h5py/HDF5 that wrote it).
 #
 #   bash experiments/isa_check.sh [TASK] [RECIPE] [CAPS...]
 #   e.g. bash experiments/isa_check.sh hopper-random v1 native AVX2 AVX SSE4_2
@@ -23,8 +24,9 @@ import sys
 from qgdp_jax.data import generated as datasets, recipes
 task, recipe, root = sys.argv[1], sys.argv[2], sys.argv[3]
 datasets.build(task, 0, root, transitions=2000, num_envs=4, recipe=recipe)
-prov = datasets.provenance(task, 0, root, recipe)
-print(f'{sys.argv[4]:>7} {recipes.platform_key():>12} {prov[\"sha256\"]}')
+raw = datasets.load_arrays(task, 0, root, recipe=recipe, build_missing=False,
+                          transitions=2000, num_envs=4)
+print(f'{sys.argv[4]:>7} {recipes.platform_key():>12} {recipes.content_sha256(raw)}')
 " "$task" "$recipe" "$tmp/$cap" "$cap" 2>/dev/null
 done
 rm -rf "$tmp"

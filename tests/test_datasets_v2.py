@@ -164,6 +164,7 @@ def test_v2_reduced_build_sizes_episodes_minari_round_trip(tmp_path, assets, toy
     assert info["sha256"] == recipes.content_sha256(rep) and info["recipe_check"] == "unrecorded"
     assert info["complete_episodes"] == info["episodes"] == len(eps)
     assert info["meets_d4rl_size"] is False and info["d4rl_size_min"] == 400_000
+    assert info["host_cpu"] == recipes.host_cpu() and " family " in info["host_cpu"]
     # same seed, same bytes; another seed, other data
     again = datasets.build(f"{ENV}-medium-replay", 0, root, force=True, **kw)
     assert datasets.provenance(f"{ENV}-medium-replay", 0, root, "v2")["sha256"] == info["sha256"]
@@ -730,6 +731,41 @@ def test_plot_draws_in_loop_evals_at_their_frozen_steps(tmp_path):
     assert list(snap.get_ydata()) == [2.0, 6.0] and list(star.get_xdata()) == [20]
     plt.close("all")
     assert behaviour.main(["plot", str(tmp_path / "fig")]) == 2
+
+
+# ----------------------------------------------------------------------------- same bytes on every CPU
+
+# The reduced hopper-random builds of docs/datasets_v2.md ("Same bytes on every CPU"): 2,000
+# transitions on 4 streams, seed 0, XLA capped to AVX2; the content digest of the six D4RL
+# arrays (recipes.content_sha256: a v1 file's own bytes also depend on the h5py/HDF5 version),
+# measured on the project's 2-core machine. CI runs this test on a fresh machine, so a pass
+# there is the same digest reproduced on a second machine.
+AVX2_REDUCED_DIGESTS = {
+    "v1": "eebc32078d856a96da996cad6f9437ac69a532c031f01cce29ad82df434e25f9",
+    "v2": "77abac38ef48dec96816756dd2459412a2c4708ac0e09a8b0f62e412fba6e5de",
+}
+
+
+@pytest.mark.long
+def test_reduced_builds_reproduce_the_avx2_digests_on_this_machine(tmp_path):
+    code = ("import sys\n"
+            "from qgdp_jax.data import generated as datasets, recipes\n"
+            "for recipe in ('v1', 'v2'):\n"
+            "    root = f'{sys.argv[1]}/{recipe}'\n"
+            "    datasets.build('hopper-random', 0, root, transitions=2000, num_envs=4,\n"
+            "                   recipe=recipe)\n"
+            "    raw = datasets.load_arrays('hopper-random', 0, root, recipe=recipe,\n"
+            "                               build_missing=False, transitions=2000, num_envs=4)\n"
+            "    print(recipe, recipes.platform_key(), recipes.content_sha256(raw))\n")
+    # exactly the cap: the suite's own XLA_FLAGS (if any) would compile other code
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_cpu_max_isa=AVX2")
+    p = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True,
+                       text=True, env=env, timeout=1800)
+    assert p.returncode == 0, p.stderr[-3000:]
+    got = {ln.split()[0]: ln.split()[1:] for ln in p.stdout.splitlines() if ln[:2] in ("v1", "v2")}
+    cpu = next((ln for ln in open("/proc/cpuinfo") if ln.startswith("model name")), "?").strip()
+    for recipe, want in AVX2_REDUCED_DIGESTS.items():
+        assert got[recipe] == ["cpu-AVX2", want], (recipe, got.get(recipe), cpu)
 
 
 # ----------------------------------------------------------------------------- Gymnasium

@@ -512,7 +512,7 @@ def info(task: str, seed: int = 0, root: str | None = None, **kw) -> dict:
         env_name, kind = envs.parse_task(task)
         out.update(minari_id=minari_id(task, seed), minari_root=minari_root(root),
                    platform=prov["platform"], layout=prov["layout"],
-                   recipe_check=prov["recipe_check"])
+                   recipe_check=prov["recipe_check"], host_cpu=prov.get("host_cpu"))
         if kind == "medium-replay":
             want = recipes.load_recipe("v2")["envs"][env_name]["medium_replay_min"]
             out.update(d4rl_size_min=want, meets_d4rl_size=out["transitions"] >= want)
@@ -618,7 +618,8 @@ def _build_v2(task, seed, root, *, force, transitions, num_envs, episode_length,
                 content_sha256=digest, platform=platform, layout=layout,
                 recipe_check=check, transitions=int(len(arrays["rewards"])),
                 stream_rows=None if stream_rows is None else [int(x) for x in stream_rows],
-                built_on=str(jax.devices()[0]), seconds=round(time.time() - t0, 2))
+                built_on=str(jax.devices()[0]), host_cpu=recipes.host_cpu(),
+                seconds=round(time.time() - t0, 2))
     with atomic_open(os.path.join(folder, _V2_SIDECAR)) as f:
         json.dump(side, f, indent=1)
     return folder
@@ -680,7 +681,7 @@ def _provenance_v2(task, seed, root) -> dict:
     return {"sha256": side["content_sha256"], "recipe": dict(side["recipe"]),
             "built_on": side.get("built_on"), "build_seconds": side.get("seconds"),
             "platform": side.get("platform"), "layout": side.get("layout"),
-            "recipe_check": side.get("recipe_check")}
+            "recipe_check": side.get("recipe_check"), "host_cpu": side.get("host_cpu")}
 
 
 def export_d4rl(task: str, out_path: str, seed: int = 0, root: str | None = None,

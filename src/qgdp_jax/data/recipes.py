@@ -128,6 +128,28 @@ def pin_gpu_determinism(strict: bool = True) -> bool:
     return True
 
 
+def host_cpu() -> str:
+    """The build machine's CPU, as the bytes depend on it: ``/proc/cpuinfo``'s model name,
+    family and model, and whether it has AVX-512 (e.g. ``AMD EPYC, family 26 model 2,
+    avx512f``); ``platform.processor()`` where there is no ``/proc/cpuinfo``."""
+    fields = {}
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                k, _, v = line.partition(":")
+                k = k.strip()
+                if k in ("model name", "cpu family", "model", "flags") and k not in fields:
+                    fields[k] = v.strip()
+                if not line.strip() and fields:
+                    break  # the first processor's block is enough
+    except OSError:
+        import platform
+        return platform.processor() or platform.machine()
+    avx = "avx512f" if "avx512f" in fields.get("flags", "").split() else "no avx512f"
+    return (f"{fields.get('model name', '?')}, family {fields.get('cpu family', '?')} "
+            f"model {fields.get('model', '?')}, {avx}")
+
+
 def platform_key() -> str:
     """Which platform class a build's bytes belong to: ``cpu-AVX2`` (capped), ``cpu-native``
     (uncapped: machine-dependent), ``gpu-<device kind>`` (deterministic GPU ops), or
