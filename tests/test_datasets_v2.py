@@ -310,6 +310,18 @@ def test_content_sha256_and_isa_cap_parsing(monkeypatch):
     assert recipes.pin_gpu_determinism() is False  # an explicit choice wins, even after JAX
 
 
+def test_cpu_class_names_on_constructed_cpuinfo(monkeypatch):
+    monkeypatch.setattr(recipes, "_cpu_fields", lambda: {
+        "model name": "Intel(R) Xeon(R) Processor", "cpu family": "6", "model": "143",
+        "flags": "fpu sse4_2 avx avx2 fma avx512f avx512bw"})
+    assert recipes.cpu_tag() == "Intel_R_Xeon_R_Processor-f6m143"
+    assert recipes.host_cpu() == "Intel(R) Xeon(R) Processor, family 6 model 143, avx512f"
+    monkeypatch.setattr(recipes, "_cpu_fields", lambda: {
+        "model name": "AMD EPYC 7B13", "cpu family": "25", "model": "1", "flags": "avx2 fma"})
+    assert recipes.cpu_tag() == "AMD_EPYC_7B13-f25m1"
+    assert recipes.host_cpu().endswith("family 25 model 1, no avx512f")
+
+
 def test_pin_cpu_isa_sets_the_flag_before_jax_starts():
     code = ("import os; os.environ.pop('XLA_FLAGS', None)\n"
             "from qgdp_jax.data import recipes\n"
@@ -324,7 +336,7 @@ def test_pin_cpu_isa_sets_the_flag_before_jax_starts():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
                          timeout=300).stdout.splitlines()
     assert out[0] == "AVX2 True --xla_cpu_max_isa=AVX2 --xla_gpu_deterministic_ops=true"
-    assert out[1] == "cpu-AVX2"
+    assert out[1] == f"cpu-AVX2-{recipes.cpu_tag()}"
     assert out[2].startswith("late pin_cpu_isa: JAX is already initialised")
     assert out[3].startswith("late pin_gpu_determinism: JAX is already initialised")
 
@@ -738,16 +750,23 @@ def test_plot_draws_in_loop_evals_at_their_frozen_steps(tmp_path):
 # The reduced hopper-random builds of docs/datasets_v2.md ("Same bytes on every CPU"): 2,000
 # transitions on 4 streams, seed 0, XLA capped to AVX2; the content digest of the six D4RL
 # arrays (recipes.content_sha256: a v1 file's own bytes also depend on the h5py/HDF5 version),
-# measured on the project's 2-core machine. CI runs this test on a fresh machine, so a pass
-# there is the same digest reproduced on a second machine.
+# per CPU class (recipes.cpu_tag: bytes hold per class, docs/datasets_v2.md). CI runs this test
+# on a fresh machine: where its CPU class is in the table, a pass is the same bytes reproduced
+# on a second machine of that class.
 AVX2_REDUCED_DIGESTS = {
-    "v1": "eebc32078d856a96da996cad6f9437ac69a532c031f01cce29ad82df434e25f9",
-    "v2": "77abac38ef48dec96816756dd2459412a2c4708ac0e09a8b0f62e412fba6e5de",
+    "AMD_EPYC-f26m2": {
+        "v1": "eebc32078d856a96da996cad6f9437ac69a532c031f01cce29ad82df434e25f9",
+        "v2": "77abac38ef48dec96816756dd2459412a2c4708ac0e09a8b0f62e412fba6e5de",
+    },
 }
 
 
 @pytest.mark.long
-def test_reduced_builds_reproduce_the_avx2_digests_on_this_machine(tmp_path):
+def test_reduced_builds_reproduce_the_avx2_digests_of_this_cpu_class(tmp_path):
+    want = AVX2_REDUCED_DIGESTS.get(recipes.cpu_tag())
+    if want is None:
+        pytest.skip(f"no reduced digests recorded for CPU class {recipes.cpu_tag()} "
+                    f"({recipes.host_cpu()})")
     code = ("import sys\n"
             "from qgdp_jax.data import generated as datasets, recipes\n"
             "for recipe in ('v1', 'v2'):\n"
@@ -763,9 +782,8 @@ def test_reduced_builds_reproduce_the_avx2_digests_on_this_machine(tmp_path):
                        text=True, env=env, timeout=1800)
     assert p.returncode == 0, p.stderr[-3000:]
     got = {ln.split()[0]: ln.split()[1:] for ln in p.stdout.splitlines() if ln[:2] in ("v1", "v2")}
-    cpu = next((ln for ln in open("/proc/cpuinfo") if ln.startswith("model name")), "?").strip()
-    for recipe, want in AVX2_REDUCED_DIGESTS.items():
-        assert got[recipe] == ["cpu-AVX2", want], (recipe, got.get(recipe), cpu)
+    for recipe, digest in want.items():
+        assert got[recipe] == [f"cpu-AVX2-{recipes.cpu_tag()}", digest], (recipe, got.get(recipe))
 
 
 # ----------------------------------------------------------------------------- Gymnasium

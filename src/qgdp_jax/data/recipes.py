@@ -28,6 +28,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 from importlib import resources
 
 import numpy as np
@@ -128,10 +129,9 @@ def pin_gpu_determinism(strict: bool = True) -> bool:
     return True
 
 
-def host_cpu() -> str:
-    """The build machine's CPU, as the bytes depend on it: ``/proc/cpuinfo``'s model name,
-    family and model, and whether it has AVX-512 (e.g. ``AMD EPYC, family 26 model 2,
-    avx512f``); ``platform.processor()`` where there is no ``/proc/cpuinfo``."""
+def _cpu_fields() -> dict:
+    """The first processor's ``model name``, ``cpu family``, ``model`` and ``flags`` in
+    ``/proc/cpuinfo`` ({} where there is none)."""
     fields = {}
     try:
         with open("/proc/cpuinfo") as f:
@@ -143,6 +143,16 @@ def host_cpu() -> str:
                 if not line.strip() and fields:
                     break  # the first processor's block is enough
     except OSError:
+        pass
+    return fields
+
+
+def host_cpu() -> str:
+    """The build machine's CPU, as the bytes depend on it: ``/proc/cpuinfo``'s model name,
+    family and model, and whether it has AVX-512 (e.g. ``AMD EPYC, family 26 model 2,
+    avx512f``); ``platform.processor()`` where there is no ``/proc/cpuinfo``."""
+    fields = _cpu_fields()
+    if not fields:
         import platform
         return platform.processor() or platform.machine()
     avx = "avx512f" if "avx512f" in fields.get("flags", "").split() else "no avx512f"
@@ -150,15 +160,31 @@ def host_cpu() -> str:
             f"model {fields.get('model', '?')}, {avx}")
 
 
+def cpu_tag() -> str:
+    """A short name of the CPU class for a platform key: model name, family and model, e.g.
+    ``AMD_EPYC-f26m2`` (letters, digits and ``_`` only)."""
+    fields = _cpu_fields()
+    if not fields:
+        import platform
+        name, fam = platform.processor() or platform.machine(), ""
+    else:
+        name = fields.get("model name", "unknown")
+        fam = f"-f{fields.get('cpu family', '?')}m{fields.get('model', '?')}"
+    return re.sub(r"_+", "_", re.sub(r"[^A-Za-z0-9]", "_", name)).strip("_") + fam
+
+
 def platform_key() -> str:
-    """Which platform class a build's bytes belong to: ``cpu-AVX2`` (capped), ``cpu-native``
-    (uncapped: machine-dependent), ``gpu-<device kind>`` (deterministic GPU ops), or
-    ``gpu-<device kind>-nondeterministic`` (bytes that change from run to run: never compared
-    with a committed digest)."""
+    """Which platform class a build's bytes belong to: ``cpu-AVX2-<cpu_tag>`` (XLA capped to
+    AVX2, on one CPU class: the same code on another CPU gave other bytes for a set whose
+    rollout runs the SAC training, docs/datasets_v2.md), ``cpu-native`` (uncapped),
+    ``gpu-<device kind>`` (deterministic GPU ops), or ``gpu-<device kind>-nondeterministic``
+    (bytes that change from run to run). ``cpu-native`` and nondeterministic builds are never
+    compared with a committed digest nor recorded."""
     import jax
     d = jax.devices()[0]
     if d.platform == "cpu":
-        return f"cpu-{isa_cap() or 'native'}"
+        cap = isa_cap()
+        return f"cpu-{cap}-{cpu_tag()}" if cap else "cpu-native"
     key = f"{d.platform}-{d.device_kind.replace(' ', '_')}"
     return key if gpu_deterministic() else key + "-nondeterministic"
 
