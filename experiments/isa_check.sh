@@ -1,15 +1,15 @@
 #!/usr/bin/env bash
-# Same bytes on every CPU: build one small dataset under several XLA CPU instruction-set caps
-# and print the content sha256 of each (recipes.content_sha256 of the six D4RL arrays: a v1
-# hdf5 file's own bytes also depend on the h5py/HDF5 that wrote it).
+# Same bytes on every CPU of a class: build one small dataset under several XLA CPU
+# instruction-set caps and print the content sha256 of each (recipes.content_sha256 of the six
+# D4RL arrays: a v1 hdf5 file's own bytes also depend on the h5py/HDF5 that wrote it).
 #
 #   bash experiments/isa_check.sh [TASK] [RECIPE] [CAPS...]
 #   e.g. bash experiments/isa_check.sh hopper-random v1 native AVX2 AVX SSE4_2
 #
-# "native" is XLA's default (the host's full instruction set). On a machine with AVX2 the
-# AVX2 row is the one every machine must reproduce (the datasets CLI caps XLA to AVX2); the
-# rows below it show that the cap is in force (other caps, other bytes). Run it on a second
-# machine and compare its AVX2 row with docs/datasets_v2.md.
+# "native" is XLA's default (the host's full instruction set). The AVX2 row is what the
+# datasets CLI builds (it caps XLA to AVX2); the rows below it show that the cap is in force
+# (other caps, other bytes). Run it on a second machine and compare its AVX2 row with
+# docs/datasets_v2.md ("Same bytes on every CPU of a class"; digests hold per CPU class).
 set -eu
 task=${1:-hopper-random}; recipe=${2:-v1}; shift $(( $# < 2 ? $# : 2 ))
 caps=${*:-native AVX2 AVX}

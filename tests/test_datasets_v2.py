@@ -745,12 +745,12 @@ def test_plot_draws_in_loop_evals_at_their_frozen_steps(tmp_path):
     assert behaviour.main(["plot", str(tmp_path / "fig")]) == 2
 
 
-# ----------------------------------------------------------------------------- same bytes on every CPU
+# ----------------------------------------------------------------------------- same bytes
 
-# The reduced hopper-random builds of docs/datasets_v2.md ("Same bytes on every CPU"): 2,000
-# transitions on 4 streams, seed 0, XLA capped to AVX2; the content digest of the six D4RL
-# arrays (recipes.content_sha256: a v1 file's own bytes also depend on the h5py/HDF5 version),
-# per CPU class (recipes.cpu_tag: bytes hold per class, docs/datasets_v2.md). CI runs this test
+# The reduced hopper-random builds of docs/datasets_v2.md ("Same bytes on every CPU of a
+# class"): 2,000 transitions on 4 streams, seed 0, XLA capped to AVX2; the content digest of
+# the six D4RL arrays (recipes.content_sha256: a v1 file's own bytes also depend on the
+# h5py/HDF5 version), per CPU class (recipes.cpu_tag: bytes hold per class). CI runs this test
 # on a fresh machine: where its CPU class is in the table, a pass is the same bytes reproduced
 # on a second machine of that class.
 AVX2_REDUCED_DIGESTS = {

@@ -18,9 +18,11 @@ Why CPU bytes differed between machines: XLA:CPU compiles for the host's instruc
 small dots MJX's solver is made of) run 16 floats wide instead of 8, which reorders the float
 additions, so the same program rounds differently, and the chaotic dynamics amplify that.
 ``--xla_cpu_max_isa=AVX2`` caps the features XLA may use; every 2-core x86 machine the project
-builds on has AVX2 + FMA, so capping there gives one program on all of them.
-``pin_cpu_isa()`` adds the flag to ``XLA_FLAGS``; it must run before JAX creates its CPU client
-(``experiments.datasets`` calls it first thing).
+builds on has AVX2 + FMA. ``pin_cpu_isa()`` adds the flag to ``XLA_FLAGS``; it must run before
+JAX creates its CPU client (``experiments.datasets`` calls it first thing). The cap is not
+enough on its own: a set whose rollout replays the SAC training gave other bytes on two AVX2
+machines with the same code, so CPU digests are committed per CPU class
+(``platform_key``: ``cpu-AVX2-<cpu_tag>``) and compared only within it.
 """
 
 from __future__ import annotations
