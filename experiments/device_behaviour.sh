@@ -14,7 +14,7 @@
 # ENV_run.tar.gz an earlier call sent back: light checkpoint without the buffer, partial
 # artefacts; the buffer is refilled by the policy for --refill-steps before updates resume).
 # Returns in $OUT: ENV_run.tar.gz (curve, snapshots so far unless held back, the newest light
-# checkpoint),
+# checkpoint; over 15 MB it comes as ENV_run.tar.gz.part00, .part01, ...: split_for_return.sh),
 # ENV_log.txt, card.txt, and once the return has plateaued
 # ENV_policies.npz + ENV_curve.json (copy them to src/qgdp_jax/assets/behaviour_v2/).
 # The runner exits with the trainer's status: 0 done, 3 cut (run the same command again), 4
@@ -54,6 +54,7 @@ case $mode in
     rc=$?
     echo "[device_behaviour] $env exit $rc at $(date -u +%FT%TZ)" >> "$out/${env}_log.txt"
     bash "$(dirname "$0")/pack_behaviour_run.sh" "$env" "$run" "$out/${env}_run.tar.gz" 2>/dev/null
+    bash "$(dirname "$0")/split_for_return.sh" "$out/${env}_run.tar.gz"   # > 15 MB: in parts
     for f in "${env}_policies.npz" "${env}_curve.json"; do
       [ -f "$cache/behaviour_v2/out/$f" ] && cp "$cache/behaviour_v2/out/$f" "$out/"
     done

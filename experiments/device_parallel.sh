@@ -13,8 +13,9 @@
 # (XLA_PYTHON_CLIENT_MEM_FRACTION; JAX would otherwise take 75 % in the first process). The
 # wheels are installed once before the jobs start (device_env.sh). Each job's folder comes back
 # packed as $OUT/NAME.tar.gz, NAME the job's words joined by '_' (the tool returns at most 8
-# files, so at most 7 jobs), beside parallel_log.txt (start, end and exit status per job) and
-# card.txt. Exit status: 2 for a bad job list, else 0.
+# files, so at most 7 jobs; a tarball over 15 MB comes as NAME.tar.gz.part00, .part01, ...,
+# split_for_return.sh, and each part is a file), beside parallel_log.txt (start, end and exit
+# status per job) and card.txt. Exit status: 2 for a bad job list, else 0.
 set -u
 if [ $# -lt 2 ] || ! [[ $1 =~ ^[0-9]+$ ]]; then
   echo "usage: device_parallel.sh BUDGET_S \"RUNNER MODE [ARG ...]\" [...]" >&2; exit 2
@@ -47,6 +48,7 @@ for i in "${!names[@]}"; do
   wait "${pids[i]}"; rc=$?
   echo "end ${names[i]} $(date -u +%FT%TZ) exit $rc" >> "$log"
   tar -czf "$out/${names[i]}.tar.gz" -C "$out/${names[i]}" . && rm -rf "${out:?}/${names[i]}"
+  bash "$here/split_for_return.sh" "$out/${names[i]}.tar.gz"   # over 15 MB: NAME.tar.gz.partNN
 done
 cat "$log"
 date -u >> "$out/card.txt"

@@ -8,7 +8,8 @@ import sys
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPTS = ("device_env.sh", "device_suite.sh", "device_behaviour.sh", "device_antmaze.sh",
-           "device_parallel.sh", "device_carry.sh", "pack_behaviour_run.sh")
+           "device_parallel.sh", "device_carry.sh", "pack_behaviour_run.sh",
+           "split_for_return.sh")
 
 
 def _stand_in_layout(tmp_path, scripts=("device_env.sh", "device_parallel.sh")):
@@ -30,7 +31,8 @@ def test_every_runner_parses_and_sources_the_shared_preamble():
     for name in SCRIPTS:
         path = os.path.join(ROOT, "experiments", name)
         assert subprocess.run(["bash", "-n", path]).returncode == 0, name
-        if name not in ("device_env.sh", "device_carry.sh", "pack_behaviour_run.sh"):  # helpers
+        if name not in ("device_env.sh", "device_carry.sh", "pack_behaviour_run.sh",
+                        "split_for_return.sh"):  # helpers
             assert '. "$(dirname "$0")/device_env.sh"' in open(path).read(), name
 
 
@@ -277,3 +279,43 @@ def test_device_carry_slim_holds_the_snapshots_here(tmp_path):
     assert carried["snapshots_held_back"] == {"count": 3, "last_step": 60}
     got_steps, got = behaviour.read_snapshots(str(tmp_path / ".device_held" / "hopper_policies.npz"))
     assert got_steps == steps and [int(s["Dense_0/kernel"][0, 0]) for s in got] == [0, 1, 2]
+
+
+def test_a_returned_file_over_the_limit_comes_in_parts_and_device_carry_joins_them(tmp_path):
+    """split_for_return.sh cuts a file over PART_BYTES into NAME.part00, .part01, ... (the
+    device tool returns files of at most 16 MiB) and leaves a smaller one whole; device_carry.sh
+    joins the parts of a returned folder back, byte for byte, and takes a device_behaviour.sh
+    ENV_run.tar.gz as it is."""
+    import tarfile
+    run = tmp_path / "run"
+    (run / "light" / "64").mkdir(parents=True)
+    (run / "ant_curve.json").write_text("{}")
+    (run / "light" / "64" / "ckpt").write_bytes(os.urandom(5000))   # incompressible
+    files = tmp_path / "files"
+    files.mkdir()
+    subprocess.run(["bash", os.path.join(ROOT, "experiments", "pack_behaviour_run.sh"), "ant",
+                    str(run), str(files / "ant_run.tar.gz")], check=True)
+    whole = (files / "ant_run.tar.gz").read_bytes()
+    (files / "card.txt").write_text("card")
+    small = tmp_path / "small.txt"
+    small.write_text("x" * 100)
+    split = os.path.join(ROOT, "experiments", "split_for_return.sh")
+    p = subprocess.run(["bash", split, str(files / "ant_run.tar.gz"), str(small)],
+                       env=dict(os.environ, PART_BYTES="2000"), capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    parts = sorted(f.name for f in files.iterdir() if ".part" in f.name)
+    assert parts == [f"ant_run.tar.gz.part{i:02d}" for i in range(len(parts))] and len(parts) >= 3
+    assert all((files / n).stat().st_size <= 2000 for n in parts)
+    assert not (files / "ant_run.tar.gz").exists() and small.read_text() == "x" * 100
+    os.chmod(files, 0o555)   # the tool's files_at folder is read-only
+    try:
+        p = subprocess.run(["bash", os.path.join(ROOT, "experiments", "device_carry.sh"),
+                            str(files)], cwd=tmp_path, capture_output=True, text=True)
+    finally:
+        os.chmod(files, 0o755)
+    assert p.returncode == 0, p.stderr
+    assert (tmp_path / ".device_carry" / "ant_run.tar.gz").read_bytes() == whole
+    assert sorted(f.name for f in (tmp_path / ".device_carry").iterdir()) == ["ant_run.tar.gz"]
+    with tarfile.open(tmp_path / ".device_carry" / "ant_run.tar.gz") as tar:
+        assert sorted(m.name for m in tar.getmembers() if m.isfile()) == [
+            "ant_curve.json", "light/64/ckpt"]
