@@ -20,6 +20,7 @@ same on every x86 machine with AVX2. Errors print one line and exit with status 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sys
 import time
@@ -230,14 +231,18 @@ def main(argv=None) -> int:
     if a.d4rl or a.minari:
         out = _real_info(a)
     elif len(a.task) == 1:
-        out = datasets.info(a.task[0], a.seed, a.data_dir, build_missing=not a.no_build, **kw)
+        with contextlib.redirect_stdout(sys.stderr):  # build progress; stdout is the JSON
+            out = datasets.info(a.task[0], a.seed, a.data_dir, build_missing=not a.no_build,
+                                verbose=True, **kw)
         if a.json_out:
             write_json(a.json_out, [out], indent=1)
     else:
         out = []
         for t in a.task:
             t0 = time.time()
-            out.append(datasets.info(t, a.seed, a.data_dir, build_missing=not a.no_build, **kw))
+            with contextlib.redirect_stdout(sys.stderr):
+                out.append(datasets.info(t, a.seed, a.data_dir, build_missing=not a.no_build,
+                                         verbose=True, **kw))
             out[-1]["info_seconds"] = round(time.time() - t0, 2)
             print(json.dumps(out[-1]), flush=True)
             if a.json_out:

@@ -234,6 +234,14 @@ def test_v2_build_that_misses_the_committed_sha256_is_refused(tmp_path, assets, 
                      "--transitions", "200", "--json-out", out]) == 0
     rows = json.load(open(out))
     assert [r["task"] for r in rows] == [f"{ENV}-random"] and rows[0]["recipe"] == "v2"
+    # info that builds shows the build's progress on stderr; stdout stays one JSON document
+    capsys.readouterr()
+    monkeypatch.setenv("QGDP_DATA_DIR", str(tmp_path / "fresh"))
+    assert cli.main(["info", f"{ENV}-random", "--recipe", "v2", "--transitions", "200",
+                     "--accept-sha256-mismatch"]) == 0
+    cap = capsys.readouterr()
+    assert json.loads(cap.out)["task"] == f"{ENV}-random"
+    assert f"{ENV}-random (v2): 200/200 env steps" in cap.err
 
 
 def test_v1_and_v2_both_build_and_load(tmp_path, assets, toy_physics):
