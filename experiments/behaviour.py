@@ -376,6 +376,40 @@ def check_run_dir(run_dir: str, env_name: str, want: dict) -> dict | None:
     return prev
 
 
+def catch_up_evals(env_name: str, env, actor, cfg: sac.SACConfig, run: dict, snaps: list,
+                   snap_steps: list, episode_length: int, key, spacing: int,
+                   plateau_frac: float, plateau_tol: float) -> dict | None:
+    """Evaluations of the snapshots taken since the run's last evaluation, at least
+    ``spacing`` env steps apart (``--eval-every``), each over ``eval_envs`` episodes of its
+    stochastic policy as the in-loop groups roll it, all in one batched rollout; appended to
+    ``run["evals"]`` (``in_loop`` False, ``catch_up`` True). Returns the plateau verdict over
+    the evaluations then, or None when there was none to add."""
+    last = run["evals"][-1]["env_steps"] if run["evals"] else -1
+    pick, at = [], last
+    for i, t in enumerate(snap_steps):
+        if t > last and (at < 0 or t - at >= spacing):
+            pick.append(i)
+            at = t
+    if not pick:
+        return None
+    t0 = time.time()
+    flat = {k: np.stack([snaps[i][k] for i in pick]) for k in snaps[0]}
+    r = sac.make_snapshot_evaluator(env, actor, cfg.eval_envs, episode_length,
+                                    group=len(pick))(flat, key)
+    for i, ri in zip(pick, r):
+        run["evals"].append(dict(env_steps=int(snap_steps[i]), wall_s=run.get("train_wall_s", 0.0),
+                                 eval_return=float(ri.mean()), eval_std=float(ri.std()),
+                                 in_loop=False, catch_up=True))
+    pl = sac.plateau([e["env_steps"] for e in run["evals"]],
+                     [e["eval_return"] for e in run["evals"]], plateau_frac, plateau_tol)
+    run["plateau"] = pl
+    _log(f"[{env_name}] caught up {len(pick)} evaluations ({snap_steps[pick[0]]}-"
+         f"{snap_steps[pick[-1]]}, {time.time() - t0:.0f} s): last {r[-1].mean():.1f} ± "
+         f"{r[-1].std():.1f}, plateau gain {pl.get('gain', float('nan')):.1f} "
+         f"({'yes' if pl['reached'] else 'no'})")
+    return pl
+
+
 def train_resumable(env_name: str, physics: str, run_dir: str, out: str, wall_seconds: float,
                     cfg: sac.SACConfig, *, snapshot_every: int, dense_until: int,
                     eval_every: int, max_steps: int, min_steps: int, plateau_frac: float,
@@ -443,6 +477,16 @@ def train_resumable(env_name: str, physics: str, run_dir: str, out: str, wall_se
         _log(f"[{env_name}] resumed at env step {step0} ({run['resumes'][-1]['kind']})")
     run["calls"] = run.get("calls", 0) + 1
     step = int(ts.env_steps)
+    caught_up = False
+    if (prev is not None and cfg.eval_groups and run["resumes"]
+            and run["resumes"][-1]["kind"] != "full"):
+        # a light checkpoint holds no in-loop evaluations in flight: their next results would
+        # come eval_length iterations (~1M env steps) later, so score the snapshots since
+        # the last evaluation now, in one batched rollout
+        pl = catch_up_evals(env_name, env, actor, cfg, run, snaps, snap_steps, episode_length,
+                            jax.random.fold_in(jax.random.PRNGKey(seed), step), eval_every,
+                            plateau_frac, plateau_tol)
+        caught_up = pl is not None and pl["reached"] and step >= min_steps
     last_snap = max(snap_steps[-1] if snap_steps else -1, held["last_step"] if held else -1)
     next_snap = (next_snapshot(last_snap, snapshot_every, dense_until, eval_every)
                  if last_snap >= 0 else cfg.warmup_steps)
@@ -464,7 +508,9 @@ def train_resumable(env_name: str, physics: str, run_dir: str, out: str, wall_se
         if full:
             sac.save_train_state(full_dir, ts, step, with_buffer=True)
 
-    while True:
+    if caught_up:
+        status = "done"
+    while not caught_up:
         ts, m = train_chunk(ts, chunk_iters)
         step = int(ts.env_steps)
         m = jax.device_get(m)

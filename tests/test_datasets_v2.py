@@ -369,6 +369,42 @@ def test_plateau_criterion_on_constructed_curves():
     assert sac.plateau(steps, r, tol=0.0477, window=2)["reached"]
 
 
+def test_catch_up_evals_scores_the_snapshots_since_the_last_evaluation(monkeypatch):
+    """After a light resume the in-loop evaluations in flight are lost; catch_up_evals scores
+    the snapshots since the last evaluation, at least --eval-every apart, in one batched call,
+    and judges the plateau on them."""
+    from experiments import behaviour
+    seen = {}
+
+    def stub(env, actor, num_episodes, episode_length, group=16):
+        def evaluate(flat, key):
+            seen.update(group=group, w=flat["w"][:, 0].tolist(), episodes=num_episodes)
+            return np.full((len(flat["w"]), num_episodes), 1000.0) + np.arange(num_episodes)
+        return evaluate
+
+    monkeypatch.setattr(sac, "make_snapshot_evaluator", stub)
+    cfg = sac.SACConfig(eval_groups=8, eval_envs=4)
+    run = dict(evals=[dict(env_steps=t, eval_return=r) for t, r in
+                      ((50_000, 100.0), (100_000, 500.0), (150_000, 990.0), (200_000, 1000.0))],
+               train_wall_s=12.0)
+    steps = [150_000, 250_000, 300_000, 350_000, 400_000, 500_000]
+    snaps = [{"w": np.full(2, t, np.float32)} for t in steps]
+    pl = behaviour.catch_up_evals("hopper", None, None, cfg, run, snaps, steps, 1000,
+                                  jax.random.PRNGKey(0), 100_000, 0.2, 0.05)
+    # 250k is only 50k past the last evaluation (200k); 350k only 50k past 300k
+    assert seen == dict(group=3, w=[300_000.0, 400_000.0, 500_000.0], episodes=4)
+    added = run["evals"][4:]
+    assert [e["env_steps"] for e in added] == [300_000, 400_000, 500_000]
+    assert all(e["catch_up"] and not e["in_loop"] and e["eval_return"] == 1001.5 for e in added)
+    # last three 1001.5 against the three at or before 400k (1000, 1001.5, 1001.5): reached
+    assert pl["reached"] and run["plateau"] is pl
+    assert pl["now"] == 1001.5 and pl["then"] == pytest.approx(3003.0 / 3)
+    seen.clear()
+    assert behaviour.catch_up_evals("hopper", None, None, cfg, run, snaps, steps, 1000,
+                                    jax.random.PRNGKey(0), 100_000, 0.2, 0.05) is None
+    assert seen == {} and len(run["evals"]) == 7
+
+
 def test_medium_choice_closest_to_a_third_then_late_enough_for_d4rls_size():
     from experiments.behaviour import choose_medium
     steps = [100, 200, 300, 400, 500, 900]         # the last is the expert
