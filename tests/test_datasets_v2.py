@@ -628,6 +628,24 @@ def test_train_resumable_with_in_loop_evals(tmp_path, toy_physics):
         behaviour.train_resumable(ENV, "gym", run2, out + "2", 0.0, cfg, **kw)
 
 
+def test_light_resume_with_in_loop_evals_catches_up_at_once(tmp_path, toy_physics):
+    """Resumed from a light checkpoint (no evaluations in flight), an in-loop run scores the
+    snapshots since its last evaluation first (catch_up_evals), then trains on with the eval
+    groups as before."""
+    import shutil
+    from experiments import behaviour
+    cfg, kw = _resumable(eval_groups=2, eval_envs=2, eval_length=20)
+    run, out = str(tmp_path / "run"), str(tmp_path / "out")
+    assert behaviour.train_resumable(ENV, "gym", run, out, 0.0, cfg, **kw) == "cut"
+    shutil.rmtree(os.path.join(run, "full"))            # what a fresh machine resumes from
+    assert behaviour.train_resumable(ENV, "gym", run, out, 1e9, cfg, **kw) == "done"
+    curve = json.load(open(os.path.join(out, f"{ENV}_curve.json")))
+    assert curve["resumes"][0]["kind"] == "light (buffer refilled)"
+    first, rest = curve["evals"][0], curve["evals"][1:]
+    assert first["catch_up"] and not first["in_loop"] and first["env_steps"] == 20
+    assert rest and all(e["in_loop"] for e in rest) and rest[0]["env_steps"] > 20
+
+
 def test_deferred_scoring_trains_then_scores_elsewhere(tmp_path, toy_physics):
     """--defer-scoring: the run stops trained (exit 4) with its final snapshot and no
     artefact; run again it neither trains nor scores; --finalize --run-dir then scores it
