@@ -400,13 +400,19 @@ def catch_up_evals(env_name: str, env, actor, cfg: sac.SACConfig, run: dict, sna
         run["evals"].append(dict(env_steps=int(snap_steps[i]), wall_s=run.get("train_wall_s", 0.0),
                                  eval_return=float(ri.mean()), eval_std=float(ri.std()),
                                  in_loop=False, catch_up=True))
+    return _judge_plateau(env_name, run, plateau_frac, plateau_tol,
+                          f"caught up {len(pick)} evaluations ({snap_steps[pick[0]]}-"
+                          f"{snap_steps[pick[-1]]}, {time.time() - t0:.0f} s), last", r[-1])
+
+
+def _judge_plateau(env_name: str, run: dict, frac: float, tol: float, head: str, r) -> dict:
+    """The plateau verdict over ``run["evals"]``, kept in ``run["plateau"]`` and logged after
+    ``head`` with the newest evaluation's returns ``r``."""
     pl = sac.plateau([e["env_steps"] for e in run["evals"]],
-                     [e["eval_return"] for e in run["evals"]], plateau_frac, plateau_tol)
+                     [e["eval_return"] for e in run["evals"]], frac, tol)
     run["plateau"] = pl
-    _log(f"[{env_name}] caught up {len(pick)} evaluations ({snap_steps[pick[0]]}-"
-         f"{snap_steps[pick[-1]]}, {time.time() - t0:.0f} s): last {r[-1].mean():.1f} ± "
-         f"{r[-1].std():.1f}, plateau gain {pl.get('gain', float('nan')):.1f} "
-         f"({'yes' if pl['reached'] else 'no'})")
+    _log(f"[{env_name}] {head} {r.mean():.1f} ± {r.std():.1f} plateau gain "
+         f"{pl.get('gain', float('nan')):.1f} ({'yes' if pl['reached'] else 'no'})")
     return pl
 
 
@@ -533,13 +539,8 @@ def train_resumable(env_name: str, physics: str, run_dir: str, out: str, wall_se
                                      eval_return=float(r.mean()), eval_std=float(r.std()),
                                      in_loop=True))
         if ended:
-            pl = sac.plateau([e["env_steps"] for e in run["evals"]],
-                             [e["eval_return"] for e in run["evals"]], plateau_frac, plateau_tol)
-            run["plateau"] = pl
-            _log(f"[{env_name}] step {step} eval of step {ended[-1][0]} "
-                 f"{ended[-1][1].mean():.1f} ± {ended[-1][1].std():.1f} "
-                 f"plateau gain {pl.get('gain', float('nan')):.1f} "
-                 f"({'yes' if pl['reached'] else 'no'})")
+            pl = _judge_plateau(env_name, run, plateau_frac, plateau_tol,
+                                f"step {step} eval of step {ended[-1][0]}", ended[-1][1])
             finished |= pl["reached"] and step >= min_steps
         if not cfg.eval_groups and step >= next_eval:
             key, ke = jax.random.split(key)
@@ -547,12 +548,7 @@ def train_resumable(env_name: str, physics: str, run_dir: str, out: str, wall_se
             run["evals"].append(dict(env_steps=step, wall_s=round(wall0 + time.time() - t_train, 2),
                                      eval_return=float(r.mean()), eval_std=float(r.std())))
             next_eval = step + eval_every
-            pl = sac.plateau([e["env_steps"] for e in run["evals"]],
-                             [e["eval_return"] for e in run["evals"]], plateau_frac, plateau_tol)
-            run["plateau"] = pl
-            _log(f"[{env_name}] step {step} eval {r.mean():.1f} ± {r.std():.1f} "
-                 f"plateau gain {pl.get('gain', float('nan')):.1f} "
-                 f"({'yes' if pl['reached'] else 'no'})")
+            pl = _judge_plateau(env_name, run, plateau_frac, plateau_tol, f"step {step} eval", r)
             finished |= pl["reached"] and step >= min_steps
         if finished:
             status = "done"
