@@ -501,7 +501,7 @@ def train_resumable(env_name: str, physics: str, run_dir: str, out: str, wall_se
     t_train = time.time()
     wall0 = float(run.get("train_wall_s", 0.0))
     last_save = last_full = time.time()
-    status = "cut"
+    status = "done" if caught_up else "cut"
 
     def save(full: bool):
         run["train_wall_s"] = round(wall0 + time.time() - t_train, 2)
@@ -514,8 +514,6 @@ def train_resumable(env_name: str, physics: str, run_dir: str, out: str, wall_se
         if full:
             sac.save_train_state(full_dir, ts, step, with_buffer=True)
 
-    if caught_up:
-        status = "done"
     while not caught_up:
         ts, m = train_chunk(ts, chunk_iters)
         step = int(ts.env_steps)

@@ -150,6 +150,14 @@ def _validate(a) -> None:
         output_dir(datasets.data_dir(a.data_dir), "--data-dir" if a.data_dir else "QGDP_DATA_DIR")
 
 
+def _built_info(a, task: str, kw: dict) -> dict:
+    """``datasets.info`` of ``task``, building it if missing (unless --no-build), with the
+    build's progress on stderr: stdout is the JSON."""
+    with contextlib.redirect_stdout(sys.stderr):
+        return datasets.info(task, a.seed, a.data_dir, build_missing=not a.no_build,
+                             verbose=True, **kw)
+
+
 @cli_main
 def main(argv=None) -> int:
     recipes.pin_cpu_isa(strict=False)  # before anything starts JAX: XLA reads its flags once
@@ -231,18 +239,14 @@ def main(argv=None) -> int:
     if a.d4rl or a.minari:
         out = _real_info(a)
     elif len(a.task) == 1:
-        with contextlib.redirect_stdout(sys.stderr):  # build progress; stdout is the JSON
-            out = datasets.info(a.task[0], a.seed, a.data_dir, build_missing=not a.no_build,
-                                verbose=True, **kw)
+        out = _built_info(a, a.task[0], kw)
         if a.json_out:
             write_json(a.json_out, [out], indent=1)
     else:
         out = []
         for t in a.task:
             t0 = time.time()
-            with contextlib.redirect_stdout(sys.stderr):
-                out.append(datasets.info(t, a.seed, a.data_dir, build_missing=not a.no_build,
-                                         verbose=True, **kw))
+            out.append(_built_info(a, t, kw))
             out[-1]["info_seconds"] = round(time.time() - t0, 2)
             print(json.dumps(out[-1]), flush=True)
             if a.json_out:

@@ -70,14 +70,37 @@ def load_recipe(recipe: str) -> dict:
 
 # ----------------------------------------------------------------------------- CPU ISA
 
+def _flag_value(name: str, flags: str | None = None, bare: str | None = None) -> str | None:
+    """The value of XLA flag ``name`` in ``flags`` (default ``$XLA_FLAGS``): the last
+    ``name=VALUE`` wins, as in XLA; a bare ``name`` counts as ``bare`` (None: not at all)."""
+    flags = os.environ.get("XLA_FLAGS", "") if flags is None else flags
+    value = None
+    for tok in flags.split():
+        if tok.startswith(name + "="):
+            value = tok.split("=", 1)[1]
+        elif tok == name and bare is not None:
+            value = bare
+    return value
+
+
+def _add_flag(caller: str, name: str, value: str, strict: bool) -> bool:
+    """Append ``name=value`` to ``XLA_FLAGS`` if JAX's backends do not exist yet (XLA reads its
+    flags once, when the first client is created); else raise, or with ``strict=False`` leave
+    ``XLA_FLAGS`` alone and return False."""
+    from jax._src import xla_bridge
+    if xla_bridge.backends_are_initialized():
+        if not strict:
+            return False
+        raise RuntimeError(f"{caller}: JAX is already initialised; set "
+                           f"XLA_FLAGS={name}={value} before the first JAX computation")
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" {name}={value}").strip()
+    return True
+
+
 def isa_cap(flags: str | None = None) -> str | None:
     """The ``--xla_cpu_max_isa`` value in ``flags`` (default ``$XLA_FLAGS``), or None."""
-    flags = os.environ.get("XLA_FLAGS", "") if flags is None else flags
-    cap = None
-    for tok in flags.split():
-        if tok.startswith(_ISA_FLAG + "="):
-            cap = tok.split("=", 1)[1].upper()
-    return cap
+    cap = _flag_value(_ISA_FLAG, flags)
+    return None if cap is None else cap.upper()
 
 
 def pin_cpu_isa(isa: str = CPU_ISA, strict: bool = True) -> str | None:
@@ -88,27 +111,13 @@ def pin_cpu_isa(isa: str = CPU_ISA, strict: bool = True) -> str | None:
     have = isa_cap()
     if have is not None:
         return have
-    from jax._src import xla_bridge
-    if xla_bridge.backends_are_initialized():
-        if not strict:
-            return None
-        raise RuntimeError(f"pin_cpu_isa: JAX is already initialised; set "
-                           f"XLA_FLAGS={_ISA_FLAG}={isa} before the first JAX computation")
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" {_ISA_FLAG}={isa}").strip()
-    return isa
+    return isa if _add_flag("pin_cpu_isa", _ISA_FLAG, isa, strict) else None
 
 
 def gpu_deterministic(flags: str | None = None) -> bool:
     """Whether ``flags`` (default ``$XLA_FLAGS``) turn on ``--xla_gpu_deterministic_ops``
     (the last occurrence wins, as in XLA)."""
-    flags = os.environ.get("XLA_FLAGS", "") if flags is None else flags
-    on = False
-    for tok in flags.split():
-        if tok == _GPU_DET_FLAG:
-            on = True
-        elif tok.startswith(_GPU_DET_FLAG + "="):
-            on = tok.split("=", 1)[1].lower() in ("true", "1")
-    return on
+    return (_flag_value(_GPU_DET_FLAG, flags, bare="true") or "").lower() in ("true", "1")
 
 
 def pin_gpu_determinism(strict: bool = True) -> bool:
@@ -118,17 +127,9 @@ def pin_gpu_determinism(strict: bool = True) -> bool:
     the same card gives other bytes; the flag leaves CPU programs unchanged. Like
     ``pin_cpu_isa`` it must run before JAX's backends exist (else raises, or with
     ``strict=False`` returns the flag's current state)."""
-    flags = os.environ.get("XLA_FLAGS", "")
-    if any(t == _GPU_DET_FLAG or t.startswith(_GPU_DET_FLAG + "=") for t in flags.split()):
-        return gpu_deterministic(flags)
-    from jax._src import xla_bridge
-    if xla_bridge.backends_are_initialized():
-        if not strict:
-            return False
-        raise RuntimeError(f"pin_gpu_determinism: JAX is already initialised; set "
-                           f"XLA_FLAGS={_GPU_DET_FLAG}=true before the first JAX computation")
-    os.environ["XLA_FLAGS"] = (flags + f" {_GPU_DET_FLAG}=true").strip()
-    return True
+    if _flag_value(_GPU_DET_FLAG, bare="true") is not None:
+        return gpu_deterministic()
+    return _add_flag("pin_gpu_determinism", _GPU_DET_FLAG, "true", strict)
 
 
 def _cpu_fields() -> dict:
