@@ -378,12 +378,14 @@ def check_run_dir(run_dir: str, env_name: str, want: dict) -> dict | None:
 
 def catch_up_evals(env_name: str, env, actor, cfg: sac.SACConfig, run: dict, snaps: list,
                    snap_steps: list, episode_length: int, key, spacing: int,
-                   plateau_frac: float, plateau_tol: float) -> dict | None:
+                   plateau_frac: float, plateau_tol: float,
+                   wall_s: float | None = None) -> dict | None:
     """Evaluations of the snapshots taken since the run's last evaluation, at least
     ``spacing`` env steps apart (``--eval-every``), each over ``eval_envs`` episodes of its
     stochastic policy as the in-loop groups roll it, all in one batched rollout; appended to
     ``run["evals"]`` (``in_loop`` False, ``catch_up`` True). Returns the plateau verdict over
-    the evaluations then, or None when there was none to add."""
+    the evaluations then, or None when there was none to add. ``wall_s``: the training wall
+    time to record (default: the run's saved ``train_wall_s``)."""
     last = run["evals"][-1]["env_steps"] if run["evals"] else -1
     pick, at = [], last
     for i, t in enumerate(snap_steps):
@@ -397,7 +399,8 @@ def catch_up_evals(env_name: str, env, actor, cfg: sac.SACConfig, run: dict, sna
     r = sac.make_snapshot_evaluator(env, actor, cfg.eval_envs, episode_length,
                                     group=len(pick))(flat, key)
     for i, ri in zip(pick, r):
-        run["evals"].append(dict(env_steps=int(snap_steps[i]), wall_s=run.get("train_wall_s", 0.0),
+        wall = run.get("train_wall_s", 0.0) if wall_s is None else round(wall_s, 2)
+        run["evals"].append(dict(env_steps=int(snap_steps[i]), wall_s=wall,
                                  eval_return=float(ri.mean()), eval_std=float(ri.std()),
                                  in_loop=False, catch_up=True))
     return _judge_plateau(env_name, run, plateau_frac, plateau_tol,
@@ -422,14 +425,17 @@ def train_resumable(env_name: str, physics: str, run_dir: str, out: str, wall_se
                     plateau_tol: float, chunk_iters: int, eval_episodes: int,
                     ref_episodes: int, episode_length: int, seed: int, refill_steps: int,
                     full_every_s: float, save_every_s: float = 60.0,
-                    defer_scoring: bool = False, score_seconds: float = 0.0) -> str:
+                    defer_scoring: bool = False, score_seconds: float = 0.0,
+                    catch_up_every: int = 0) -> str:
     """SAC until the return plateaus, resumable across calls of ``wall_seconds`` each;
     returns "done" (artefacts written to ``out``), "cut" (state left in ``run_dir``) or, with
     ``defer_scoring``, "trained": training is over (final snapshot saved, ``trained`` in the
     record) and ``score_run`` is left to a later call, e.g. on a CPU (``--finalize --run-dir``).
     A run trained with less than ``score_seconds`` of ``wall_seconds`` left saves itself
     trained and returns "cut": the scoring would outlast the call, and the same command
-    scores it first thing next time."""
+    scores it first thing next time. With in-loop evaluations, ``catch_up_every`` > 0 also
+    scores the snapshots since the newest evaluation every that many env steps of training
+    (``catch_up_evals``): the groups' results lag ~1M env steps, a batched rollout does not."""
     t_start = time.time()
     recipe = "v2" if physics == "gym" else "v1"
     env = datasets.make_physics_env(env_name, episode_length, physics)
@@ -497,6 +503,7 @@ def train_resumable(env_name: str, physics: str, run_dir: str, out: str, wall_se
     next_snap = (next_snapshot(last_snap, snapshot_every, dense_until, eval_every)
                  if last_snap >= 0 else cfg.warmup_steps)
     next_eval = (run["evals"][-1]["env_steps"] + eval_every) if run["evals"] else eval_every
+    next_catch_up = step + catch_up_every
     ret_sum = ret_cnt = 0.0
     t_train = time.time()
     wall0 = float(run.get("train_wall_s", 0.0))
@@ -536,10 +543,19 @@ def train_resumable(env_name: str, physics: str, run_dir: str, out: str, wall_se
                                      wall_s=round(wall0 + time.time() - t_train, 2),
                                      eval_return=float(r.mean()), eval_std=float(r.std()),
                                      in_loop=True))
+        if ended and catch_up_every:  # a group's result may be older than a caught-up one
+            run["evals"].sort(key=lambda e: e["env_steps"])
         if ended:
             pl = _judge_plateau(env_name, run, plateau_frac, plateau_tol,
                                 f"step {step} eval of step {ended[-1][0]}", ended[-1][1])
             finished |= pl["reached"] and step >= min_steps
+        if cfg.eval_groups and catch_up_every and step >= next_catch_up:
+            pl = catch_up_evals(env_name, env, actor, cfg, run, snaps, snap_steps,
+                                episode_length, jax.random.fold_in(jax.random.PRNGKey(seed),
+                                                                   step), eval_every,
+                                plateau_frac, plateau_tol, wall0 + time.time() - t_train)
+            finished |= pl is not None and pl["reached"] and step >= min_steps
+            next_catch_up = step + catch_up_every
         if not cfg.eval_groups and step >= next_eval:
             key, ke = jax.random.split(key)
             r = np.asarray(evaluate(sac.round_params(ts.actor), ke))
@@ -829,6 +845,10 @@ def main(argv=None):
                         "for --episode-length steps, staggered so one ends every "
                         "episode-length / groups iterations (--eval-every then only spaces "
                         "the snapshots past --dense-until)")
+    p.add_argument("--catch-up-every", type=int, default=0,
+                   help="with --eval-groups: every this many env steps of training, also score "
+                        "the snapshots since the newest evaluation in one batched rollout "
+                        "(the groups' results come episode-length iterations late); 0: off")
     p.add_argument("--plateau-frac", type=float, default=0.2)
     p.add_argument("--plateau-tol", type=float, default=0.05)
     p.add_argument("--min-steps", type=int, default=1_000_000,
@@ -857,7 +877,7 @@ def main(argv=None):
         raise UserError(f"--discount must lie in [0, 1], got {a.discount}")
     for flag in ("dense_until", "eval_every"):
         at_least(getattr(a, flag), 1, "--" + flag.replace("_", "-"))
-    for flag in ("min_steps", "refill_steps"):
+    for flag in ("min_steps", "refill_steps", "catch_up_every"):
         at_least(getattr(a, flag), 0, "--" + flag.replace("_", "-"))
     finite_positive(a.full_checkpoint_every, "--full-checkpoint-every")
     if not 0.0 < a.plateau_frac <= 1.0:
@@ -902,7 +922,8 @@ def _run_resumable(a, cfg):
             chunk_iters=a.chunk_iters, eval_episodes=a.eval_episodes,
             ref_episodes=a.ref_episodes, episode_length=a.episode_length, seed=a.seed,
             refill_steps=a.refill_steps, full_every_s=a.full_checkpoint_every,
-            defer_scoring=a.defer_scoring, score_seconds=a.score_seconds)
+            defer_scoring=a.defer_scoring, score_seconds=a.score_seconds,
+            catch_up_every=a.catch_up_every)
 
 
 if __name__ == "__main__":

@@ -646,6 +646,31 @@ def test_light_resume_with_in_loop_evals_catches_up_at_once(tmp_path, toy_physic
     assert rest and all(e["in_loop"] for e in rest) and rest[0]["env_steps"] > 20
 
 
+def test_catch_up_every_scores_snapshots_while_training(tmp_path, toy_physics):
+    """--catch-up-every: while the in-loop groups' results are still on their way (eval length
+    200 env steps here), the trainer scores the snapshots since the newest evaluation every
+    that many env steps, at least --eval-every apart; the groups' later results are merged
+    in env-step order; without it, none are added."""
+    from experiments import behaviour
+    cfg, kw = _resumable(eval_groups=2, eval_envs=2, eval_length=50)
+    out = str(tmp_path / "out")
+    assert behaviour.train_resumable(ENV, "gym", str(tmp_path / "run"), out, 1e9, cfg,
+                                     catch_up_every=100, **kw) == "done"
+    evals = json.load(open(os.path.join(out, f"{ENV}_curve.json")))["evals"]
+    steps = [e["env_steps"] for e in evals]
+    caught = [e["env_steps"] for e in evals if e.get("catch_up")]
+    assert steps == sorted(steps)
+    assert caught[:2] == [20, 100]   # scored at step 100, before any group's first result
+    assert all(e["wall_s"] > 0 for e in evals if e.get("catch_up") and e["env_steps"] > 20)
+    assert all(b - a >= 80 for a, b in zip(caught, caught[1:]))
+    assert any(e["in_loop"] for e in evals)
+    plain = str(tmp_path / "plain")
+    assert behaviour.train_resumable(ENV, "gym", str(tmp_path / "run2"), plain, 1e9, cfg,
+                                     **kw) == "done"
+    evals = json.load(open(os.path.join(plain, f"{ENV}_curve.json")))["evals"]
+    assert evals and not any(e.get("catch_up") for e in evals)
+
+
 def test_deferred_scoring_trains_then_scores_elsewhere(tmp_path, toy_physics):
     """--defer-scoring: the run stops trained (exit 4) with its final snapshot and no
     artefact; run again it neither trains nor scores; --finalize --run-dir then scores it
