@@ -19,14 +19,7 @@ echo "avx512f: $(grep -c avx512f /proc/cpuinfo || true) cores, avx2: $(grep -c a
 for cap in $caps; do
   flags=""
   [ "$cap" = native ] || flags="--xla_cpu_max_isa=$cap"
-  XLA_FLAGS="$flags" JAX_PLATFORMS=cpu python -c "
-import sys
-from qgdp_jax.data import generated as datasets, recipes
-task, recipe, root = sys.argv[1], sys.argv[2], sys.argv[3]
-datasets.build(task, 0, root, transitions=2000, num_envs=4, recipe=recipe)
-raw = datasets.load_arrays(task, 0, root, recipe=recipe, build_missing=False,
-                          transitions=2000, num_envs=4)
-print(f'{sys.argv[4]:>7} {recipes.platform_key():>12} {recipes.content_sha256(raw)}')
-" "$task" "$recipe" "$tmp/$cap" "$cap" 2>/dev/null
+  XLA_FLAGS="$flags" JAX_PLATFORMS=cpu python -m experiments.reduced_digest "$task" "$recipe" \
+    --root "$tmp/$cap" 2>/dev/null | grep -E "^v[12] " | sed "s/^/$(printf '%7s' "$cap") /"
 done
 rm -rf "$tmp"

@@ -854,19 +854,12 @@ def test_reduced_builds_reproduce_the_avx2_digests_of_this_cpu_class(tmp_path):
     if want is None:
         pytest.skip(f"no reduced digests recorded for CPU class {recipes.cpu_tag()} "
                     f"({recipes.host_cpu()})")
-    code = ("import sys\n"
-            "from qgdp_jax.data import generated as datasets, recipes\n"
-            "for recipe in ('v1', 'v2'):\n"
-            "    root = f'{sys.argv[1]}/{recipe}'\n"
-            "    datasets.build('hopper-random', 0, root, transitions=2000, num_envs=4,\n"
-            "                   recipe=recipe)\n"
-            "    raw = datasets.load_arrays('hopper-random', 0, root, recipe=recipe,\n"
-            "                               build_missing=False, transitions=2000, num_envs=4)\n"
-            "    print(recipe, recipes.platform_key(), recipes.content_sha256(raw))\n")
     # exactly the cap: the suite's own XLA_FLAGS (if any) would compile other code
     env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_cpu_max_isa=AVX2")
-    p = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True,
-                       text=True, env=env, timeout=1800)
+    p = subprocess.run([sys.executable, "-m", "experiments.reduced_digest", "hopper-random",
+                        "v1", "v2", "--root", str(tmp_path)], capture_output=True, text=True,
+                       env=env, timeout=1800,
+                       cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     assert p.returncode == 0, p.stderr[-3000:]
     got = {ln.split()[0]: ln.split()[1:] for ln in p.stdout.splitlines() if ln[:2] in ("v1", "v2")}
     for recipe, digest in want.items():
