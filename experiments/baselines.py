@@ -27,17 +27,17 @@ def knob_grid(cfg_or_policy, profile_name: str) -> tuple:
     return grid[:2] if profile_name == "tiny" else grid
 
 
-def evaluate(policy, params, task, *, knob, grid, profile, seed, out_dir, backend, info=None):
+def evaluate(policy, params, task, *, knob, grid, profile, seed, out_dir, backend, reference,
+             info=None):
     """Score one policy's per-seed ``params`` on its knob grid with qGDP's grid evaluation
     (the knob in the q slot, lambda fixed at 0): the same selection and report episodes as
-    qGDP's evaluation with this seed. Returns (grid.json dict, seconds)."""
+    qGDP's evaluation with this seed, in env family ``backend`` with ``reference`` scores (the
+    data's: train's LoadedData). Returns (grid.json dict, seconds)."""
     from qgdp_jax.evaluation import grid as grid_eval
     from qgdp_jax.runs import training
     from qgdp_jax.envs import get_task
     t0 = time.perf_counter()
     spec, steps = get_task(task, backend), training.eval_steps(profile, task)
-    # Gymnasium-MuJoCo returns take D4RL's references (as grid_eval does for a gym checkpoint)
-    reference = "d4rl" if backend == "gym" else "auto"
     g = grid_eval.evaluate_grid(
         policy, params, spec, grid, (0.0,), episodes=profile.eval_episodes, steps=steps,
         seed=seed, out_dir=out_dir, plots=False, reference=reference,
@@ -74,7 +74,7 @@ def make_run_config(args, profile):
     run_dir = args.run_dir or os.path.join(
         "runs", args.task, args.algo, f"{profile.name}-seeds{args.seeds}-seed{args.seed}")
     training.check_resumable(os.path.abspath(os.path.join(run_dir, "checkpoints")), cfg,
-                             args.seeds, args.seed)
+                             args.seeds, args.seed, data=train_cli.data_source_id(args))
     return cfg, run_dir
 
 
@@ -98,7 +98,7 @@ def run(args, cfg, run_dir: str, profile, data, ds, data_s: float, t0: float) ->
         cfg, ds, num_seeds=args.seeds, seed=args.seed, checkpoint_dir=ckpt_dir,
         checkpoint_every=profile.checkpoint_every,
         metrics_path=os.path.join(run_dir, "metrics.jsonl"),
-        extra_meta={"task": args.task, "backend": data.backend, "profile": profile.name},
+        extra_meta=data.meta(args.task, profile.name),
         progress=not args.no_progress, stop_after=args.stop_after)
     if args.stop_after is not None and len(result.metrics_rows) < len(training.baseline_chunks(cfg)):
         print(f"stopped after {args.stop_after} dispatches (--stop-after)", flush=True)
@@ -122,6 +122,7 @@ def run(args, cfg, run_dir: str, profile, data, ds, data_s: float, t0: float) ->
         g, secs = evaluate(agent, seed_params(agent.policy_params(result.state), args.seeds),
                            args.task, knob=cfg.knob, grid=grid, profile=profile, seed=args.seed,
                            out_dir=os.path.join(run_dir, "grid"), backend=data.backend,
+                           reference=data.reference,
                            info={"checkpoint": ckpt_dir, "num_seeds": args.seeds,
                                  "algo": args.algo})
         summary["eval_seconds"] = secs
@@ -175,7 +176,7 @@ def run_shared(names, args, run_dir: str, state, qcfg, ds, data, profile) -> dic
                 checkpoint_dir=os.path.abspath(os.path.join(where, "checkpoints")),
                 checkpoint_every=profile.checkpoint_every,
                 metrics_path=os.path.join(where, "metrics.jsonl"),
-                extra_meta={"task": args.task, "backend": data.backend, "profile": profile.name},
+                extra_meta=data.meta(args.task, profile.name),
                 progress=not args.no_progress,
                 prepare=lambda st: shared.with_critic(st, state.critic))
             policy = agents.make_baseline(cfg, ds.obs_dim, ds.action_dim)
@@ -189,7 +190,8 @@ def run_shared(names, args, run_dir: str, state, qcfg, ds, data, profile) -> dic
             knob, grid = policy.knob, knob_grid(policy, profile.name)
         g, secs = evaluate(policy, params, args.task, knob=knob, grid=grid, profile=profile,
                            seed=args.seed, out_dir=os.path.join(where, "grid"),
-                           backend=data.backend, info={"algo": name, "num_seeds": n_seeds})
+                           backend=data.backend, reference=data.reference,
+                           info={"algo": name, "num_seeds": n_seeds})
         entry.update(eval_seconds=secs, num_settings=len(grid),
                      grid=train_cli.grid_without_episodes(g))
         # result.json, not summary.json: the suite and report.collect take those for runs

@@ -148,23 +148,44 @@ def _score_and_save(env_name, out, env, actor, snaps, snap_steps, curve, cfg, re
                     min_medium_steps: int = 0):
     """Score all snapshots and measure reference returns, then pick expert and medium, prune
     and write the artefacts (``select_and_save``)."""
+    key, ks = jax.random.split(key)
+    scores = score_snapshots(env, actor, snaps, ks, eval_episodes, ref_episodes,
+                             episode_length)
+    return _apply_scores_and_save(env_name, out, env, actor, snaps, snap_steps, curve, cfg,
+                                  result, scores, episode_length, key, t_start,
+                                  min_medium_steps)
+
+
+def score_snapshots(env, actor, snaps, key, eval_episodes, ref_episodes,
+                    episode_length) -> dict:
+    """Every snapshot's returns over ``eval_episodes`` episodes and the reference returns (the
+    last snapshot's and uniform actions' over ``ref_episodes``), as a JSON-able record:
+    eval_return / eval_std per snapshot, reference, eval_episodes, snapshot_eval_s."""
     t0 = time.time()
     flat = {k: np.stack([s[k] for s in snaps]) for k in snaps[0]}
-    key, ks = jax.random.split(key)
     # all snapshots and both references in one or two compiled calls: a batched step costs
     # about the same from 128 to 1000+ envs (docs/datasets_v2.md), so a 1000-step rollout is
     # the unit of cost
-    ev, last_ret, rand_ret = sac.score_with_references(env, actor, flat, ks, eval_episodes,
+    ev, last_ret, rand_ret = sac.score_with_references(env, actor, flat, key, eval_episodes,
                                                        ref_episodes, episode_length)
-    for row, r in zip(curve, ev):
-        row["eval_return"], row["eval_std"] = float(r.mean()), float(r.std())
     refs = dict(random=float(rand_ret.mean()), random_std=float(rand_ret.std()),
                 expert=float(last_ret.mean()), expert_std=float(last_ret.std()),
                 episodes=ref_episodes, policy="stochastic tanh-Gaussian (behaviour)",
                 measured_on=_device())
-    result.update(snapshot_eval_s=round(time.time() - t0, 2), eval_episodes=eval_episodes)
+    return dict(eval_return=[float(r.mean()) for r in ev], eval_std=[float(r.std()) for r in ev],
+                reference=refs, eval_episodes=eval_episodes,
+                snapshot_eval_s=round(time.time() - t0, 2))
+
+
+def _apply_scores_and_save(env_name, out, env, actor, snaps, snap_steps, curve, cfg, result,
+                           scores, episode_length, key, t_start, min_medium_steps):
+    """``select_and_save`` with ``score_snapshots``' record written into the curve rows."""
+    for row, m, sd in zip(curve, scores["eval_return"], scores["eval_std"]):
+        row["eval_return"], row["eval_std"] = m, sd
+    result.update(snapshot_eval_s=scores["snapshot_eval_s"],
+                  eval_episodes=scores["eval_episodes"])
     return select_and_save(env_name, out, env, actor, snaps, snap_steps, curve, cfg, result,
-                           refs, episode_length, key, t_start, min_medium_steps)
+                           scores["reference"], episode_length, key, t_start, min_medium_steps)
 
 
 def select_and_save(env_name, out, env, actor, snaps, snap_steps, curve, cfg, result, refs,
@@ -607,7 +628,9 @@ def score_run(env_name: str, run_dir: str, out: str, *, eval_episodes: int, ref_
     """Score a trained resumable run (``train_resumable``'s record says ``trained``) on this
     machine: every snapshot (``eval_episodes`` each), the expert's and uniform actions'
     reference returns (``ref_episodes``), the medium choice, the medium-replay size check;
-    writes ``out``/ENV_policies.npz and ENV_curve.json and marks the run done."""
+    writes ``out``/ENV_policies.npz and ENV_curve.json and marks the run done. The snapshot
+    scores are kept in the run record (``scores``) as soon as they are measured, so a call cut
+    after them (ant's scoring outlasts a 10-minute call) goes on from the expert's choice."""
     cpath = os.path.join(run_dir, f"{env_name}_curve.json")
     run = read_json(cpath, "--run-dir")
     if not (isinstance(run, dict) and run.get("trained")):
@@ -626,15 +649,31 @@ def score_run(env_name: str, run_dir: str, out: str, *, eval_episodes: int, ref_
     actor = sac.Actor(action_dim, cfg.hidden)
     snap_steps, snaps = read_snapshots(os.path.join(run_dir, f"{env_name}_policies.npz"))
     step = int(run["env_steps"])
-    result = {k: v for k, v in run.items() if k not in ("partial", "curve", "done", "trained")}
+    result = {k: v for k, v in run.items()
+              if k not in ("partial", "curve", "done", "trained", "scores")}
     result.update(device=run.get("device", _device()), scored_on=_device(), env_steps=step,
                   train_wall_s=run["train_wall_s"])
     key = jax.random.fold_in(jax.random.PRNGKey(int(run["seed"])), 12345)
     want = (datasets.recipes.load_recipe("v2")["envs"][env_name]["medium_replay_min"]
             if physics == "gym" else 0)
-    res = _score_and_save(env_name, out, env, actor, snaps, snap_steps, run["curve"], cfg,
-                          result, eval_episodes, ref_episodes, episode_length, key, t_start,
-                          min_medium_steps=want)
+    key, ks = jax.random.split(key)   # as _score_and_save splits it: the same draws
+    scores = run.get("scores")
+    if scores is not None and (len(scores["eval_return"]) != len(snaps)
+                               or scores["eval_episodes"] != eval_episodes
+                               or scores["reference"]["episodes"] != ref_episodes):
+        scores = None   # measured with other settings: measure again
+    if scores is None:
+        scores = score_snapshots(env, actor, snaps, ks, eval_episodes, ref_episodes,
+                                 episode_length)
+        run["scores"] = scores
+        write_json(cpath, run, indent=1)
+        _log(f"[{env_name}] scored {len(snaps)} snapshots in {scores['snapshot_eval_s']:.0f} s "
+             f"(kept in the run record)")
+    else:
+        _log(f"[{env_name}] snapshot scores from the run record ({len(snaps)} snapshots)")
+    res = _apply_scores_and_save(env_name, out, env, actor, snaps, snap_steps, run["curve"],
+                                 cfg, result, scores, episode_length, key, t_start,
+                                 min_medium_steps=want)
     run["done"] = True
     write_json(cpath, run, indent=1)
     return res

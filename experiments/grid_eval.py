@@ -37,8 +37,9 @@ def _parser() -> argparse.ArgumentParser:
                         "0 = no held-out selection)")
     p.add_argument("--steps", type=int, default=1000, help="env steps per episode (D4RL: 1000)")
     p.add_argument("--seed", type=int, default=0, help="evaluation seed")
-    p.add_argument("--reference", choices=("auto", "mjx", "d4rl"), default="auto",
-                   help="normalization references (auto: MJX if measured, else D4RL's)")
+    p.add_argument("--reference", choices=("auto", "mjx", "mjx_v2", "d4rl"), default="auto",
+                   help="normalization references (auto: the checkpoint's extra.reference, the "
+                        "training data's; else MJX if measured, else D4RL's)")
     p.add_argument("--backend", choices=("auto", "brax", "gym", "antmaze"), default="auto",
                    help="env: brax's MJX envs (generated datasets) or the MJX port of Gymnasium v5 "
                         "(policies trained on D4RL/Minari data); auto: the checkpoint's extra.backend")

@@ -3,11 +3,13 @@ checkpoints -> grid evaluation -> a run folder with config, metrics, plots and r
 
     python -m experiments.train --task walker2d-medium-replay [--variant q|geq] [--seeds N]
         [--profile paper|cpu|tiny] [--seed S] [--dataset generated|PATH.hdf5|minari:ID]
-        [--run-dir DIR] [--algo qgdp|bc|iql|td3bc|dql|idql]
+        [--run-dir DIR] [--algo qgdp|bc|iql|td3bc|dql|idql] [--recipe v2|v1]
         [--shared diffusion_bc,idql_qgdp,iql_awr]
 
 ``--algo`` trains a baseline instead (docs/baselines.md; folder runs/TASK/ALGO/...);
 ``--shared`` adds the baselines built from the qGDP run's own parts, scored with its seeds.
+Generated data is scored in the physics it came from: v2 (the default recipe) in the
+Gymnasium-v5 port with its ``mjx_v2`` references, v1 in brax's MJX envs (``mjx``).
 
 The run folder is runs/TASK/VARIANT/PROFILE-seedsN-seedS unless --run-dir is given, so rerunning
 the same command after an interrupt (Ctrl-C, kill -9) resumes from the newest checkpoint there and
@@ -45,6 +47,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--dataset", default="generated",
                    help="'generated' (MJX-D4RL, built on first use), a D4RL .hdf5 path, or minari:ID")
     p.add_argument("--data-seed", type=int, default=0, help="seed of the generated dataset")
+    p.add_argument("--recipe", default=None,
+                   help="recipe of the generated dataset: v2 (Gymnasium-v5 physics, the "
+                        "default) or v1 (brax's MJX envs, the earlier results'); AntMaze: v1")
     p.add_argument("--run-dir", default=None, help="output folder (default runs/TASK/VARIANT/...)")
     p.add_argument("--no-eval", action="store_true", help="skip the grid evaluation")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -115,6 +120,7 @@ def validate(args) -> Plan:
     overrides.update(_parse_override(args.override,
                                      {f.name for f in dataclasses.fields(QGDPConfig)}))
     cfg = QGDPConfig(variant=args.variant, **overrides)
+    data_id = data_source_id(args)
     if args.dataset.startswith("minari:"):
         if not args.dataset[len("minari:"):]:
             raise UserError("--dataset minari:ID needs a Minari dataset id after 'minari:'")
@@ -132,23 +138,45 @@ def validate(args) -> Plan:
     output_dir(run_dir, "--run-dir")
     ckpt_dir = os.path.abspath(os.path.join(run_dir, "checkpoints"))
     try:
-        training.check_resumable(ckpt_dir, cfg, args.seeds, args.seed)
+        training.check_resumable(ckpt_dir, cfg, args.seeds, args.seed, data=data_id)
     except training.TrainingError as e:  # another run's checkpoint: a clashing --run-dir
         raise UserError(str(e)) from None
     return Plan(env_name, profile, cfg, run_dir, ckpt_dir)
 
 
+def data_source_id(args) -> str:
+    """What a run trains on, recorded in its checkpoints so a resume on other data is refused:
+    ``generated-v2`` / ``generated-v1`` (the recipe), or the file or Minari id as given.
+    Checks --recipe (one line, before anything is read)."""
+    from qgdp_jax.data import generated as datasets
+    if args.dataset != "generated":
+        if args.recipe is not None:
+            raise UserError(f"--recipe {args.recipe} names a generated dataset's recipe; "
+                            f"--dataset {args.dataset} is a file")
+        return args.dataset
+    return f"generated-{datasets.task_recipe(args.task, args.recipe)}"
+
+
 class LoadedData(NamedTuple):
-    """A task's data as train uses it. source: a one-line description; backend: the evaluation
-    env family ("brax" or "gym"); behaviour: the data's normalized score (None without
-    references); provenance: the generated file's recipe and sha256 ({} for real data)."""
+    """A task's data as train uses it. source: a one-line description; backend, reference: the
+    evaluation env family ("brax", "gym" or "antmaze") and the references its returns are
+    normalized with; behaviour: the data's normalized score (None without references);
+    provenance: the generated file's recipe and sha256 ({} for real data); data_id:
+    ``data_source_id``."""
 
     dataset: Any
     episode_ends: Any
     source: str
     backend: str
+    reference: str
     behaviour: float | None
     provenance: dict
+    data_id: str
+
+    def meta(self, task: str, profile: str) -> dict:
+        """The checkpoints' extra meta: what grid_eval and a resume read back."""
+        return {"task": task, "backend": self.backend, "reference": self.reference,
+                "data": self.data_id, "profile": profile}
 
 
 def _load_data(args, spec) -> LoadedData:
@@ -167,15 +195,19 @@ def _load_data(args, spec) -> LoadedData:
     spec = envs.get_task(spec)
 
     if args.dataset == "generated":
-        raw = datasets.load_arrays(spec.name, seed=args.data_seed)
-        ds, ends = datasets.from_arrays(spec.name, raw)
-        st = datasets.stats(spec.name, raw)
+        recipe = datasets.task_recipe(spec.name, args.recipe)
+        raw = datasets.load_arrays(spec.name, seed=args.data_seed, recipe=recipe)
+        ds, ends = datasets.from_arrays(spec.name, raw, recipe)
+        st = datasets.stats(spec.name, raw, recipe=recipe)
         # AntMaze: the share of the data's episodes that reach the evaluation goal (x 100),
         # on the scale of its success-rate score
         behaviour = (st["behaviour_success"] if spec.backend == "antmaze"
                      else st["normalized_score"])
-        return LoadedData(ds, ends, f"generated MJX-D4RL dataset (seed {args.data_seed})",
-                          spec.backend, behaviour, datasets.provenance(spec.name, args.data_seed))
+        backend, reference = datasets.eval_target(spec.name, recipe)
+        return LoadedData(ds, ends, f"generated MJX-D4RL {recipe} dataset (seed "
+                          f"{args.data_seed})", backend, reference, behaviour,
+                          datasets.provenance(spec.name, args.data_seed, recipe=recipe),
+                          data_source_id(args))
     # Real data: locomotion is evaluated in the MJX port of Gymnasium v5 (Gymnasium-MuJoCo
     # returns), AntMaze in its own MJX env (D4RL's ant); the file must have that env's dims. The
     # file is read and checked first: the env is built only for a sound file.
@@ -200,7 +232,18 @@ def _load_data(args, spec) -> LoadedData:
             behaviour = float(spec.normalized_score(ret.mean(), "d4rl"))
     except (envs.EnvError, ValueError):
         behaviour = None  # no reference scores for this env
-    return LoadedData(ds, ends, source, spec.backend, behaviour, {})
+    return LoadedData(ds, ends, source, spec.backend, spec.reference, behaviour, {},
+                      data_source_id(args))
+
+
+def check_scorable(args, data: LoadedData) -> None:
+    """Before training: the references the evaluation will normalize with exist (e.g. ant has
+    no ``mjx_v2`` references until its behaviour artefact is committed); EnvError otherwise."""
+    if args.no_eval:
+        return
+    from qgdp_jax import envs
+    from qgdp_jax.evaluation.grid import scorer
+    scorer(envs.get_task(args.task, data.backend), data.reference)
 
 
 def _device_kind() -> str:
@@ -236,6 +279,7 @@ def run(args) -> dict:
     # folder, so a bad file leaves an earlier run's config.json as it was
     spec = envs.get_task(args.task)
     data = _load_data(args, spec)
+    check_scorable(args, data)
     os.makedirs(run_dir, exist_ok=True)
     write_json(os.path.join(run_dir, "config.json"),
                {"task": args.task, "variant": args.variant, "seeds": args.seeds,
@@ -252,7 +296,7 @@ def run(args) -> dict:
         checkpoint_dir=ckpt_dir,
         checkpoint_every=profile.checkpoint_every,
         metrics_path=os.path.join(run_dir, "metrics.jsonl"),
-        extra_meta={"task": args.task, "backend": data.backend, "profile": profile.name},
+        extra_meta=data.meta(args.task, profile.name),
         progress=not args.no_progress, stop_after=args.stop_after)
     if args.stop_after is not None and len(result.metrics_rows) < len(training.phase_chunks(cfg)):
         print(f"stopped after {args.stop_after} dispatches (--stop-after)", flush=True)
@@ -284,7 +328,7 @@ def run(args) -> dict:
                             episodes=profile.eval_episodes,
                             steps=training.eval_steps(profile, spec),
                             final_episodes=training.final_episodes(profile, spec),
-                            seed=args.seed, out_dir=grid_dir)
+                            seed=args.seed, reference=data.reference, out_dir=grid_dir)
         summary["eval_seconds"] = time.perf_counter() - t_eval
         with open(os.path.join(grid_dir, "grid.json")) as f:
             summary["grid"] = grid_without_episodes(json.load(f))
@@ -318,6 +362,7 @@ def _run_baseline(args) -> dict:
     cfg, run_dir = baselines.make_run_config(args, profile)  # before anything is read or written
     t0 = time.perf_counter()
     data, ds, data_s = _load_task_data(args, args.task)
+    check_scorable(args, data)
     print(f"data: {data.source}: {ds.size} transitions, obs {ds.obs_dim}, action {ds.action_dim} "
           f"({data_s:.1f} s)", flush=True)
     return baselines.run(args, cfg, run_dir, profile, data, ds, data_s, t0)

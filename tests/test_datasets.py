@@ -12,7 +12,7 @@ from qgdp_jax.data import generated as datasets
 from experiments import datasets as cli
 
 ENV = "halfcheetah"
-KW = dict(transitions=200, num_envs=2, episode_length=30)
+KW = dict(transitions=200, num_envs=2, episode_length=30, recipe="v1")  # v1: brax physics
 
 
 @pytest.fixture(scope="module")
@@ -46,13 +46,13 @@ def test_build_load_verify_and_determinism(tmp_path, assets):
     assert np.abs(raw["actions"]).max() <= 1.0
     ds, ends = datasets.load(f"{ENV}-random", 0, root, assets=assets, **KW)
     assert ds.size == 200 and int(ends.sum()) == 8
-    st = datasets.stats(f"{ENV}-random", raw, episode_length=30)
+    st = datasets.stats(f"{ENV}-random", raw, episode_length=30, recipe="v1")
     assert st["transitions"] == 200 and st["episodes"] == 8
     assert st["complete_episodes"] == 6  # the 10-step stream ends are not complete episodes
     info = datasets.info(f"{ENV}-random", 0, root, assets=assets, **KW)
     assert info["complete_episodes"] == 6 and len(info["sha256"]) == 64
     digest = datasets.verify(path)
-    prov = datasets.provenance(f"{ENV}-random", 0, root)
+    prov = datasets.provenance(f"{ENV}-random", 0, root, recipe="v1")
     assert prov["sha256"] == digest == info["sha256"] and prov["built_on"] == "cpu:0"
     assert prov["build_seconds"] > 0
     assert prov["recipe"]["num_envs"] == 2 and prov["recipe"]["task"] == f"{ENV}-random"
@@ -71,8 +71,8 @@ def test_build_load_verify_and_determinism(tmp_path, assets):
     np.testing.assert_array_equal(me["observations"][:200], med["observations"])
     assert me["observations"].shape[0] == 400
     # the join's build time includes the expert half it had to build first
-    me_prov = datasets.provenance(f"{ENV}-medium-expert", 0, root)
-    expert_prov = datasets.provenance(f"{ENV}-expert", 0, root)
+    me_prov = datasets.provenance(f"{ENV}-medium-expert", 0, root, recipe="v1")
+    expert_prov = datasets.provenance(f"{ENV}-expert", 0, root, recipe="v1")
     assert me_prov["build_seconds"] >= expert_prov["build_seconds"] > 0
 
     # corrupt one byte -> sha256 mismatch on load

@@ -246,19 +246,21 @@ def test_v2_build_that_misses_the_committed_sha256_is_refused(tmp_path, assets, 
 
 def test_v1_and_v2_both_build_and_load(tmp_path, assets, toy_physics):
     root = str(tmp_path)
-    v1 = datasets.build(f"{ENV}-random", 0, root, assets=assets, **KW)
-    v2 = datasets.build(f"{ENV}-random", 0, root, assets=assets, recipe="v2", **KW)
+    v1 = datasets.build(f"{ENV}-random", 0, root, assets=assets, recipe="v1", **KW)
+    v2 = datasets.build(f"{ENV}-random", 0, root, assets=assets, **KW)   # the default
     assert v1.endswith("hopper-random-seed0.hdf5") and os.path.isfile(v1)
-    assert os.path.isfile(minari_io.data_file(v2))
-    ds1, e1 = datasets.load(f"{ENV}-random", 0, root, assets=assets, **KW)
-    ds2, e2 = datasets.load(f"{ENV}-random", 0, root, assets=assets, recipe="v2", **KW)
+    assert os.path.isfile(minari_io.data_file(v2)) and v2.endswith("random-v2")
+    ds1, e1 = datasets.load(f"{ENV}-random", 0, root, assets=assets, recipe="v1", **KW)
+    ds2, e2 = datasets.load(f"{ENV}-random", 0, root, assets=assets, **KW)
     assert ds1.size == ds2.size == 200 and ds1.observations.shape == ds2.observations.shape
-    assert datasets.info(f"{ENV}-random", 0, root, assets=assets, **KW)["recipe"] == "v1"
-    assert recipes.DEFAULT_RECIPE == "v1"   # until behaviour_v2 artefacts are committed
+    assert datasets.info(f"{ENV}-random", 0, root, assets=assets, recipe="v1",
+                         **KW)["recipe"] == "v1"
+    assert datasets.info(f"{ENV}-random", 0, root, assets=assets, **KW)["recipe"] == "v2"
+    assert recipes.DEFAULT_RECIPE == "v2"
     # v1 exports to Minari (spaces only) and reads back equal
     folder = datasets.export_minari(f"{ENV}-random", 0, root, assets=assets, **KW)
     back = minari_io.read_minari_arrays(folder)
-    raw = datasets.load_arrays(f"{ENV}-random", 0, root, assets=assets, **KW)
+    raw = datasets.load_arrays(f"{ENV}-random", 0, root, assets=assets, recipe="v1", **KW)
     for k in recipes.CONTENT_KEYS:
         np.testing.assert_array_equal(back[k], raw[k])
     with pytest.raises(datasets.DataError, match="unknown dataset recipe"):
@@ -752,6 +754,49 @@ def test_held_back_snapshots_train_on_and_come_back_as_if_never_held(tmp_path, t
                               ref_episodes=3)
     assert (datasets.load_behaviour(ENV, str(tmp_path / "o2"))["snap_steps"][-1]
             == got["expert_env_steps"])
+
+
+def test_score_run_cut_after_the_snapshot_scores_goes_on_from_them(tmp_path, toy_physics,
+                                                                   monkeypatch):
+    """The snapshot scores are kept in the run record once measured: a scoring call killed
+    after them measures nothing again next time, and its artefact equals an uncut one's."""
+    import shutil
+    from experiments import behaviour
+    cfg, kw = _resumable()
+    run = str(tmp_path / "run")
+    assert behaviour.train_resumable(ENV, "gym", run, str(tmp_path / "o"), 1e9, cfg,
+                                     defer_scoring=True, **kw) == "trained"
+    copy = str(tmp_path / "copy")
+    shutil.copytree(run, copy)
+    whole = behaviour.score_run(ENV, copy, str(tmp_path / "whole"), eval_episodes=2,
+                                ref_episodes=3)
+
+    def killed(*a, **k):
+        raise KeyboardInterrupt
+    with monkeypatch.context() as m:
+        m.setattr(behaviour, "_apply_scores_and_save", killed)
+        with pytest.raises(KeyboardInterrupt):
+            behaviour.score_run(ENV, run, str(tmp_path / "cut"), eval_episodes=2,
+                                ref_episodes=3)
+    rec = json.load(open(os.path.join(run, f"{ENV}_curve.json")))
+    assert len(rec["scores"]["eval_return"]) == len(rec["curve"]) and not rec.get("done")
+    with monkeypatch.context() as m:
+        m.setattr(behaviour, "score_snapshots", killed)   # must not be measured again
+        got = behaviour.score_run(ENV, run, str(tmp_path / "cut"), eval_episodes=2,
+                                  ref_episodes=3)
+    assert [r["eval_return"] for r in got["curve"]] == [r["eval_return"] for r in whole["curve"]]
+    assert got["reference"] == whole["reference"] and got["medium_index"] == whole["medium_index"]
+    a = np.load(os.path.join(str(tmp_path / "whole"), f"{ENV}_policies.npz"))
+    b = np.load(os.path.join(str(tmp_path / "cut"), f"{ENV}_policies.npz"))
+    assert a.files == b.files and all(np.array_equal(a[k], b[k]) for k in a.files)
+    rec = json.load(open(os.path.join(run, f"{ENV}_curve.json")))
+    rec.pop("done")
+    json.dump(rec, open(os.path.join(run, f"{ENV}_curve.json"), "w"))
+    with monkeypatch.context() as m:   # other episode counts: measured again
+        m.setattr(behaviour, "score_snapshots", killed)
+        with pytest.raises(KeyboardInterrupt):
+            behaviour.score_run(ENV, run, str(tmp_path / "c2"), eval_episodes=3,
+                                ref_episodes=3)
 
 
 def test_next_snapshot_dense_then_sparse():

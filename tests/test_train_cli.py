@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from experiments import train as train_cli
+from experiments.common import UserError
 from qgdp_jax import QGDPConfig, make_dataset
 from qgdp_jax.runs import checkpoint, training
 from qgdp_jax.data.d4rl_io import write_d4rl_hdf5
@@ -468,6 +469,70 @@ def test_resume_refuses_another_config_and_names_what_differs(tmp_path, small_cf
     assert "critic_pass 'packed' there, 'split' now" in msg and "seed 0 there, 1 now" in msg
     assert "mish_backward" not in msg and "\n" not in msg
     assert checkpoint.latest_step(d) == 7
+
+
+def test_resume_refuses_a_checkpoint_made_on_other_data(tmp_path, small_cfg):
+    """The checkpoints record the data a run trains on (train.data_source_id); a resume on
+    other data is refused, also for a checkpoint from before the record, when generated data on
+    brax meant recipe v1; the same data, or no data given, resumes."""
+    from qgdp_jax import make_agent
+    agent = make_agent(small_cfg, 3, 2)
+    state = jax.vmap(agent.init)(jax.random.split(jax.random.key(0), 2))
+    d, legacy = str(tmp_path / "ckpt"), str(tmp_path / "legacy")
+    checkpoint.save(d, 7, state, small_cfg, obs_dim=3, action_dim=2, num_seeds=2,
+                    extra={"seed": 0, "backend": "gym", "data": "generated-v2"})
+    checkpoint.save(legacy, 5, state, small_cfg, obs_dim=3, action_dim=2, num_seeds=2,
+                    extra={"seed": 0, "backend": "brax"})
+    assert training.check_resumable(d, small_cfg, 2, 0, data="generated-v2") == 7
+    assert training.check_resumable(d, small_cfg, 2, 0) == 7
+    with pytest.raises(training.TrainingError, match="data generated-v2 there, generated-v1 now"):
+        training.check_resumable(d, small_cfg, 2, 0, data="generated-v1")
+    assert training.check_resumable(legacy, small_cfg, 2, 0, data="generated-v1") == 5
+    with pytest.raises(training.TrainingError, match="data generated-v1 there, generated-v2 now"):
+        training.check_resumable(legacy, small_cfg, 2, 0, data="generated-v2")
+
+
+def test_generated_data_is_scored_in_the_physics_of_its_recipe(monkeypatch):
+    """Generated v2 data -> the Gymnasium-v5 port with the mjx_v2 references; v1 (--recipe
+    v1) -> brax's MJX envs with mjx; AntMaze -> its env, success; what the checkpoints record;
+    --recipe beside a file is one line, exit 2."""
+    from qgdp_jax.data import generated as datasets
+    assert datasets.eval_target("hopper-medium-replay") == ("gym", "mjx_v2")
+    assert datasets.eval_target("hopper-medium-replay", "v1") == ("brax", "mjx")
+    assert datasets.eval_target("antmaze-umaze") == ("antmaze", "success")
+    seen = {}
+
+    def fake_arrays(task, seed=0, root=None, recipe=None, **kw):
+        seen["recipe"] = recipe
+        n, (o, a) = 40, datasets.obs_action_dims(task.split("-")[0], recipe)
+        return dict(observations=np.zeros((n, o), np.float32),
+                    actions=np.zeros((n, a), np.float32), rewards=np.ones(n, np.float32),
+                    next_observations=np.zeros((n, o), np.float32),
+                    terminals=np.zeros(n, bool), timeouts=(np.arange(n) % 20 == 19))
+    monkeypatch.setattr(datasets, "load_arrays", fake_arrays)
+    monkeypatch.setattr(datasets, "provenance", lambda task, seed=0, root=None, recipe=None:
+                        {"recipe": {"version": recipe}})
+    for argv, want in ((["--task", "hopper-medium"], ("gym", "mjx_v2", "generated-v2")),
+                       (["--task", "hopper-medium", "--recipe", "v1"],
+                        ("brax", "mjx", "generated-v1"))):
+        args = train_cli._parser().parse_args(argv)
+        data = train_cli._load_data(args, args.task)
+        assert (data.backend, data.reference, data.data_id) == want
+        assert seen["recipe"] == want[2][-2:] and data.provenance["recipe"]["version"] == want[2][-2:]
+        assert data.meta("hopper-medium", "tiny") == {
+            "task": "hopper-medium", "backend": want[0], "reference": want[1],
+            "data": want[2], "profile": "tiny"}
+        assert data.source.startswith(f"generated MJX-D4RL {want[2][-2:]} dataset")
+    from qgdp_jax.envs import EnvError
+    args = train_cli._parser().parse_args(["--task", "ant-random"])
+    data = train_cli._load_data(args, args.task)
+    with pytest.raises(EnvError, match="mjx_v2"):   # before any training: no references yet
+        train_cli.check_scorable(args, data)
+    args = train_cli._parser().parse_args(["--task", "hopper-medium", "--recipe", "v1",
+                                           "--dataset", "x.hdf5"])
+    with pytest.raises(UserError, match="names a generated dataset's recipe"):
+        train_cli.data_source_id(args)
+    assert train_cli.main(["--task", "hopper-medium", "--recipe", "v3"]) == 2
 
 
 def test_short_floats_read_back_to_the_same_float32_in_fewer_characters():

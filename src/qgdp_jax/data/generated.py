@@ -88,6 +88,18 @@ def _is_antmaze(task: str, recipe: str | None) -> bool:
     return antmaze.is_task(task) and task_recipe(task, recipe) == "v1"
 
 
+def eval_target(task: str, recipe: str | None = None) -> tuple[str, str]:
+    """(backend, reference) a policy trained on the generated ``task`` of ``recipe`` is scored
+    in: the physics its data came from and the random/expert returns measured there. v1:
+    brax's MJX envs, ``"mjx"``; v2: the Gymnasium-v5 port, ``"mjx_v2"``; AntMaze: its own
+    env, ``"success"``."""
+    if antmaze.is_task(task):
+        task_recipe(task, recipe)
+        return "antmaze", "success"
+    envs.parse_task(task)
+    return ("gym", "mjx_v2") if recipes.check_recipe(recipe) == "v2" else ("brax", "mjx")
+
+
 def dataset_path(task: str, seed: int = 0, root: str | None = None,
                  recipe: str | None = None) -> str:
     """v1: ``DIR/ENV-KIND-seedS.hdf5``; v2: the Minari dataset folder
@@ -323,16 +335,17 @@ def build(task: str, seed: int = 0, root: str | None = None, *, force: bool = Fa
                          num_envs=num_envs, episode_length=episode_length, assets=assets,
                          verbose=verbose, accept_mismatch=accept_mismatch)
     env_name, kind = envs.parse_task(task)
-    path = dataset_path(task, seed, root)
+    path = dataset_path(task, seed, root, "v1")
     if os.path.exists(path) and os.path.exists(path + ".sha256") and not force:
         return path
     if kind == "medium-expert":
         t0 = time.time()  # its parts' builds, where this call makes them, count as its own
-        parts = [load_arrays(f"{env_name}-{k}", seed, root, transitions=transitions,
-                             num_envs=num_envs, episode_length=episode_length, assets=assets,
-                             verbose=verbose) for k in ("medium", "expert")]
+        parts = [load_arrays(f"{env_name}-{k}", seed, root, recipe="v1",
+                             transitions=transitions, num_envs=num_envs,
+                             episode_length=episode_length, assets=assets, verbose=verbose)
+                 for k in ("medium", "expert")]
         arrays = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-        beh = load_behaviour(env_name, assets)
+        beh = load_behaviour(env_name, assets, "v1")
         _write(path, arrays, dict(task=str(task), seed=seed, artefact_sha256=beh["sha256"],
                                   episode_length=episode_length,
                                   generator_version=GENERATOR_VERSION,
@@ -342,7 +355,7 @@ def build(task: str, seed: int = 0, root: str | None = None, *, force: bool = Fa
     num_envs = default_num_envs() if num_envs is None else num_envs
     if transitions % num_envs:
         raise DataError(f"transitions {transitions} must be a multiple of num_envs {num_envs}")
-    beh = None if kind == "random" else load_behaviour(env_name, assets)
+    beh = None if kind == "random" else load_behaviour(env_name, assets, "v1")
     plan, n = _plan(env_name, kind, beh, transitions, num_envs)
     hidden = beh["hidden"] if beh else (256, 256)
     segments = [(None if i is None else snapshot_params(beh, i), t) for i, t in plan]
@@ -399,12 +412,12 @@ def load_arrays(task: str, seed: int = 0, root: str | None = None, *, build_miss
     if recipes.check_recipe(recipe) == "v2":
         return _load_arrays_v2(task, seed, root, build_missing=build_missing, verbose=verbose,
                                **build_kw)
-    path = dataset_path(task, seed, root)
+    path = dataset_path(task, seed, root, "v1")
     if not os.path.exists(path):
         if not build_missing:
             raise DatasetNotFoundError(f"{task} (seed {seed}) not built at {path}; run "
                                        f"`python -m experiments.datasets build {task}`")
-        build(task, seed, root, verbose=verbose, **build_kw)
+        build(task, seed, root, verbose=verbose, recipe="v1", **build_kw)
     verify(path)
     import h5py
     env_name, kind = envs.parse_task(task)
@@ -412,7 +425,7 @@ def load_arrays(task: str, seed: int = 0, root: str | None = None, *, build_miss
         stored = str(f.attrs.get("artefact_sha256", ""))
         rows = int(f["rewards"].shape[0])
         ep_len = int(f.attrs.get("episode_length", -1))
-    beh = None if kind == "random" else load_behaviour(env_name, build_kw.get("assets"))
+    beh = None if kind == "random" else load_behaviour(env_name, build_kw.get("assets"), "v1")
     if beh is not None and stored != beh["sha256"]:
         raise DatasetIntegrityError(f"{path} was generated from another behaviour artefact "
                                     f"than {beh['path']} (an older release?); rebuild it with "
@@ -468,7 +481,7 @@ def stats(task: str, raw: dict, episode_length: int = envs.EPISODE_LENGTH,
                mean_length=float(lengths.mean()),
                complete_episodes=int(complete.sum()), complete_mean_return=float(cret.mean()),
                complete_std_return=float(cret.std()))
-    ref = "mjx_v2" if recipes.check_recipe(recipe) == "v2" else "mjx"
+    ref = eval_target(task, recipe)[1]
     try:
         out["normalized_score"] = float(envs.normalized_score(env_name, cret.mean(), ref))
     except envs.EnvError:
@@ -487,7 +500,7 @@ def provenance(task: str, seed: int = 0, root: str | None = None,
     if task_recipe(task, recipe) == "v2":
         return _provenance_v2(task, seed, root)
     import h5py
-    path = dataset_path(task, seed, root)
+    path = dataset_path(task, seed, root, "v1")
     with open(path + ".sha256") as f:
         out = {"sha256": f.read().split()[0]}
     with h5py.File(path, "r") as f:  # what it was generated from: equal recipes, same sampling

@@ -10,8 +10,10 @@ sha256 fingerprints, and the XLA CPU settings that make a CPU build reproducible
   content sha256 of every built set per platform; a build that does not reproduce a committed
   digest is refused (``RecipeMismatchError``) unless the caller accepts it.
 
-``DEFAULT_RECIPE`` stays ``"v1"`` until v2 behaviour artefacts are committed (the GPU training
-of issue 70); flip it then.
+``DEFAULT_RECIPE`` is ``"v2"``: hopper's, walker2d's and halfcheetah's behaviour artefacts
+and digests are committed (ant's set is built once its artefact is; until then an ant-* task
+of v2 fails with one line naming the missing artefact). ``experiments.train`` scores a policy
+trained on generated data in the physics of its recipe (``generated.eval_target``).
 
 Why CPU bytes differed between machines: XLA:CPU compiles for the host's instruction set
 (LLVM ``-mcpu=native`` features). On an AVX-512 host the vectorized loops (reductions, the
@@ -38,7 +40,7 @@ import numpy as np
 from qgdp_jax.data import DataError
 
 RECIPES = ("v1", "v2")
-DEFAULT_RECIPE = "v1"
+DEFAULT_RECIPE = "v2"
 CPU_ISA = "AVX2"
 _ISA_FLAG = "--xla_cpu_max_isa"
 _GPU_DET_FLAG = "--xla_gpu_deterministic_ops"

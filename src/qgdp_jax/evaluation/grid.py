@@ -108,7 +108,8 @@ def evaluate_checkpoint(checkpoint: str, step: int | None = None,
                         plots=True, seeds_per_rollout=None, final_episodes=0) -> dict:
     """``evaluate_grid`` of the checkpoint in ``checkpoint`` (newest ``step`` by default) on
     ``task`` (default: the checkpoint's extra.task) and ``backend`` (``"auto"``: its
-    extra.backend, else brax). Dims and references are checked before the state is restored.
+    extra.backend, else brax) with ``reference`` (``"auto"``: its extra.reference, else the
+    spec's default). Dims and references are checked before the state is restored.
     A baseline's checkpoint (meta ``algo``) is scored on its knob grid (q slot) unless axes
     are given. ``final_episodes`` > 0: the oracle and held-out pairs are scored again on that
     many fresh episodes per seed (``rescore_selected``), kept as ``"final"`` in grid.json."""
@@ -122,6 +123,8 @@ def evaluate_checkpoint(checkpoint: str, step: int | None = None,
         raise ev.EvaluationError("the checkpoint names no task (meta extra.task); pass --task")
     if backend == "auto":
         backend = extra.get("backend", "brax")
+    if reference == "auto":  # the references its training data is scored with, if recorded
+        reference = extra.get("reference", "auto")
     spec = get_task(task, backend)
     ev.check_dims(meta, spec.env, (spec.obs_dim, spec.action_dim))
     scorer(spec, reference)  # fail early if the references are missing

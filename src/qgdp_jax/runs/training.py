@@ -96,10 +96,17 @@ def get_profile(name: str) -> Profile:
     return PROFILES[name]
 
 
-def check_resumable(checkpoint_dir: str, cfg, num_seeds: int, seed: int) -> int | None:
+# checkpoints from before the data was recorded: generated data then meant recipe v1
+_LEGACY_DATA = {"brax": "generated-v1"}
+
+
+def check_resumable(checkpoint_dir: str, cfg, num_seeds: int, seed: int,
+                    data: str | None = None) -> int | None:
     """The newest checkpoint step in ``checkpoint_dir`` (None if none), after checking that it was
-    made by the same algorithm, config, number of seeds and seed; else TrainingError (nothing is
-    touched). ``cfg``: a QGDPConfig or a baseline's config (``qgdp_jax.agents``)."""
+    made by the same algorithm, config, number of seeds and seed, and on the same ``data``
+    (``experiments.train.data_source_id``, e.g. ``generated-v2``; None: not checked); else
+    TrainingError (nothing is touched). ``cfg``: a QGDPConfig or a baseline's config
+    (``qgdp_jax.agents``)."""
     done = ckpt.latest_step(checkpoint_dir) if os.path.isdir(checkpoint_dir) else None
     if done is None:
         return None
@@ -115,6 +122,9 @@ def check_resumable(checkpoint_dir: str, cfg, num_seeds: int, seed: int) -> int 
         differ.append(f"seeds {meta.get('num_seeds')!r} there, {num_seeds!r} now")
     if meta["extra"].get("seed") != seed:
         differ.append(f"seed {meta['extra'].get('seed')!r} there, {seed!r} now")
+    there = meta["extra"].get("data", _LEGACY_DATA.get(meta["extra"].get("backend")))
+    if data is not None and there is not None and there != data:
+        differ.append(f"data {there} there, {data} now")
     if differ:  # e.g. a run begun under another profile's config
         raise TrainingError(
             f"checkpoint in {checkpoint_dir} was made with another config/seeds "
