@@ -157,17 +157,21 @@ def _score_and_save(env_name, out, env, actor, snaps, snap_steps, curve, cfg, re
 
 
 def score_snapshots(env, actor, snaps, key, eval_episodes, ref_episodes,
-                    episode_length) -> dict:
+                    episode_length, max_envs: int = 2048, done=None, on_group=None) -> dict:
     """Every snapshot's returns over ``eval_episodes`` episodes and the reference returns (the
     last snapshot's and uniform actions' over ``ref_episodes``), as a JSON-able record:
-    eval_return / eval_std per snapshot, reference, eval_episodes, snapshot_eval_s."""
+    eval_return / eval_std per snapshot, reference, eval_episodes, snapshot_eval_s.
+    ``max_envs`` envs per compiled rollout; ``done`` / ``on_group``: to go on from a cut
+    scoring (``sac.make_snapshot_evaluator``)."""
     t0 = time.time()
     flat = {k: np.stack([s[k] for s in snaps]) for k in snaps[0]}
     # all snapshots and both references in one or two compiled calls: a batched step costs
     # about the same from 128 to 1000+ envs (docs/datasets_v2.md), so a 1000-step rollout is
     # the unit of cost
     ev, last_ret, rand_ret = sac.score_with_references(env, actor, flat, key, eval_episodes,
-                                                       ref_episodes, episode_length)
+                                                       ref_episodes, episode_length,
+                                                       max_envs=max_envs, done=done,
+                                                       on_group=on_group)
     refs = dict(random=float(rand_ret.mean()), random_std=float(rand_ret.std()),
                 expert=float(last_ret.mean()), expert_std=float(last_ret.std()),
                 episodes=ref_episodes, policy="stochastic tanh-Gaussian (behaviour)",
@@ -447,7 +451,7 @@ def train_resumable(env_name: str, physics: str, run_dir: str, out: str, wall_se
                     ref_episodes: int, episode_length: int, seed: int, refill_steps: int,
                     full_every_s: float, save_every_s: float = 60.0,
                     defer_scoring: bool = False, score_seconds: float = 0.0,
-                    catch_up_every: int = 0) -> str:
+                    catch_up_every: int = 0, score_max_envs: int = 2048) -> str:
     """SAC until the return plateaus, resumable across calls of ``wall_seconds`` each;
     returns "done" (artefacts written to ``out``), "cut" (state left in ``run_dir``) or, with
     ``defer_scoring``, "trained": training is over (final snapshot saved, ``trained`` in the
@@ -456,7 +460,8 @@ def train_resumable(env_name: str, physics: str, run_dir: str, out: str, wall_se
     trained and returns "cut": the scoring would outlast the call, and the same command
     scores it first thing next time. With in-loop evaluations, ``catch_up_every`` > 0 also
     scores the snapshots since the newest evaluation every that many env steps of training
-    (``catch_up_evals``): the groups' results lag ~1M env steps, a batched rollout does not."""
+    (``catch_up_evals``): the groups' results lag ~1M env steps, a batched rollout does not.
+    ``score_max_envs``: ``score_run``'s envs per compiled scoring rollout."""
     t_start = time.time()
     recipe = "v2" if physics == "gym" else "v1"
     env = datasets.make_physics_env(env_name, episode_length, physics)
@@ -487,7 +492,7 @@ def train_resumable(env_name: str, physics: str, run_dir: str, out: str, wall_se
                 _log(f"[{env_name}] {run_dir} is trained; score it with --finalize --run-dir")
                 return "trained"
             score_run(env_name, run_dir, out, eval_episodes=eval_episodes,
-                      ref_episodes=ref_episodes)
+                      ref_episodes=ref_episodes, max_envs=score_max_envs)
             return "done"
         held = run.get("snapshots_held_back")
         snap_steps, snaps = read_snapshots(os.path.join(run_dir, f"{env_name}_policies.npz"))
@@ -619,18 +624,19 @@ def train_resumable(env_name: str, physics: str, run_dir: str, out: str, wall_se
              f"(--score-seconds {score_seconds:g}): the same command scores it")
         return "cut"
     score_run(env_name, run_dir, out, eval_episodes=eval_episodes, ref_episodes=ref_episodes,
-              t_start=t_start)
+              t_start=t_start, max_envs=score_max_envs)
     return "done"
 
 
 def score_run(env_name: str, run_dir: str, out: str, *, eval_episodes: int, ref_episodes: int,
-              t_start: float | None = None) -> dict:
+              t_start: float | None = None, max_envs: int = 2048) -> dict:
     """Score a trained resumable run (``train_resumable``'s record says ``trained``) on this
     machine: every snapshot (``eval_episodes`` each), the expert's and uniform actions'
     reference returns (``ref_episodes``), the medium choice, the medium-replay size check;
-    writes ``out``/ENV_policies.npz and ENV_curve.json and marks the run done. The snapshot
-    scores are kept in the run record (``scores``) as soon as they are measured, so a call cut
-    after them (ant's scoring outlasts a 10-minute call) goes on from the expert's choice."""
+    writes ``out``/ENV_policies.npz and ENV_curve.json and marks the run done. ``max_envs``
+    envs per compiled rollout. Each rollout's returns are kept in the run record
+    (``score_groups``, then ``scores``) as soon as they are measured, so a call cut during the
+    scoring (ant's outlasts a 10-minute call) goes on from there, to the same numbers."""
     cpath = os.path.join(run_dir, f"{env_name}_curve.json")
     run = read_json(cpath, "--run-dir")
     if not (isinstance(run, dict) and run.get("trained")):
@@ -650,7 +656,7 @@ def score_run(env_name: str, run_dir: str, out: str, *, eval_episodes: int, ref_
     snap_steps, snaps = read_snapshots(os.path.join(run_dir, f"{env_name}_policies.npz"))
     step = int(run["env_steps"])
     result = {k: v for k, v in run.items()
-              if k not in ("partial", "curve", "done", "trained", "scores")}
+              if k not in ("partial", "curve", "done", "trained", "scores", "score_groups")}
     result.update(device=run.get("device", _device()), scored_on=_device(), env_steps=step,
                   train_wall_s=run["train_wall_s"])
     key = jax.random.fold_in(jax.random.PRNGKey(int(run["seed"])), 12345)
@@ -663,9 +669,21 @@ def score_run(env_name: str, run_dir: str, out: str, *, eval_episodes: int, ref_
                                or scores["reference"]["episodes"] != ref_episodes):
         scores = None   # measured with other settings: measure again
     if scores is None:
+        settings = [len(snaps), eval_episodes, ref_episodes, max_envs]
+        part = run.get("score_groups")
+        if not part or part["settings"] != settings:
+            part = run["score_groups"] = dict(settings=settings, groups={})
+        done = {int(k): v for k, v in part["groups"].items()}
+        if done:
+            _log(f"[{env_name}] {len(done)} scoring rollouts from the run record")
+
+        def keep(start, returns):
+            part["groups"][str(start)] = np.asarray(returns).tolist()
+            write_json(cpath, run, indent=1)
         scores = score_snapshots(env, actor, snaps, ks, eval_episodes, ref_episodes,
-                                 episode_length)
+                                 episode_length, max_envs=max_envs, done=done, on_group=keep)
         run["scores"] = scores
+        run.pop("score_groups", None)
         write_json(cpath, run, indent=1)
         _log(f"[{env_name}] scored {len(snaps)} snapshots in {scores['snapshot_eval_s']:.0f} s "
              f"(kept in the run record)")
@@ -888,6 +906,10 @@ def main(argv=None):
                    help="with --eval-groups: every this many env steps of training, also score "
                         "the snapshots since the newest evaluation in one batched rollout "
                         "(the groups' results come episode-length iterations late); 0: off")
+    p.add_argument("--score-max-envs", type=int, default=2048,
+                   help="envs per compiled rollout when the snapshots are scored; each "
+                        "rollout's returns are kept in the run record, so a smaller value "
+                        "splits a long scoring over calls (the numbers depend on it)")
     p.add_argument("--plateau-frac", type=float, default=0.2)
     p.add_argument("--plateau-tol", type=float, default=0.05)
     p.add_argument("--min-steps", type=int, default=1_000_000,
@@ -899,7 +921,8 @@ def main(argv=None):
                    help="seconds between checkpoints that include the replay buffer")
     a = p.parse_args(argv)
     for flag in ("max_steps", "snapshot_every", "num_envs", "updates_per_iter", "batch_size",
-                 "buffer_size", "chunk_iters", "eval_episodes", "ref_episodes", "episode_length"):
+                 "buffer_size", "chunk_iters", "eval_episodes", "ref_episodes", "episode_length",
+                 "score_max_envs"):
         at_least(getattr(a, flag), 1, "--" + flag.replace("_", "-"))
     at_least(a.warmup_steps, 0, "--warmup-steps")
     at_least(a.seed, 0, "--seed")
@@ -928,7 +951,7 @@ def main(argv=None):
     output_dir(a.out, "--out")
     if a.finalize and a.run_dir:
         score_run(a.env, a.run_dir, a.out, eval_episodes=a.eval_episodes,
-                  ref_episodes=a.ref_episodes)
+                  ref_episodes=a.ref_episodes, max_envs=a.score_max_envs)
         return 0
     if a.finalize:
         finalize(a.env, a.out, a.eval_episodes, a.ref_episodes, a.episode_length, a.seed)
@@ -962,7 +985,7 @@ def _run_resumable(a, cfg):
             ref_episodes=a.ref_episodes, episode_length=a.episode_length, seed=a.seed,
             refill_steps=a.refill_steps, full_every_s=a.full_checkpoint_every,
             defer_scoring=a.defer_scoring, score_seconds=a.score_seconds,
-            catch_up_every=a.catch_up_every)
+            catch_up_every=a.catch_up_every, score_max_envs=a.score_max_envs)
 
 
 if __name__ == "__main__":

@@ -756,10 +756,11 @@ def test_held_back_snapshots_train_on_and_come_back_as_if_never_held(tmp_path, t
             == got["expert_env_steps"])
 
 
-def test_score_run_cut_after_the_snapshot_scores_goes_on_from_them(tmp_path, toy_physics,
-                                                                   monkeypatch):
-    """The snapshot scores are kept in the run record once measured: a scoring call killed
-    after them measures nothing again next time, and its artefact equals an uncut one's."""
+def test_score_run_cut_during_the_scoring_goes_on_to_the_same_numbers(tmp_path, toy_physics,
+                                                                      monkeypatch, capsys):
+    """Each scoring rollout's returns are kept in the run record once measured: a scoring
+    call killed after two of its rollouts, or after all of them, measures those never again
+    next time, and its artefact equals an uncut scoring's leaf by leaf."""
     import shutil
     from experiments import behaviour
     cfg, kw = _resumable()
@@ -768,22 +769,32 @@ def test_score_run_cut_after_the_snapshot_scores_goes_on_from_them(tmp_path, toy
                                      defer_scoring=True, **kw) == "trained"
     copy = str(tmp_path / "copy")
     shutil.copytree(run, copy)
-    whole = behaviour.score_run(ENV, copy, str(tmp_path / "whole"), eval_episodes=2,
-                                ref_episodes=3)
+    score = dict(eval_episodes=2, ref_episodes=3, max_envs=4)   # 2 rows per rollout
+    whole = behaviour.score_run(ENV, copy, str(tmp_path / "whole"), **score)
+    real_write = behaviour.write_json
 
     def killed(*a, **k):
         raise KeyboardInterrupt
+
+    def write_then_die(path, obj, **k):
+        real_write(path, obj, **k)
+        if len((obj.get("score_groups") or {}).get("groups", {})) == 2:
+            raise KeyboardInterrupt
+    with monkeypatch.context() as m:
+        m.setattr(behaviour, "write_json", write_then_die)
+        with pytest.raises(KeyboardInterrupt):
+            behaviour.score_run(ENV, run, str(tmp_path / "cut"), **score)
     with monkeypatch.context() as m:
         m.setattr(behaviour, "_apply_scores_and_save", killed)
         with pytest.raises(KeyboardInterrupt):
-            behaviour.score_run(ENV, run, str(tmp_path / "cut"), eval_episodes=2,
-                                ref_episodes=3)
+            behaviour.score_run(ENV, run, str(tmp_path / "cut"), **score)
+    assert "2 scoring rollouts from the run record" in capsys.readouterr().out
     rec = json.load(open(os.path.join(run, f"{ENV}_curve.json")))
     assert len(rec["scores"]["eval_return"]) == len(rec["curve"]) and not rec.get("done")
+    assert "score_groups" not in rec
     with monkeypatch.context() as m:
         m.setattr(behaviour, "score_snapshots", killed)   # must not be measured again
-        got = behaviour.score_run(ENV, run, str(tmp_path / "cut"), eval_episodes=2,
-                                  ref_episodes=3)
+        got = behaviour.score_run(ENV, run, str(tmp_path / "cut"), **score)
     assert [r["eval_return"] for r in got["curve"]] == [r["eval_return"] for r in whole["curve"]]
     assert got["reference"] == whole["reference"] and got["medium_index"] == whole["medium_index"]
     a = np.load(os.path.join(str(tmp_path / "whole"), f"{ENV}_policies.npz"))

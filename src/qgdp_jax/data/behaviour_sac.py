@@ -388,27 +388,38 @@ def make_snapshot_evaluator(env, actor: Actor, num_episodes: int, episode_length
     single = make_evaluator(env, actor, num_episodes, episode_length)
     batched = jax.jit(jax.vmap(single))
 
-    def evaluate_snapshots(flat_snaps: dict, key, uniform=None) -> np.ndarray:
+    def evaluate_snapshots(flat_snaps: dict, key, uniform=None, done=None,
+                           on_group=None) -> np.ndarray:
+        # done: {start: returns} of groups measured before (each group's keys depend on its
+        # start only, so a cut evaluation goes on to the same numbers); on_group(start,
+        # returns) is called after each group measured now
         s = len(next(iter(flat_snaps.values())))
         uniform = np.zeros(s, bool) if uniform is None else np.asarray(uniform, bool)
         out = []
         for start in range(0, s, group):
+            if done is not None and start in done:
+                out.append(np.asarray(done[start], np.float32))
+                continue
             idx = np.minimum(np.arange(start, start + group), s - 1)
             p = params_from_numpy({k: v[idx] for k, v in flat_snaps.items()})
             keys = jax.random.split(jax.random.fold_in(key, start), group)
             out.append(np.asarray(batched(p, keys, uniform[idx]))[: s - start])
+            if on_group is not None:
+                on_group(start, out[-1])
         return np.concatenate(out, 0)
 
     return evaluate_snapshots
 
 
 def score_with_references(env, actor: Actor, flat_snaps: dict, key, num_episodes: int,
-                          ref_episodes: int, episode_length: int, max_envs: int = 2048):
+                          ref_episodes: int, episode_length: int, max_envs: int = 2048,
+                          done=None, on_group=None):
     """Snapshot scores and the reference returns from one batched rollout: the S snapshots,
     then ceil(ref_episodes / num_episodes) rows of the last snapshot (the expert) and as many
     of uniform random actions, all rolled together, up to ``max_envs`` envs per compiled call
     (a batched physics step costs about the same for 128 or 2000 envs, so three rollouts
-    become one).
+    become one). ``done`` / ``on_group``: ``make_snapshot_evaluator``'s, to go on from the
+    groups of an evaluation that was cut.
 
     Returns ``(snapshot_returns (S, num_episodes), expert (ref_episodes,), random
     (ref_episodes,))``."""
@@ -417,8 +428,8 @@ def score_with_references(env, actor: Actor, flat_snaps: dict, key, num_episodes
     rows = {k: np.concatenate([v, np.repeat(v[-1:], 2 * n_ref, 0)]) for k, v in flat_snaps.items()}
     uniform = np.r_[np.zeros(s + n_ref, bool), np.ones(n_ref, bool)]
     group = max(1, min(len(uniform), max_envs // num_episodes))
-    ev = make_snapshot_evaluator(env, actor, num_episodes, episode_length, group)(rows, key,
-                                                                                  uniform)
+    ev = make_snapshot_evaluator(env, actor, num_episodes, episode_length, group)(
+        rows, key, uniform, done=done, on_group=on_group)
     return (ev[:s], ev[s:s + n_ref].ravel()[:ref_episodes],
             ev[s + n_ref:].ravel()[:ref_episodes])
 
