@@ -20,10 +20,15 @@
 # passed on to experiments.train, e.g. TRAIN_ARGS="--override critic_pass=split". ALGOS (default
 # qgdp) adds baselines (suite --algos), SHARED the shared-parts ones of the qGDP runs
 # (suite --shared), e.g. ALGOS=qgdp,iql,dql SHARED=diffusion_bc,idql_qgdp,iql_awr.
+# Each spec's locomotion datasets are built first by the datasets CLI (cached: once per
+# machine; the recipe of a `--recipe R` in TRAIN_ARGS), which turns on XLA's deterministic GPU
+# ops, so the runs train on data whose digest the recipe can record (a build inside train would
+# run with train's own, faster, flags); their `info` comes back as $OUT/data_TASK.json.
 set -u
 budget=$1; shift
 . "$(dirname "$0")/device_env.sh"   # wheels, PYTHONPATH, caches, $out, card.txt
 end=$((SECONDS + budget))
+recipe=$(printf '%s\n' "${TRAIN_ARGS:-}" | sed -n 's/.*--recipe[= ]\([a-z0-9]*\).*/\1/p')
 for spec in "$@"; do
   left=$((end - SECONDS))
   [ "$left" -gt 20 ] || break
@@ -32,6 +37,17 @@ for spec in "$@"; do
     *@*) seed_args=(--seeds "${seeds%@*}" --seed "${seeds#*@}") ;;
     *) seed_args=(--seed-runs "$seeds") ;;
   esac
+  tasks=$(python -c "import sys; from experiments import suite
+print(' '.join(t for t in suite._tasks(sys.argv[1]) if not t.startswith('antmaze-')))" \
+          "${spec%%:*}" 2>> "$out/suite_log.txt")
+  for task in $tasks; do
+    timeout -k 15 -s INT "$((end - SECONDS > 1 ? end - SECONDS : 1))" \
+      python -m experiments.datasets info "$task" ${recipe:+--recipe "$recipe"} \
+      --json-out "$out/data_${task}.json" \
+      > /dev/null 2>> "$out/suite_log.txt" || echo "[device_suite] $task: no dataset" >> "$out/suite_log.txt"
+  done
+  left=$((end - SECONDS))
+  [ "$left" -gt 20 ] || break
   echo "[device_suite] $(date -u +%FT%TZ) ${spec%%:*} ${seed_args[*]} (${left} s left)" >> "$out/suite_log.txt"
   timeout -k 15 -s INT "$left" python -m experiments.suite run --tasks "${spec%%:*}" \
     --variants "${VARIANTS:-q}" --algos "${ALGOS:-qgdp}" ${SHARED:+--shared "$SHARED"} \

@@ -219,6 +219,33 @@ def test_runners_exit_with_the_trainers_status(tmp_path):
         assert " exit 3 at " in (out / log).read_text()
 
 
+def test_device_suite_builds_each_specs_datasets_with_the_datasets_cli_first(tmp_path):
+    """device_suite.sh runs `experiments.datasets info TASK` (deterministic GPU builds) for
+    every locomotion task of a spec before its suite run, with the recipe TRAIN_ARGS names."""
+    env = _stand_in_layout(tmp_path, ("device_env.sh", "device_suite.sh"))
+    calls = tmp_path / "calls.txt"
+    (tmp_path / "bin" / "python").write_text(
+        '#!/bin/sh\nif [ "$1" = -c ]; then echo hopper-medium walker2d-medium; exit 0; fi\n'
+        f'echo "$@" >> {calls}\n')
+    (tmp_path / "bin" / "python").chmod(0o755)
+    for train_args, want in (("", []), ("--recipe v1 --no-progress", ["--recipe", "v1"])):
+        out = tmp_path / f"out{len(want)}"
+        out.mkdir()
+        calls.write_text("")
+        p = subprocess.run(["bash", "experiments/device_suite.sh", "100", "table1:3@0"],
+                           cwd=tmp_path, capture_output=True, text=True,
+                           env=dict(env, OUT=str(out), TRAIN_ARGS=train_args))
+        assert p.returncode == 0, p.stderr
+        lines = calls.read_text().splitlines()
+        assert [ln.split()[:4] for ln in lines[:2]] == [
+            ["-m", "experiments.datasets", "info", t] for t in ("hopper-medium",
+                                                                 "walker2d-medium")]
+        for ln in lines[:2]:
+            words = ln.split()
+            assert words[4:4 + len(want)] == want and "--json-out" in words
+        assert lines[2].split()[:3] == ["-m", "experiments.suite", "run"] and len(lines) == 3
+
+
 def test_behaviour_runner_defers_scoring_on_request(tmp_path):
     """DEFER_SCORING=1: device_behaviour.sh train passes --defer-scoring to the trainer (with
     the GPU settings: 1024 envs, in-loop eval groups) and exits with its status 4 (trained)."""
