@@ -179,6 +179,28 @@ class LoadedData(NamedTuple):
                 "data": self.data_id, "profile": profile}
 
 
+def build_dataset(task: str, seed: int, recipe: str) -> None:
+    """Build a generated locomotion set with the datasets CLI in a child process: it caps
+    XLA's CPU code to AVX2 and turns on deterministic GPU ops before JAX starts (flags XLA
+    reads once), so the set has the bytes the recipe's digests name; this process keeps its
+    own, faster, flags for training. Its progress shows on stderr; a failed build is one line."""
+    import subprocess
+    cmd = [sys.executable, "-m", "experiments.datasets", "build", task, "--recipe", recipe,
+           "--seed", str(seed)]
+    print(f"building {task} ({recipe}, seed {seed}): {' '.join(cmd[1:])}", flush=True)
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))   # experiments' parent
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(
+        x for x in (root, os.environ.get("PYTHONPATH")) if x))
+    # on a GPU this process may already hold XLA's preallocated share: the child takes what
+    # it needs instead
+    env.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+    rc = subprocess.run(cmd, env=env, stdout=sys.stderr).returncode
+    if rc:
+        raise UserError(f"building {task} (recipe {recipe}) failed with exit code {rc} (the "
+                        f"line above says why); run `python {' '.join(cmd[1:])}` to see it "
+                        f"alone")
+
+
 def _load_data(args, spec) -> LoadedData:
     """The task's dataset, from the generator's cache or a D4RL / Minari file.
 
@@ -196,6 +218,9 @@ def _load_data(args, spec) -> LoadedData:
 
     if args.dataset == "generated":
         recipe = datasets.task_recipe(spec.name, args.recipe)
+        if spec.backend != "antmaze" and not datasets.is_built(spec.name, args.data_seed,
+                                                                 recipe=recipe):
+            build_dataset(spec.name, args.data_seed, recipe)
         raw = datasets.load_arrays(spec.name, seed=args.data_seed, recipe=recipe)
         ds, ends = datasets.from_arrays(spec.name, raw, recipe)
         st = datasets.stats(spec.name, raw, recipe=recipe)

@@ -510,6 +510,10 @@ def test_generated_data_is_scored_in_the_physics_of_its_recipe(monkeypatch):
                     next_observations=np.zeros((n, o), np.float32),
                     terminals=np.zeros(n, bool), timeouts=(np.arange(n) % 20 == 19))
     monkeypatch.setattr(datasets, "load_arrays", fake_arrays)
+    built = []   # a missing set is built by the datasets CLI in a child process first
+    monkeypatch.setattr(datasets, "is_built", lambda task, seed=0, root=None, recipe=None:
+                        bool(built))
+    monkeypatch.setattr(train_cli, "build_dataset", lambda *a: built.append(a))
     monkeypatch.setattr(datasets, "provenance", lambda task, seed=0, root=None, recipe=None:
                         {"recipe": {"version": recipe}})
     for argv, want in ((["--task", "hopper-medium"], ("gym", "mjx_v2", "generated-v2")),
@@ -523,6 +527,7 @@ def test_generated_data_is_scored_in_the_physics_of_its_recipe(monkeypatch):
             "task": "hopper-medium", "backend": want[0], "reference": want[1],
             "data": want[2], "profile": "tiny"}
         assert data.source.startswith(f"generated MJX-D4RL {want[2][-2:]} dataset")
+        assert built == [("hopper-medium", 0, "v2")]   # once: the second time it is built
     from qgdp_jax.envs import EnvError
     args = train_cli._parser().parse_args(["--task", "ant-random"])
     data = train_cli._load_data(args, args.task)
@@ -533,6 +538,27 @@ def test_generated_data_is_scored_in_the_physics_of_its_recipe(monkeypatch):
     with pytest.raises(UserError, match="names a generated dataset's recipe"):
         train_cli.data_source_id(args)
     assert train_cli.main(["--task", "hopper-medium", "--recipe", "v3"]) == 2
+
+
+def test_a_missing_generated_set_is_built_by_the_datasets_cli(tmp_path, monkeypatch):
+    """train builds a missing set in a child `experiments.datasets build` (the CLI that pins
+    XLA's flags for reproducible bytes); a failed build is one line naming its exit code.
+    is_built: a v2 set counts once its record is written, a v1 one with its .sha256."""
+    from qgdp_jax.data import generated as datasets
+    monkeypatch.setenv("QGDP_DATA_DIR", str(tmp_path))
+    with pytest.raises(UserError, match=r"building ant-medium \(recipe v2\) failed with exit "
+                                        r"code 2"):
+        train_cli.build_dataset("ant-medium", 0, "v2")   # no ant artefact yet: the CLI refuses
+    folder = datasets.dataset_path("hopper-medium", 0, None, "v2")
+    os.makedirs(folder)
+    assert not datasets.is_built("hopper-medium", recipe="v2")
+    open(os.path.join(folder, "qgdp_recipe.json"), "w").write("{}")
+    assert datasets.is_built("hopper-medium", recipe="v2")
+    v1 = datasets.dataset_path("hopper-medium", 0, None, "v1")
+    open(v1, "w").close()
+    assert not datasets.is_built("hopper-medium", recipe="v1")
+    open(v1 + ".sha256", "w").close()
+    assert datasets.is_built("hopper-medium", recipe="v1")
 
 
 def test_short_floats_read_back_to_the_same_float32_in_fewer_characters():

@@ -114,6 +114,16 @@ def dataset_path(task: str, seed: int = 0, root: str | None = None,
     return os.path.join(data_dir(root), f"{env}-{kind}-seed{seed}.hdf5")
 
 
+def is_built(task: str, seed: int = 0, root: str | None = None,
+             recipe: str | None = None) -> bool:
+    """Whether the locomotion ``task`` of ``recipe`` is in the cache (its data and the record
+    a finished build writes last); not checked against its digest here (``load_arrays`` is)."""
+    path = dataset_path(task, seed, root, recipe)
+    if task_recipe(task, recipe) == "v2":
+        return os.path.exists(os.path.join(path, _V2_SIDECAR))
+    return os.path.exists(path) and os.path.exists(path + ".sha256")
+
+
 def minari_root(root: str | None = None) -> str:
     """The Minari root of the cache: ``MINARI_DATASETS_PATH=$(this) minari.load_dataset(...)``."""
     return os.path.join(data_dir(root), "minari")
