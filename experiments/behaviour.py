@@ -423,8 +423,8 @@ def catch_up_evals(env_name: str, env, actor, cfg: sac.SACConfig, run: dict, sna
     flat = {k: np.stack([snaps[i][k] for i in pick]) for k in snaps[0]}
     r = sac.make_snapshot_evaluator(env, actor, cfg.eval_envs, episode_length,
                                     group=len(pick))(flat, key)
+    wall = run.get("train_wall_s", 0.0) if wall_s is None else round(wall_s, 2)
     for i, ri in zip(pick, r):
-        wall = run.get("train_wall_s", 0.0) if wall_s is None else round(wall_s, 2)
         run["evals"].append(dict(env_steps=int(snap_steps[i]), wall_s=wall,
                                  eval_return=float(ri.mean()), eval_std=float(ri.std()),
                                  in_loop=False, catch_up=True))
@@ -634,9 +634,10 @@ def score_run(env_name: str, run_dir: str, out: str, *, eval_episodes: int, ref_
     machine: every snapshot (``eval_episodes`` each), the expert's and uniform actions'
     reference returns (``ref_episodes``), the medium choice, the medium-replay size check;
     writes ``out``/ENV_policies.npz and ENV_curve.json and marks the run done. ``max_envs``
-    envs per compiled rollout. Each rollout's returns are kept in the run record
-    (``score_groups``, then ``scores``) as soon as they are measured, so a call cut during the
-    scoring (ant's outlasts a 10-minute call) goes on from there, to the same numbers."""
+    envs per compiled rollout. Each rollout's returns are kept in the run record (``scoring``:
+    its settings, the rollouts measured, then the scores) as soon as they are measured, so a
+    call cut during the scoring (ant's outlasts a 10-minute call) goes on from there, to the
+    same numbers; other settings measure again."""
     cpath = os.path.join(run_dir, f"{env_name}_curve.json")
     run = read_json(cpath, "--run-dir")
     if not (isinstance(run, dict) and run.get("trained")):
@@ -656,41 +657,36 @@ def score_run(env_name: str, run_dir: str, out: str, *, eval_episodes: int, ref_
     snap_steps, snaps = read_snapshots(os.path.join(run_dir, f"{env_name}_policies.npz"))
     step = int(run["env_steps"])
     result = {k: v for k, v in run.items()
-              if k not in ("partial", "curve", "done", "trained", "scores", "score_groups")}
+              if k not in ("partial", "curve", "done", "trained", "scoring")}
     result.update(device=run.get("device", _device()), scored_on=_device(), env_steps=step,
                   train_wall_s=run["train_wall_s"])
     key = jax.random.fold_in(jax.random.PRNGKey(int(run["seed"])), 12345)
     want = (datasets.recipes.load_recipe("v2")["envs"][env_name]["medium_replay_min"]
             if physics == "gym" else 0)
     key, ks = jax.random.split(key)   # as _score_and_save splits it: the same draws
-    scores = run.get("scores")
-    if scores is not None and (len(scores["eval_return"]) != len(snaps)
-                               or scores["eval_episodes"] != eval_episodes
-                               or scores["reference"]["episodes"] != ref_episodes):
-        scores = None   # measured with other settings: measure again
-    if scores is None:
-        settings = [len(snaps), eval_episodes, ref_episodes, max_envs]
-        part = run.get("score_groups")
-        if not part or part["settings"] != settings:
-            part = run["score_groups"] = dict(settings=settings, groups={})
-        done = {int(k): v for k, v in part["groups"].items()}
+    settings = [len(snaps), eval_episodes, ref_episodes, max_envs]
+    rec = run.get("scoring")
+    if not rec or rec["settings"] != settings:   # none yet, or measured otherwise
+        rec = run["scoring"] = dict(settings=settings, groups={})
+    if "scores" in rec:
+        _log(f"[{env_name}] snapshot scores from the run record ({len(snaps)} snapshots)")
+    else:
+        done = {int(k): v for k, v in rec["groups"].items()}
         if done:
             _log(f"[{env_name}] {len(done)} scoring rollouts from the run record")
 
         def keep(start, returns):
-            part["groups"][str(start)] = np.asarray(returns).tolist()
+            rec["groups"][str(start)] = np.asarray(returns).tolist()
             write_json(cpath, run, indent=1)
-        scores = score_snapshots(env, actor, snaps, ks, eval_episodes, ref_episodes,
-                                 episode_length, max_envs=max_envs, done=done, on_group=keep)
-        run["scores"] = scores
-        run.pop("score_groups", None)
+        rec["scores"] = score_snapshots(env, actor, snaps, ks, eval_episodes, ref_episodes,
+                                        episode_length, max_envs=max_envs, done=done,
+                                        on_group=keep)
+        del rec["groups"]
         write_json(cpath, run, indent=1)
-        _log(f"[{env_name}] scored {len(snaps)} snapshots in {scores['snapshot_eval_s']:.0f} s "
-             f"(kept in the run record)")
-    else:
-        _log(f"[{env_name}] snapshot scores from the run record ({len(snaps)} snapshots)")
+        _log(f"[{env_name}] scored {len(snaps)} snapshots in "
+             f"{rec['scores']['snapshot_eval_s']:.0f} s (kept in the run record)")
     res = _apply_scores_and_save(env_name, out, env, actor, snaps, snap_steps, run["curve"],
-                                 cfg, result, scores, episode_length, key, t_start,
+                                 cfg, result, rec["scores"], episode_length, key, t_start,
                                  min_medium_steps=want)
     run["done"] = True
     write_json(cpath, run, indent=1)

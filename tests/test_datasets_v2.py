@@ -778,7 +778,7 @@ def test_score_run_cut_during_the_scoring_goes_on_to_the_same_numbers(tmp_path, 
 
     def write_then_die(path, obj, **k):
         real_write(path, obj, **k)
-        if len((obj.get("score_groups") or {}).get("groups", {})) == 2:
+        if len((obj.get("scoring") or {}).get("groups", {})) == 2:
             raise KeyboardInterrupt
     with monkeypatch.context() as m:
         m.setattr(behaviour, "write_json", write_then_die)
@@ -790,8 +790,8 @@ def test_score_run_cut_during_the_scoring_goes_on_to_the_same_numbers(tmp_path, 
             behaviour.score_run(ENV, run, str(tmp_path / "cut"), **score)
     assert "2 scoring rollouts from the run record" in capsys.readouterr().out
     rec = json.load(open(os.path.join(run, f"{ENV}_curve.json")))
-    assert len(rec["scores"]["eval_return"]) == len(rec["curve"]) and not rec.get("done")
-    assert "score_groups" not in rec
+    assert len(rec["scoring"]["scores"]["eval_return"]) == len(rec["curve"])
+    assert not rec.get("done") and "groups" not in rec["scoring"]
     with monkeypatch.context() as m:
         m.setattr(behaviour, "score_snapshots", killed)   # must not be measured again
         got = behaviour.score_run(ENV, run, str(tmp_path / "cut"), **score)

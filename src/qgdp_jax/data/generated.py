@@ -663,7 +663,7 @@ def _load_arrays_v2(task, seed, root, *, build_missing=True, verbose=False,
     from qgdp_jax.data import minari_io
     from qgdp_jax.data.d4rl_io import DatasetNotFoundError
     folder = dataset_path(task, seed, root, "v2")
-    if not os.path.exists(os.path.join(folder, _V2_SIDECAR)):
+    if not is_built(task, seed, root, "v2"):
         if not build_missing:
             raise DatasetNotFoundError(f"{task} (recipe v2, seed {seed}) not built at {folder}; "
                                        f"run `python -m experiments.datasets build {task} "
