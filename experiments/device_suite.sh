@@ -44,7 +44,8 @@ print(' '.join(t for t in suite._tasks(sys.argv[1]) if not t.startswith('antmaze
     timeout -k 15 -s INT "$((end - SECONDS > 1 ? end - SECONDS : 1))" \
       python -m experiments.datasets info "$task" ${recipe:+--recipe "$recipe"} \
       --json-out "$out/data_${task}.json" \
-      > /dev/null 2>> "$out/suite_log.txt" || echo "[device_suite] $task: no dataset" >> "$out/suite_log.txt"
+      > /dev/null 2>> "$out/suite_log.txt" ||
+      echo "[device_suite] $task: no dataset" >> "$out/suite_log.txt"
   done
   left=$((end - SECONDS))
   [ "$left" -gt 20 ] || break
