@@ -458,7 +458,8 @@ def train_resumable(env_name: str, physics: str, run_dir: str, out: str, wall_se
     record) and ``score_run`` is left to a later call, e.g. on a CPU (``--finalize --run-dir``).
     A run trained with less than ``score_seconds`` of ``wall_seconds`` left saves itself
     trained and returns "cut": the scoring would outlast the call, and the same command
-    scores it first thing next time. With in-loop evaluations, ``catch_up_every`` > 0 also
+    scores it first thing next time; so does a scoring whose next rollout would end past
+    ``wall_seconds`` (``score_run``'s deadline). With in-loop evaluations, ``catch_up_every`` > 0 also
     scores the snapshots since the newest evaluation every that many env steps of training
     (``catch_up_evals``): the groups' results lag ~1M env steps, a batched rollout does not.
     ``score_max_envs``: ``score_run``'s envs per compiled scoring rollout."""
@@ -491,9 +492,10 @@ def train_resumable(env_name: str, physics: str, run_dir: str, out: str, wall_se
             if defer_scoring or run.get("snapshots_held_back"):
                 _log(f"[{env_name}] {run_dir} is trained; score it with --finalize --run-dir")
                 return "trained"
-            score_run(env_name, run_dir, out, eval_episodes=eval_episodes,
-                      ref_episodes=ref_episodes, max_envs=score_max_envs)
-            return "done"
+            res = score_run(env_name, run_dir, out, eval_episodes=eval_episodes,
+                            ref_episodes=ref_episodes, max_envs=score_max_envs,
+                            deadline=t_start + wall_seconds)
+            return "cut" if res is None else "done"
         held = run.get("snapshots_held_back")
         snap_steps, snaps = read_snapshots(os.path.join(run_dir, f"{env_name}_policies.npz"))
         full_step, light_step = sac.latest_checkpoint(full_dir), sac.latest_checkpoint(light_dir)
@@ -623,13 +625,19 @@ def train_resumable(env_name: str, physics: str, run_dir: str, out: str, wall_se
         _log(f"[{env_name}] trained to env step {step}; too little time left to score it "
              f"(--score-seconds {score_seconds:g}): the same command scores it")
         return "cut"
-    score_run(env_name, run_dir, out, eval_episodes=eval_episodes, ref_episodes=ref_episodes,
-              t_start=t_start, max_envs=score_max_envs)
-    return "done"
+    res = score_run(env_name, run_dir, out, eval_episodes=eval_episodes,
+                    ref_episodes=ref_episodes, t_start=t_start, max_envs=score_max_envs,
+                    deadline=t_start + wall_seconds)
+    return "cut" if res is None else "done"
+
+
+class _ScoringCut(Exception):
+    """score_run's deadline came before its next rollout would end."""
 
 
 def score_run(env_name: str, run_dir: str, out: str, *, eval_episodes: int, ref_episodes: int,
-              t_start: float | None = None, max_envs: int = 2048) -> dict:
+              t_start: float | None = None, max_envs: int = 2048,
+              deadline: float | None = None) -> dict | None:
     """Score a trained resumable run (``train_resumable``'s record says ``trained``) on this
     machine: every snapshot (``eval_episodes`` each), the expert's and uniform actions'
     reference returns (``ref_episodes``), the medium choice, the medium-replay size check;
@@ -637,7 +645,10 @@ def score_run(env_name: str, run_dir: str, out: str, *, eval_episodes: int, ref_
     envs per compiled rollout. Each rollout's returns are kept in the run record (``scoring``:
     its settings, the rollouts measured, then the scores) as soon as they are measured, so a
     call cut during the scoring (ant's outlasts a 10-minute call) goes on from there, to the
-    same numbers; other settings measure again."""
+    same numbers; other settings measure again. ``deadline`` (a ``time.time()``): a rollout
+    is not started when the longest one of this call would end past it; the scoring then
+    returns None, its rollouts so far kept (the call's time goes to saving, not to a rollout
+    the limit would kill)."""
     cpath = os.path.join(run_dir, f"{env_name}_curve.json")
     run = read_json(cpath, "--run-dir")
     if not (isinstance(run, dict) and run.get("trained")):
@@ -675,12 +686,28 @@ def score_run(env_name: str, run_dir: str, out: str, *, eval_episodes: int, ref_
         if done:
             _log(f"[{env_name}] {len(done)} scoring rollouts from the run record")
 
+        rows = len(snaps) + 2 * -(-ref_episodes // eval_episodes)   # score_with_references'
+        group = max(1, min(rows, max_envs // eval_episodes))
+        last_start = (rows - 1) // group * group
+        timing = dict(t=time.time(), longest=0.0)
+
         def keep(start, returns):
             rec["groups"][str(start)] = np.asarray(returns).tolist()
             write_json(cpath, run, indent=1)
-        rec["scores"] = score_snapshots(env, actor, snaps, ks, eval_episodes, ref_episodes,
-                                        episode_length, max_envs=max_envs, done=done,
-                                        on_group=keep)
+            now = time.time()
+            timing["longest"] = max(timing["longest"], now - timing["t"])
+            timing["t"] = now
+            if deadline is not None and start < last_start and now + timing["longest"] > deadline:
+                raise _ScoringCut
+        try:
+            rec["scores"] = score_snapshots(env, actor, snaps, ks, eval_episodes, ref_episodes,
+                                            episode_length, max_envs=max_envs, done=done,
+                                            on_group=keep)
+        except _ScoringCut:
+            _log(f"[{env_name}] {len(rec['groups'])} of {last_start // group + 1} scoring "
+                 f"rollouts measured; the next would end past the call's time: the same "
+                 f"command goes on")
+            return None
         del rec["groups"]
         write_json(cpath, run, indent=1)
         _log(f"[{env_name}] scored {len(snaps)} snapshots in "

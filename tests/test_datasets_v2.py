@@ -10,6 +10,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 
 import jax
 import jax.numpy as jnp
@@ -808,6 +809,47 @@ def test_score_run_cut_during_the_scoring_goes_on_to_the_same_numbers(tmp_path, 
         with pytest.raises(KeyboardInterrupt):
             behaviour.score_run(ENV, run, str(tmp_path / "c2"), eval_episodes=3,
                                 ref_episodes=3)
+
+
+def test_score_run_stops_before_a_rollout_that_would_end_past_its_deadline(tmp_path,
+                                                                            toy_physics,
+                                                                            monkeypatch):
+    """With its deadline already past, score_run measures one rollout (the next would end
+    later still), keeps it and returns None; the same call without a deadline measures only
+    the rest and its artefact equals an uncut scoring's leaf by leaf. A deadline that leaves
+    time for every rollout changes nothing."""
+    import shutil
+    from experiments import behaviour
+    cfg, kw = _resumable()
+    run = str(tmp_path / "run")
+    assert behaviour.train_resumable(ENV, "gym", run, str(tmp_path / "o"), 1e9, cfg,
+                                     defer_scoring=True, **kw) == "trained"
+    copy, far = str(tmp_path / "copy"), str(tmp_path / "far")
+    shutil.copytree(run, copy)
+    shutil.copytree(run, far)
+    score = dict(eval_episodes=2, ref_episodes=3, max_envs=4)   # 2 rows per rollout
+    whole = behaviour.score_run(ENV, copy, str(tmp_path / "whole"), **score)
+    assert behaviour.score_run(ENV, run, str(tmp_path / "cut"), deadline=0.0, **score) is None
+    rec = json.load(open(os.path.join(run, f"{ENV}_curve.json")))
+    assert list(rec["scoring"]["groups"]) == ["0"] and not rec.get("done")
+    assert not os.path.exists(os.path.join(str(tmp_path / "cut"), f"{ENV}_policies.npz"))
+    measured = []
+    real = behaviour.sac.score_with_references
+
+    def counting(*a, on_group=None, **k):
+        return real(*a, on_group=lambda s, r: (measured.append(s), on_group(s, r)), **k)
+    with monkeypatch.context() as m:
+        m.setattr(behaviour.sac, "score_with_references", counting)
+        got = behaviour.score_run(ENV, run, str(tmp_path / "cut"), **score)
+    assert 0 not in measured and measured
+    got_far = behaviour.score_run(ENV, far, str(tmp_path / "far_out"),
+                                  deadline=time.time() + 1e6, **score)
+    for res in (got, got_far):
+        assert [r["eval_return"] for r in res["curve"]] == [r["eval_return"] for r in whole["curve"]]
+        assert res["reference"] == whole["reference"]
+    a = np.load(os.path.join(str(tmp_path / "whole"), f"{ENV}_policies.npz"))
+    b = np.load(os.path.join(str(tmp_path / "cut"), f"{ENV}_policies.npz"))
+    assert a.files == b.files and all(np.array_equal(a[k], b[k]) for k in a.files)
 
 
 def test_next_snapshot_dense_then_sparse():
