@@ -198,6 +198,16 @@ def test_v2_build_that_misses_the_committed_sha256_is_refused(tmp_path, assets, 
         monkeypatch.setattr(recipes, "load_recipe", lambda r: t)
         return t
 
+    # info checks a cached set against the recipe as it is now, not as it was at the build:
+    # built while the recipe had no digest for it, then the digest recorded
+    committed(digest)["sha256"] = {}
+    datasets.build(f"{ENV}-random", 0, root, force=True, **kw)
+    assert datasets.info(f"{ENV}-random", 0, root, **kw)["recipe_check"] == "unrecorded"
+    committed(digest)
+    got = datasets.info(f"{ENV}-random", 0, root, **kw)
+    assert (got["recipe_check"], got["recipe_check_at_build"]) == ("match", "unrecorded")
+    committed("f" * 64)
+    assert datasets.info(f"{ENV}-random", 0, root, **kw)["recipe_check"] == "mismatch"
     committed(digest)   # the committed digest is reproduced: accepted, marked as a match
     datasets.build(f"{ENV}-random", 0, root, force=True, **kw)
     assert datasets.provenance(f"{ENV}-random", 0, root, "v2")["recipe_check"] == "match"

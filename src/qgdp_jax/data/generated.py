@@ -535,7 +535,8 @@ def info(task: str, seed: int = 0, root: str | None = None, **kw) -> dict:
         env_name, kind = envs.parse_task(task)
         out.update(minari_id=minari_id(task, seed), minari_root=minari_root(root),
                    platform=prov["platform"], layout=prov["layout"],
-                   recipe_check=prov["recipe_check"], host_cpu=prov.get("host_cpu"))
+                   recipe_check=recipe_check_now(task, seed, root),
+                   recipe_check_at_build=prov["recipe_check"], host_cpu=prov.get("host_cpu"))
         if kind == "medium-replay":
             want = recipes.load_recipe("v2")["envs"][env_name]["medium_replay_min"]
             out.update(d4rl_size_min=want, meets_d4rl_size=out["transitions"] >= want)
@@ -697,6 +698,23 @@ def _load_arrays_v2(task, seed, root, *, build_missing=True, verbose=False,
                                     f"(episode_length {rec['episode_length']}), not the {want} "
                                     f"requested; rebuild with --force or use another --data-dir")
     return raw
+
+
+def recipe_check_now(task: str, seed: int = 0, root: str | None = None) -> str:
+    """A built v2 set's content sha256 against the recipe as committed now: 'match',
+    'mismatch' or 'unrecorded' (no digest for its platform and layout, or not the recipe's
+    build: another size or behaviour artefact). The sidecar's ``recipe_check`` is the check
+    made at build time, before any digest recorded since."""
+    side = _sidecar_v2(task, seed, root)
+    rec, table = side["recipe"], recipes.load_recipe("v2")
+    env_name, kind = envs.parse_task(task)
+    beh = None if kind == "random" else {"sha256": rec["artefact_sha256"]}
+    if not _is_recipe_build(table, env_name, kind, rec["transitions_requested"],
+                            rec["episode_length"], beh):
+        return "unrecorded"
+    want = recipes.committed_sha256(table, task, seed, side["platform"], side["layout"])
+    return ("unrecorded" if want is None
+            else "match" if want == side["content_sha256"] else "mismatch")
 
 
 def _provenance_v2(task, seed, root) -> dict:
