@@ -459,8 +459,8 @@ def train_resumable(env_name: str, physics: str, run_dir: str, out: str, wall_se
     A run trained with less than ``score_seconds`` of ``wall_seconds`` left saves itself
     trained and returns "cut": the scoring would outlast the call, and the same command
     scores it first thing next time; so does a scoring whose next rollout would end past
-    ``wall_seconds`` (``score_run``'s deadline). With in-loop evaluations, ``catch_up_every`` > 0 also
-    scores the snapshots since the newest evaluation every that many env steps of training
+    ``wall_seconds`` (``score_run``'s deadline). With in-loop evaluations, ``catch_up_every``
+    > 0 also scores the snapshots since the newest evaluation every that many env steps of training
     (``catch_up_evals``): the groups' results lag ~1M env steps, a batched rollout does not.
     ``score_max_envs``: ``score_run``'s envs per compiled scoring rollout."""
     t_start = time.time()

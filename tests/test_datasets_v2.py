@@ -855,7 +855,8 @@ def test_score_run_stops_before_a_rollout_that_would_end_past_its_deadline(tmp_p
     got_far = behaviour.score_run(ENV, far, str(tmp_path / "far_out"),
                                   deadline=time.time() + 1e6, **score)
     for res in (got, got_far):
-        assert [r["eval_return"] for r in res["curve"]] == [r["eval_return"] for r in whole["curve"]]
+        assert ([r["eval_return"] for r in res["curve"]]
+                == [r["eval_return"] for r in whole["curve"]])
         assert res["reference"] == whole["reference"]
     a = np.load(os.path.join(str(tmp_path / "whole"), f"{ENV}_policies.npz"))
     b = np.load(os.path.join(str(tmp_path / "cut"), f"{ENV}_policies.npz"))
