@@ -686,8 +686,8 @@ def score_run(env_name: str, run_dir: str, out: str, *, eval_episodes: int, ref_
         if done:
             _log(f"[{env_name}] {len(done)} scoring rollouts from the run record")
 
-        rows = len(snaps) + 2 * -(-ref_episodes // eval_episodes)   # score_with_references'
-        group = max(1, min(rows, max_envs // eval_episodes))
+        rows = sac.scoring_rows(len(snaps), eval_episodes, ref_episodes)
+        group = sac.scoring_group(rows, eval_episodes, max_envs)
         last_start = (rows - 1) // group * group
         timing = dict(t=time.time(), longest=0.0)
 

@@ -40,9 +40,10 @@ case $mode in
     # chunk (13,312 env steps) up to 1M, 8 in-loop eval groups of 16 episodes, the snapshots
     # since the newest evaluation scored every 409,600 env steps (the groups' results lag
     # ~1M), and scoring only with 200 s of the call left (else the next call scores first:
-    # halfcheetah's snapshot scoring alone took 123 s of an H200), in rollouts of at most
-    # 1024 envs, each kept once measured (ant's 88 snapshots x 16 episodes and references,
-    # 1,632 envs, outlasted a call as one rollout)
+    # halfcheetah's snapshot scoring alone took 123 s of an H200), in the fewest equal
+    # rollouts of at most 1024 envs, each kept once measured, none started that would end
+    # past the call (ant's 88 snapshots x 16 episodes and references, 1,632 envs, outlasted
+    # a call as one rollout: two of 816)
     extra=(--num-envs 1024 --updates-per-iter 256 --chunk-iters 13 --dense-until 1000000
            --eval-groups 8 --catch-up-every 409600 --score-seconds "${SCORE_SECONDS:-200}"
            --score-max-envs "${SCORE_MAX_ENVS:-1024}")

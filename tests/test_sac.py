@@ -104,3 +104,18 @@ def test_behaviour_save_round_trips_and_a_failed_save_keeps_the_earlier_artefact
         behaviour._save(str(out), "toy", snaps + snaps, [1, 2, 3, 4], [0.0] * 4, 0, cfg, {})
     assert (out / "toy_policies.npz").read_bytes() == before
     assert sorted(os.listdir(out)) == ["toy_curve.json", "toy_policies.npz"]
+
+
+def test_scoring_group_is_the_fewest_equal_rollouts_within_max_envs():
+    """ant's 88 snapshots + 7 expert + 7 random rows of 16 episodes (1,632 envs) at most 1,024
+    envs a rollout: two rollouts of 51 rows (816 envs), not 64 + 38 padded to 64."""
+    assert sac.scoring_rows(88, 16, 100) == 102
+    assert sac.scoring_group(102, 16, 1024) == 51
+    assert sac.scoring_group(102, 16, 1632) == 102      # one rollout
+    assert sac.scoring_group(102, 16, 10 ** 6) == 102   # never more rows than there are
+    assert sac.scoring_group(7, 4, 8) == 2              # 4 rollouts of 2 rows (8 envs)
+    assert sac.scoring_group(7, 4, 3) == 1              # fewer envs than episodes: a row each
+    for rows, eps, cap in ((102, 16, 1024), (75, 16, 700), (7, 4, 12), (1, 3, 3)):
+        g = sac.scoring_group(rows, eps, cap)
+        n = -(-rows // g)
+        assert g * eps <= cap and n == -(-rows // (cap // eps))   # within the cap, fewest

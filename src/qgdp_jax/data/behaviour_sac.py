@@ -411,6 +411,20 @@ def make_snapshot_evaluator(env, actor: Actor, num_episodes: int, episode_length
     return evaluate_snapshots
 
 
+def scoring_rows(num_snapshots: int, num_episodes: int, ref_episodes: int) -> int:
+    """Rows of ``score_with_references``' rollout: the snapshots, then the expert's and
+    uniform actions' reference rows (``ceil(ref_episodes / num_episodes)`` each)."""
+    return num_snapshots + 2 * -(-ref_episodes // num_episodes)
+
+
+def scoring_group(rows: int, num_episodes: int, max_envs: int) -> int:
+    """Rows per compiled rollout: the fewest rollouts of at most ``max_envs`` envs, of equal
+    size (e.g. 102 rows of 16 episodes, 1,632 envs, at most 1,024 a rollout: two of 51 rows,
+    816 envs, rather than 64 + 38 padded to 64, 1,024 envs each)."""
+    per = max(1, max_envs // num_episodes)
+    return -(-rows // -(-rows // per))
+
+
 def score_with_references(env, actor: Actor, flat_snaps: dict, key, num_episodes: int,
                           ref_episodes: int, episode_length: int, max_envs: int = 2048,
                           done=None, on_group=None):
@@ -427,7 +441,7 @@ def score_with_references(env, actor: Actor, flat_snaps: dict, key, num_episodes
     n_ref = -(-ref_episodes // num_episodes)
     rows = {k: np.concatenate([v, np.repeat(v[-1:], 2 * n_ref, 0)]) for k, v in flat_snaps.items()}
     uniform = np.r_[np.zeros(s + n_ref, bool), np.ones(n_ref, bool)]
-    group = max(1, min(len(uniform), max_envs // num_episodes))
+    group = scoring_group(len(uniform), num_episodes, max_envs)
     ev = make_snapshot_evaluator(env, actor, num_episodes, episode_length, group)(
         rows, key, uniform, done=done, on_group=on_group)
     return (ev[:s], ev[s:s + n_ref].ravel()[:ref_episodes],
