@@ -181,6 +181,73 @@ def test_v2_reduced_build_sizes_episodes_minari_round_trip(tmp_path, assets, toy
         np.testing.assert_array_equal(raw[k], rep[k])
 
 
+def test_an_interrupted_v2_build_goes_on_to_the_same_bytes(tmp_path, assets, toy_physics,
+                                                          monkeypatch):
+    """A medium-replay build (random steps, then two snapshots: 3 chunks on the recipe's 128
+    streams) interrupted after its 1st and, resumed, after its 2nd chunk goes on from its
+    saves (never rolling a chunk twice) and ends with the content sha256 of an uncut build;
+    its partial folder is gone after. A partial saved under another tag is not used."""
+    kw = dict(KW, assets=assets, recipe="v2")
+    task = f"{ENV}-medium-replay"
+    datasets.build(task, 0, str(tmp_path / "whole"), **kw)
+    whole = datasets.provenance(task, 0, str(tmp_path / "whole"), "v2")["sha256"]
+    root = str(tmp_path / "cut")
+    rolled = []
+
+    def dying_at(stop):
+        def make(verbose, line, every=0):
+            def progress(done, total):
+                rolled.append(done)
+                if done == stop:
+                    raise KeyboardInterrupt
+            return progress
+        return make
+    for stop in (1, 2):
+        monkeypatch.setattr(datasets, "_progress", dying_at(stop))
+        with pytest.raises(KeyboardInterrupt):
+            datasets.build(task, 0, root, **kw)
+        part = datasets.partial_path(task, 0, root)
+        assert int(np.load(os.path.join(part, "state.npz"))["done"]) == stop
+    assert sorted(f for f in os.listdir(part) if f.startswith("part_")) == [
+        "part_000000001.npz", "part_000000002.npz"]
+    monkeypatch.setattr(datasets, "_progress", dying_at(-1))
+    datasets.build(task, 0, root, **kw)
+    assert rolled == [1, 2, 3]   # each chunk (a step per stream here) rolled once
+    assert datasets.provenance(task, 0, root, "v2")["sha256"] == whole
+    assert not os.path.exists(part)
+    # a partial of another build (its tag) is removed, not resumed
+    monkeypatch.setattr(datasets, "_progress", dying_at(2))
+    with pytest.raises(KeyboardInterrupt):
+        datasets.build(task, 0, root, force=True, **kw)
+    like = {"x": jnp.zeros(2)}
+    assert datasets._read_partial(part, "another build", like) is None
+    assert not os.path.exists(part)
+
+
+def test_rollout_saved_periodically_survives_a_crash(tmp_path, toy_physics):
+    """With save_every_s=0 the rollout saves after every chunk: a crash that is no interrupt
+    (nothing saved at the crash) loses only the chunk in flight, and the resumed rollout
+    returns the uncut one's arrays exactly."""
+    segs, key = [(None, 1), (None, 2), (None, 1)], jax.random.PRNGKey(5)
+    kw = dict(episode_length=30, physics="gym")
+    whole = datasets.rollout_segments(ENV, segs, 2, key, **kw)
+    part = str(tmp_path / "partial")
+
+    def crash_at(stop):
+        def progress(done, total):
+            if done == stop:
+                raise RuntimeError("crash")
+        return progress
+    with pytest.raises(RuntimeError):
+        datasets.rollout_segments(ENV, segs, 2, key, progress=crash_at(3), partial=part,
+                                  tag="t", save_every_s=0.0, **kw)
+    assert int(np.load(os.path.join(part, "state.npz"))["done"]) == 1
+    got = datasets.rollout_segments(ENV, segs, 2, key, partial=part, tag="t", **kw)
+    assert got.keys() == whole.keys()
+    for k in whole:
+        np.testing.assert_array_equal(got[k], whole[k])
+
+
 def test_v2_build_that_misses_the_committed_sha256_is_refused(tmp_path, assets, toy_physics,
                                                                 monkeypatch, capsys):
     root = str(tmp_path)

@@ -250,14 +250,72 @@ def _progress(verbose: bool, line, every: int = 10 * CHUNK):
     return progress
 
 
+def _write_partial(folder: str, tag: str, state, key, done: int, start: int, parts) -> None:
+    """The rollout's transitions since ``start`` as a file of their own, then the state they
+    end in (env states, key, steps done): each save writes only its new steps, and a state
+    file never names steps whose file is not complete."""
+    import jax
+    os.makedirs(folder, exist_ok=True)
+    if parts:
+        with atomic_path(os.path.join(folder, f"part_{done:09d}.npz")) as tmp:
+            with open(tmp, "wb") as f:
+                np.savez(f, start=start, **{k: np.concatenate([p[k] for p in parts], 0)
+                                            for k in parts[0]})
+    leaves = {f"leaf{i}": np.asarray(x) for i, x in enumerate(jax.tree.leaves(state))}
+    with atomic_path(os.path.join(folder, "state.npz")) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez(f, tag=tag, done=done, key=np.asarray(key), **leaves)
+
+
+def _read_partial(folder: str, tag: str, like):
+    """(state, key, steps done, transitions so far) of a rollout saved by ``_write_partial``
+    with the same ``tag``, else None (a partial of another build is removed)."""
+    import shutil
+
+    import jax
+    import jax.numpy as jnp
+    path = os.path.join(folder, "state.npz")
+    if not os.path.exists(path):
+        return None
+    z = np.load(path)
+    if str(z["tag"]) != tag:
+        shutil.rmtree(folder)
+        return None
+    done, treedef = int(z["done"]), jax.tree.structure(like)
+    state = jax.tree.unflatten(treedef, [jnp.asarray(z[f"leaf{i}"])
+                                         for i in range(treedef.num_leaves)])
+    files = sorted(f for f in os.listdir(folder) if f.startswith("part_"))
+    parts, end = [], 0
+    for f in files:
+        if int(f[5:14]) > done:   # written after the last state: not part of it
+            os.remove(os.path.join(folder, f))
+            continue
+        with np.load(os.path.join(folder, f)) as p:
+            if int(p["start"]) != end:
+                raise DataError(f"{folder}: partial rollout files do not join at step {end}; "
+                                f"remove the folder to build from the start")
+            parts.append({k: p[k] for k in p.files if k != "start"})
+        end = int(f[5:14])
+    if end != done:
+        raise DataError(f"{folder}: partial rollout ends at step {end}, its state at {done}")
+    return state, jnp.asarray(z["key"]), done, parts
+
+
 def rollout_segments(env_name: str, segments, num_envs: int, key, hidden=(256, 256),
                      episode_length: int = envs.EPISODE_LENGTH, progress=None,
-                     physics: str = "brax", complete_only: bool = False) -> dict:
+                     physics: str = "brax", complete_only: bool = False,
+                     partial: str | None = None, tag: str = "",
+                     save_every_s: float = 300.0) -> dict:
     """Roll ``num_envs`` parallel envs through ``segments`` = [(params or None, steps_per_env)],
     episodes continuing across segments; returns env-major flat arrays with the last
     transition of every stream flagged as a timeout (unless terminal). ``complete_only``:
     instead drop each stream's unfinished last episode (v2 medium-replay: complete episodes
-    only, so every stream ends on a termination or a 1000-step time limit)."""
+    only, so every stream ends on a termination or a 1000-step time limit).
+
+    ``partial``: a folder where the rollout saves itself every ``save_every_s`` seconds and
+    when interrupted (KeyboardInterrupt, e.g. a runner's SIGINT), and from which a call with
+    the same ``tag`` (what identifies the build) goes on; the env states and key are saved
+    exactly, so a resumed rollout returns the same bytes as an uncut one."""
     import jax
     import jax.numpy as jnp
     from qgdp_jax.data import behaviour_sac as sac
@@ -271,18 +329,42 @@ def rollout_segments(env_name: str, segments, num_envs: int, key, hidden=(256, 2
     parts = []
     total = sum(t for _, t in segments)
     done_steps = 0
-    for params, steps in segments:
-        use = jnp.asarray(params is not None)
-        p = dummy if params is None else params
-        # CHUNK-step scans, then one shorter scan for a remainder (v2 medium-replay: a snapshot
-        # interval of 13,312 env steps over 128 streams is 104 steps per stream)
-        for length in [CHUNK] * (steps // CHUNK) + ([steps % CHUNK] if steps % CHUNK else []):
-            key, k = jax.random.split(key)
-            state, tr = chunk(p, use, state, k, length)
-            parts.append(jax.device_get(tr))
-            done_steps += length
-            if progress:
-                progress(done_steps, total)
+    saved = _read_partial(partial, tag, state) if partial else None
+    if saved is not None:
+        state, key, done_steps, parts = saved
+    stored, last_save, pos = len(parts), time.time(), 0
+    n_parts = len(parts)   # parts of the committed state (below)
+    try:
+        for params, steps in segments:
+            use = jnp.asarray(params is not None)
+            p = dummy if params is None else params
+            # CHUNK-step scans, then one shorter scan for a remainder (v2 medium-replay: a
+            # snapshot interval of 13,312 env steps over 128 streams is 104 steps per stream)
+            for length in [CHUNK] * (steps // CHUNK) + ([steps % CHUNK] if steps % CHUNK else []):
+                pos += length
+                if pos <= done_steps:   # rolled before the resume: its key split is spent
+                    continue
+                next_key, k = jax.random.split(key)
+                next_state, tr = chunk(p, use, state, k, length)
+                parts.append(jax.device_get(tr))
+                n = len(parts)
+                # committed together (no call between the stores, so an interrupt sees the
+                # state, key and steps of one and the same chunk)
+                state, key, done_steps, n_parts = next_state, next_key, pos, n
+                if progress:
+                    progress(done_steps, total)
+                if partial and time.time() - last_save > save_every_s:
+                    _write_partial(partial, tag, state, key, done_steps,
+                                   done_steps - sum(len(q["rewards"]) for q in parts[stored:]),
+                                   parts[stored:])
+                    stored, last_save = len(parts), time.time()
+    except KeyboardInterrupt:
+        del parts[n_parts:]
+        if partial:
+            _write_partial(partial, tag, state, key, done_steps,
+                           done_steps - sum(len(q["rewards"]) for q in parts[stored:]),
+                           parts[stored:])
+        raise
     out = {}
     for name in parts[0]:
         x = np.concatenate([p[name] for p in parts], 0)  # (T, N, ...)
@@ -609,8 +691,16 @@ def _build_v2(task, seed, root, *, force, transitions, num_envs, episode_length,
 
         progress = _progress(verbose, lambda done, total: f"{task} (v2): {done * n}/"
                              f"{total * n} env steps, {time.time() - t0:.0f}s")
+        # an interrupted build goes on from its last save (same task, plan, artefact, sizes
+        # and platform: anything else starts afresh)
+        tag = hashlib.sha256(json.dumps(dict(
+            task=task, seed=seed, num_envs=n,
+            plan=[[None if i is None else int(i), int(t)] for i, t in plan], episode_length=episode_length,
+            artefact=beh["sha256"] if beh else "", generator=table["generator_version"],
+            platform=recipes.platform_key())).encode()).hexdigest()
         arrays = rollout_segments(env_name, segments, n, key, hidden, episode_length, progress,
-                                  physics="gym", complete_only=kind == "medium-replay")
+                                  physics="gym", complete_only=kind == "medium-replay",
+                                  partial=partial_path(task, seed, root), tag=tag)
     stream_rows = arrays.pop("stream_rows", None)
     digest = recipes.content_sha256(arrays)
     platform = recipes.platform_key()
@@ -646,7 +736,15 @@ def _build_v2(task, seed, root, *, force, transitions, num_envs, episode_length,
                 seconds=round(time.time() - t0, 2))
     with atomic_open(os.path.join(folder, _V2_SIDECAR)) as f:
         json.dump(side, f, indent=1)
+    if os.path.isdir(partial_path(task, seed, root)):
+        import shutil
+        shutil.rmtree(partial_path(task, seed, root))
     return folder
+
+
+def partial_path(task: str, seed: int = 0, root: str | None = None) -> str:
+    """Where an interrupted v2 build keeps its rollout so far (outside the Minari root)."""
+    return os.path.join(data_dir(root), "partial", f"{task}-seed{seed}-v2")
 
 
 def _sidecar_v2(task, seed, root) -> dict:
