@@ -22,7 +22,9 @@
 # `python -m experiments.behaviour ENV --physics gym --run-dir DIR --out OUT --finalize
 # --eval-episodes 16`), 124 or 137 stopped by the time limit (the state of its last save stays).
 # build: `experiments.datasets info TASKS --recipe v2 --json-out $OUT/v2_info.json` (builds
-# each set, Minari under .device_cache/data/minari; stats and sha256 come back).
+# each set, Minari under .device_cache/data/minari; stats and sha256 come back). A build cut
+# by the budget saves its rollout (.device_cache/data/partial) and the same command on the
+# warm machine goes on from there.
 # The datasets CLI itself turns on --xla_gpu_deterministic_ops (recipes.pin_gpu_determinism).
 set -u
 budget=$1; mode=$2; shift 2
