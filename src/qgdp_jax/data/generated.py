@@ -694,8 +694,8 @@ def _build_v2(task, seed, root, *, force, transitions, num_envs, episode_length,
         # an interrupted build goes on from its last save (same task, plan, artefact, sizes
         # and platform: anything else starts afresh)
         tag = hashlib.sha256(json.dumps(dict(
-            task=task, seed=seed, num_envs=n,
-            plan=[[None if i is None else int(i), int(t)] for i, t in plan], episode_length=episode_length,
+            task=task, seed=seed, num_envs=n, episode_length=episode_length,
+            plan=[[None if i is None else int(i), int(t)] for i, t in plan],
             artefact=beh["sha256"] if beh else "", generator=table["generator_version"],
             platform=recipes.platform_key())).encode()).hexdigest()
         arrays = rollout_segments(env_name, segments, n, key, hidden, episode_length, progress,
