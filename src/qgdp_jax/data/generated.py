@@ -332,8 +332,13 @@ def rollout_segments(env_name: str, segments, num_envs: int, key, hidden=(256, 2
     saved = _read_partial(partial, tag, state) if partial else None
     if saved is not None:
         state, key, done_steps, parts = saved
-    stored, last_save, pos = len(parts), time.time(), 0
+    stored, saved_to, last_save, pos = len(parts), done_steps, time.time(), 0
     n_parts = len(parts)   # parts of the committed state (below)
+
+    def save():   # the parts since the last save, then the state they end in
+        nonlocal stored, saved_to, last_save
+        _write_partial(partial, tag, state, key, done_steps, saved_to, parts[stored:])
+        stored, saved_to, last_save = len(parts), done_steps, time.time()
     try:
         for params, steps in segments:
             use = jnp.asarray(params is not None)
@@ -354,16 +359,11 @@ def rollout_segments(env_name: str, segments, num_envs: int, key, hidden=(256, 2
                 if progress:
                     progress(done_steps, total)
                 if partial and time.time() - last_save > save_every_s:
-                    _write_partial(partial, tag, state, key, done_steps,
-                                   done_steps - sum(len(q["rewards"]) for q in parts[stored:]),
-                                   parts[stored:])
-                    stored, last_save = len(parts), time.time()
+                    save()
     except KeyboardInterrupt:
         del parts[n_parts:]
         if partial:
-            _write_partial(partial, tag, state, key, done_steps,
-                           done_steps - sum(len(q["rewards"]) for q in parts[stored:]),
-                           parts[stored:])
+            save()
         raise
     out = {}
     for name in parts[0]:
@@ -736,9 +736,10 @@ def _build_v2(task, seed, root, *, force, transitions, num_envs, episode_length,
                 seconds=round(time.time() - t0, 2))
     with atomic_open(os.path.join(folder, _V2_SIDECAR)) as f:
         json.dump(side, f, indent=1)
-    if os.path.isdir(partial_path(task, seed, root)):
+    partial = partial_path(task, seed, root)
+    if os.path.isdir(partial):
         import shutil
-        shutil.rmtree(partial_path(task, seed, root))
+        shutil.rmtree(partial)
     return folder
 
 
