@@ -528,9 +528,15 @@ def test_generated_data_is_scored_in_the_physics_of_its_recipe(monkeypatch):
             "data": want[2], "profile": "tiny"}
         assert data.source.startswith(f"generated MJX-D4RL {want[2][-2:]} dataset")
         assert built == [("hopper-medium", 0, "v2")]   # once: the second time it is built
-    from qgdp_jax.envs import EnvError
+    from qgdp_jax.envs import EnvError, registry
     args = train_cli._parser().parse_args(["--task", "ant-random"])
     data = train_cli._load_data(args, args.task)
+    train_cli.check_scorable(args, data)   # ant's v2 references are committed
+    spec = registry.get_task("ant-random", data.backend)   # as registered before ant's run
+    early = dataclasses.replace(spec, references=tuple(
+        r for r in spec.references if r[0] != "mjx_v2"))
+    monkeypatch.setitem(registry._BY_BACKEND, ("ant-random", data.backend), early)
+    monkeypatch.setitem(registry.ALL_TASKS, "ant-random", early)
     with pytest.raises(EnvError, match="mjx_v2"):   # before any training: no references yet
         train_cli.check_scorable(args, data)
     args = train_cli._parser().parse_args(["--task", "hopper-medium", "--recipe", "v1",
