@@ -74,6 +74,7 @@ def report(stats_json: str) -> str:
 
 
 def _report_table(rows) -> str:
+    marked = False
     out = ["| task | transitions | episodes (complete) | terminals | return mean ± std "
            "(complete) | min | max | normalized | build s | D4RL transitions | D4RL episodes |",
            "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
@@ -86,6 +87,9 @@ def _report_table(rows) -> str:
             d = D4RL_COUNTS[kind]
             d = d[env] if isinstance(d, dict) else d
         ns = "-" if r.get("normalized_score") is None else f"{r['normalized_score']:.1f}"
+        late = None if ns != "-" or env == "antmaze" else _normalized_now(r, env)
+        if late is not None:   # measured before its env's references were committed
+            ns, marked = f"{late:.1f}†", True
         bs = r.get("build_seconds")
         bs = "-" if bs is None else ("concat" if kind == "medium-expert" else f"{bs:.0f}")
         out.append(f"| {r['task']} | {r['transitions']:,} | {r['episodes']:,} "
@@ -93,7 +97,22 @@ def _report_table(rows) -> str:
                    f"{r.get('complete_mean_return', r['mean_return']):.1f} ± "
                    f"{r.get('complete_std_return', r['std_return']):.1f} | {r['min_return']:.1f} | "
                    f"{r['max_return']:.1f} | {ns} | {bs} | {d[0]} | {d[1]} |")
+    if marked:
+        out.append("\n† normalized here with the references committed now: the `info` was "
+                   "written before they were")
     return "\n".join(out)
+
+
+def _normalized_now(row: dict, env: str) -> float | None:
+    """The normalized score of an ``info`` row's complete-episode mean return under its
+    recipe's references as committed now (None where there are none yet)."""
+    from qgdp_jax.data import generated
+    ref = generated.eval_target(row["task"], row.get("recipe"))[1]
+    try:
+        return float(envs.normalized_score(
+            env, row.get("complete_mean_return", row["mean_return"]), ref))
+    except envs.EnvError:
+        return None
 
 
 def check_task(task: str, recipe: str | None) -> None:

@@ -186,7 +186,8 @@ def test_an_interrupted_v2_build_goes_on_to_the_same_bytes(tmp_path, assets, toy
     """A medium-replay build (random steps, then two snapshots: 3 chunks on the recipe's 128
     streams) interrupted after its 1st and, resumed, after its 2nd chunk goes on from its
     saves (never rolling a chunk twice) and ends with the content sha256 of an uncut build;
-    its partial folder is gone after. A partial saved under another tag is not used."""
+    its partial folder is gone after, and its record says from which env step it went on (an
+    uncut build: 0). A partial saved under another tag is not used."""
     kw = dict(KW, assets=assets, recipe="v2")
     task = f"{ENV}-medium-replay"
     datasets.build(task, 0, str(tmp_path / "whole"), **kw)
@@ -213,7 +214,11 @@ def test_an_interrupted_v2_build_goes_on_to_the_same_bytes(tmp_path, assets, toy
     monkeypatch.setattr(datasets, "_progress", dying_at(-1))
     datasets.build(task, 0, root, **kw)
     assert rolled == [1, 2, 3]   # each chunk (a step per stream here) rolled once
-    assert datasets.provenance(task, 0, root, "v2")["sha256"] == whole
+    prov = datasets.provenance(task, 0, root, "v2")
+    assert prov["sha256"] == whole
+    assert prov["resumed_from_env_steps"] == 2 * 128   # the 2nd save: 2 steps x 128 streams
+    assert datasets.provenance(task, 0, str(tmp_path / "whole"), "v2")[
+        "resumed_from_env_steps"] == 0
     assert not os.path.exists(part)
     # a partial of another build (its tag) is removed, not resumed
     monkeypatch.setattr(datasets, "_progress", dying_at(2))
@@ -1111,3 +1116,27 @@ def test_reselect_from_the_full_snapshots_reproduces_the_scored_artefact(tmp_pat
     assert behaviour.main(["reselect", ENV, full, os.path.join(run, f"{ENV}_curve.json"),
                            bad]) == 2   # the run record: not scored
     assert not os.path.exists(os.path.join(bad, f"{ENV}_policies.npz"))
+
+
+def test_report_normalizes_an_info_written_before_its_references(tmp_path, monkeypatch):
+    """An `info` row without a normalized score (its env's mjx_v2 references came later) is
+    normalized in the report with the references committed now, marked †; a row that has one
+    keeps it; with no references there is still none ('-')."""
+    from qgdp_jax.envs import registry
+    lo, hi = dict((r, (a, b)) for r, a, b in registry.env_references("ant"))["mjx_v2"]
+    row = dict(task="ant-medium", transitions=1000, episodes=2, terminals=1, mean_return=0.0,
+               std_return=1.0, min_return=-1.0, max_return=1.0, complete_episodes=1,
+               complete_mean_return=(lo + hi) / 2, complete_std_return=0.0,
+               normalized_score=None, recipe="v2", build_seconds=3.0)
+    kept = dict(row, task="ant-expert", normalized_score=12.34)
+    path = tmp_path / "info.json"
+    path.write_text(json.dumps([row, kept]))
+    lines = cli.report(str(path)).splitlines()
+    assert lines[2].split(" | ")[7] == "50.0†"
+    assert lines[3].split(" | ")[7] == "12.3"
+    assert lines[-1].startswith("† normalized here with the references committed now")
+    table = registry._reference_table()
+    del table["mjx_v2"]["ant"]
+    monkeypatch.setattr(registry, "_reference_table", lambda: table)
+    lines = cli.report(str(path)).splitlines()
+    assert lines[2].split(" | ")[7] == "-" and "†" not in lines[-1]

@@ -305,7 +305,7 @@ def rollout_segments(env_name: str, segments, num_envs: int, key, hidden=(256, 2
                      episode_length: int = envs.EPISODE_LENGTH, progress=None,
                      physics: str = "brax", complete_only: bool = False,
                      partial: str | None = None, tag: str = "",
-                     save_every_s: float = 300.0) -> dict:
+                     save_every_s: float = 300.0, on_resume=None) -> dict:
     """Roll ``num_envs`` parallel envs through ``segments`` = [(params or None, steps_per_env)],
     episodes continuing across segments; returns env-major flat arrays with the last
     transition of every stream flagged as a timeout (unless terminal). ``complete_only``:
@@ -315,7 +315,8 @@ def rollout_segments(env_name: str, segments, num_envs: int, key, hidden=(256, 2
     ``partial``: a folder where the rollout saves itself every ``save_every_s`` seconds and
     when interrupted (KeyboardInterrupt, e.g. a runner's SIGINT), and from which a call with
     the same ``tag`` (what identifies the build) goes on; the env states and key are saved
-    exactly, so a resumed rollout returns the same bytes as an uncut one."""
+    exactly, so a resumed rollout returns the same bytes as an uncut one. ``on_resume(done,
+    total)`` is called (steps per stream) when it goes on from a save."""
     import jax
     import jax.numpy as jnp
     from qgdp_jax.data import behaviour_sac as sac
@@ -332,6 +333,8 @@ def rollout_segments(env_name: str, segments, num_envs: int, key, hidden=(256, 2
     saved = _read_partial(partial, tag, state) if partial else None
     if saved is not None:
         state, key, done_steps, parts = saved
+        if on_resume:
+            on_resume(done_steps, total)
     stored, saved_to, last_save, pos = len(parts), done_steps, time.time(), 0
     n_parts = len(parts)   # parts of the committed state (below)
 
@@ -618,7 +621,8 @@ def info(task: str, seed: int = 0, root: str | None = None, **kw) -> dict:
         out.update(minari_id=minari_id(task, seed), minari_root=minari_root(root),
                    platform=prov["platform"], layout=prov["layout"],
                    recipe_check=recipe_check_now(task, seed, root),
-                   recipe_check_at_build=prov["recipe_check"], host_cpu=prov.get("host_cpu"))
+                   recipe_check_at_build=prov["recipe_check"], host_cpu=prov.get("host_cpu"),
+                   resumed_from_env_steps=prov["resumed_from_env_steps"])
         if kind == "medium-replay":
             want = recipes.load_recipe("v2")["envs"][env_name]["medium_replay_min"]
             out.update(d4rl_size_min=want, meets_d4rl_size=out["transitions"] >= want)
@@ -669,6 +673,7 @@ def _build_v2(task, seed, root, *, force, transitions, num_envs, episode_length,
     if os.path.exists(os.path.join(folder, _V2_SIDECAR)) and not force:
         return folder
     t0 = time.time()
+    resumed_from = [0]   # env steps that a save of an earlier, cut build had rolled
     if kind == "medium-expert":
         parts = [_load_arrays_v2(f"{env_name}-{k}", seed, root, transitions=transitions,
                                  num_envs=num_envs, episode_length=episode_length,
@@ -698,9 +703,16 @@ def _build_v2(task, seed, root, *, force, transitions, num_envs, episode_length,
             plan=[[None if i is None else int(i), int(t)] for i, t in plan],
             artefact=beh["sha256"] if beh else "", generator=table["generator_version"],
             platform=recipes.platform_key())).encode()).hexdigest()
+
+        def on_resume(done, total):
+            resumed_from[0] = done * n
+            if verbose:
+                print(f"{task} (v2): going on from a save at {done * n}/{total * n} env steps",
+                      flush=True)
         arrays = rollout_segments(env_name, segments, n, key, hidden, episode_length, progress,
                                   physics="gym", complete_only=kind == "medium-replay",
-                                  partial=partial_path(task, seed, root), tag=tag)
+                                  partial=partial_path(task, seed, root), tag=tag,
+                                  on_resume=on_resume)
     stream_rows = arrays.pop("stream_rows", None)
     digest = recipes.content_sha256(arrays)
     platform = recipes.platform_key()
@@ -733,7 +745,7 @@ def _build_v2(task, seed, root, *, force, transitions, num_envs, episode_length,
                 recipe_check=check, transitions=int(len(arrays["rewards"])),
                 stream_rows=None if stream_rows is None else [int(x) for x in stream_rows],
                 built_on=str(jax.devices()[0]), host_cpu=recipes.host_cpu(),
-                seconds=round(time.time() - t0, 2))
+                seconds=round(time.time() - t0, 2), resumed_from_env_steps=resumed_from[0])
     with atomic_open(os.path.join(folder, _V2_SIDECAR)) as f:
         json.dump(side, f, indent=1)
     partial = partial_path(task, seed, root)
@@ -821,7 +833,8 @@ def _provenance_v2(task, seed, root) -> dict:
     return {"sha256": side["content_sha256"], "recipe": dict(side["recipe"]),
             "built_on": side.get("built_on"), "build_seconds": side.get("seconds"),
             "platform": side.get("platform"), "layout": side.get("layout"),
-            "recipe_check": side.get("recipe_check"), "host_cpu": side.get("host_cpu")}
+            "recipe_check": side.get("recipe_check"), "host_cpu": side.get("host_cpu"),
+            "resumed_from_env_steps": side.get("resumed_from_env_steps")}
 
 
 def export_d4rl(task: str, out_path: str, seed: int = 0, root: str | None = None,
