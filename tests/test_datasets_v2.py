@@ -278,6 +278,8 @@ def test_v2_build_that_misses_the_committed_sha256_is_refused(tmp_path, assets, 
     committed(digest)
     got = datasets.info(f"{ENV}-random", 0, root, **kw)
     assert (got["recipe_check"], got["recipe_check_at_build"]) == ("match", "unrecorded")
+    prov = datasets.provenance(f"{ENV}-random", 0, root, "v2")   # what a run's summary records
+    assert (prov["recipe_check"], prov["recipe_check_at_build"]) == ("match", "unrecorded")
     committed("f" * 64)
     assert datasets.info(f"{ENV}-random", 0, root, **kw)["recipe_check"] == "mismatch"
     committed(digest)   # the committed digest is reproduced: accepted, marked as a match
@@ -297,7 +299,7 @@ def test_v2_build_that_misses_the_committed_sha256_is_refused(tmp_path, assets, 
     t["transitions"] = 1_000_000
     datasets.build(f"{ENV}-random", 0, root, force=True, **kw)
     side = datasets.provenance(f"{ENV}-random", 0, root, "v2")
-    assert side["recipe_check"] == "unrecorded" and side["layout"] == "2envs-custom"
+    assert side["recipe_check_at_build"] == "unrecorded" and side["layout"] == "2envs-custom"
     committed("0" * 64, episode_length=1000)
     monkeypatch.setenv("QGDP_DATA_DIR", root)
     monkeypatch.setattr(datasets, "default_num_envs", lambda: 2)
@@ -310,7 +312,8 @@ def test_v2_build_that_misses_the_committed_sha256_is_refused(tmp_path, assets, 
     assert err.startswith("error:") and "\n" not in err and "--accept-sha256-mismatch" in err
     assert cli.main(argv + ["--accept-sha256-mismatch"]) == 0
     side = datasets.provenance(f"{ENV}-random", 0, root, "v2")
-    assert side["recipe_check"] == "accepted-mismatch"
+    assert (side["recipe_check_at_build"], side["recipe_check"]) == ("accepted-mismatch",
+                                                                     "mismatch")
     # info of one task writes its --json-out too (a list of one row, as for several tasks)
     out = str(tmp_path / "one.json")
     assert cli.main(["info", f"{ENV}-random", "--recipe", "v2", "--no-build",

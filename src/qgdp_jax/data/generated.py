@@ -620,8 +620,9 @@ def info(task: str, seed: int = 0, root: str | None = None, **kw) -> dict:
         env_name, kind = envs.parse_task(task)
         out.update(minari_id=minari_id(task, seed), minari_root=minari_root(root),
                    platform=prov["platform"], layout=prov["layout"],
-                   recipe_check=recipe_check_now(task, seed, root),
-                   recipe_check_at_build=prov["recipe_check"], host_cpu=prov.get("host_cpu"),
+                   recipe_check=prov["recipe_check"],
+                   recipe_check_at_build=prov["recipe_check_at_build"],
+                   host_cpu=prov.get("host_cpu"),
                    resumed_from_env_steps=prov["resumed_from_env_steps"])
         if kind == "medium-replay":
             want = recipes.load_recipe("v2")["envs"][env_name]["medium_replay_min"]
@@ -833,7 +834,10 @@ def _provenance_v2(task, seed, root) -> dict:
     return {"sha256": side["content_sha256"], "recipe": dict(side["recipe"]),
             "built_on": side.get("built_on"), "build_seconds": side.get("seconds"),
             "platform": side.get("platform"), "layout": side.get("layout"),
-            "recipe_check": side.get("recipe_check"), "host_cpu": side.get("host_cpu"),
+            # the set against the recipe as committed now (what a run trained on it records),
+            # and the build's own check
+            "recipe_check": recipe_check_now(task, seed, root),
+            "recipe_check_at_build": side.get("recipe_check"), "host_cpu": side.get("host_cpu"),
             "resumed_from_env_steps": side.get("resumed_from_env_steps")}
 
 
