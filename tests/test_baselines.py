@@ -393,10 +393,11 @@ def test_methods_table_pools_seeds_and_names_the_settings(tmp_path):
         return {"selection": {"full_grid": {"num_pairs": pairs}},
                 "per_seed": [{"full_grid": {"oracle": {"mean": o}, "held_out": {"mean": h}}}
                              for o, h in zip(oracles, helds)]}
-    qgdp = {"task": "hopper-medium", "variant": "q", "profile": "paper",
+    data = {"dataset_recipe": {"recipe": "v2", "seed": 0}, "dataset_sha256": "6296462a" + "0" * 56}
+    qgdp = {"task": "hopper-medium", "variant": "q", "profile": "paper", **data,
             "grid": grid([50.0, 60.0], [40.0, 50.0], 70),
             "shared": {"idql_qgdp": {"grid": grid([30.0, 34.0], [28.0, 30.0], 3)}}}
-    iql = {"task": "hopper-medium", "algo": "iql", "variant": "iql", "profile": "paper",
+    iql = {"task": "hopper-medium", "algo": "iql", "variant": "iql", "profile": "paper", **data,
            "grid": grid([45.0], [44.0], 1), "dispatch_seconds": {"train": 300.4},
            "device_kind": "1x H100"}
     for name, s in (("a", qgdp), ("b", iql)):
@@ -406,10 +407,13 @@ def test_methods_table_pools_seeds_and_names_the_settings(tmp_path):
     paper = {"columns": ["DQL", "IDQL", "qGDP-Q", "qGDP-GeQ"], "hopper-medium-v2": [90.5, 63.1,
                                                                                     98.6, 97.2]}
     table = report.methods_table(rows, paper).splitlines()
-    assert "| hopper-medium | qgdp-q | 70 | 2 | 55.0 ± 5.0 | 45.0 ± 5.0 | – | – | 98.6 |" in table
-    # the paper has no per-task column for IQL or the shared-parts forms
-    assert "| hopper-medium | idql_qgdp | 3 | 2 | 32.0 ± 2.0 | 29.0 ± 1.0 | – | – | – |" in table
-    assert "| hopper-medium | iql | 1 | 1 | 45.0 | 44.0 | 300 | 1x H100 | – |" in table
+    assert ("| hopper-medium | qgdp-q | 70 | 2 | 55.0 ± 5.0 | 45.0 ± 5.0 | – | – | `6296462a` | "
+            "98.6 |") in table
+    # the paper has no per-task column for IQL or the shared-parts forms (which read qGDP's data)
+    assert ("| hopper-medium | idql_qgdp | 3 | 2 | 32.0 ± 2.0 | 29.0 ± 1.0 | – | – | `6296462a` | "
+            "– |") in table
+    assert ("| hopper-medium | iql | 1 | 1 | 45.0 | 44.0 | 300 | 1x H100 | `6296462a` | "
+            "– |") in table
     # qGDP-Q against each: held-out gap 45 - 44 = +1.0 inside the spread 5.0 + 0.0; against
     # idql_qgdp +16.0 outside 5.0 + 1.0
     v = report.verdicts_table(rows).splitlines()
@@ -425,3 +429,11 @@ def test_methods_table_pools_seeds_and_names_the_settings(tmp_path):
     np.testing.assert_allclose(d["mean"], [[55.0, 32.0, 45.0]])
     np.testing.assert_allclose(d["std"], [[5.0, 2.0, 0.0]])
     np.testing.assert_allclose(d["held_out"], [[45.0, 29.0, 44.0]])
+    # a baseline trained on data of another recipe (v1) is not compared with qGDP on v2
+    bc = dict(iql, algo="bc", dataset_recipe={"recipe": "v1", "seed": 0})
+    os.makedirs(tmp_path / "c")
+    json.dump(bc, open(tmp_path / "c" / "summary.json", "w"))
+    rows = report.method_rows(str(tmp_path))
+    for table_of in (report.methods_table, report.verdicts_table):
+        with pytest.raises(ValueError, match="hopper-medium trained on datasets of different"):
+            table_of(rows)

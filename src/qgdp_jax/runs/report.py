@@ -405,6 +405,8 @@ def method_rows(root: str) -> list[dict]:
                         "train_s": train_s, "device_kind": s.get("device_kind"),
                         "oracle": _seed_values(g["per_seed"], "full_grid", "oracle"),
                         "held_out": _seed_values(g["per_seed"], "full_grid", "held_out"),
+                        "dataset_recipe": s.get("dataset_recipe"),
+                        "dataset_sha256": s.get("dataset_sha256"),
                         "run_dir": os.path.dirname(path)})
     return out
 
@@ -418,17 +420,31 @@ PAPER_METHOD_COLUMNS = {"qgdp-q": "qGDP-Q", "qgdp-geq": "qGDP-GeQ", "dql": "DQL"
 def method_groups(rows: list[dict]) -> dict:
     """{(task, method, profile): pooled} over ``method_rows``: every run's seeds together.
     pooled: oracle / held_out (mean, std, seeds) or None, settings (sorted), train_s (per
-    run), devices."""
+    run), devices, data (the sha256 prefixes of the files its runs trained on).
+
+    The methods of one task must have trained on data of one recipe (ValueError otherwise):
+    a baseline is only compared with qGDP on the same data."""
     groups: dict = {}
+    recipes: dict = {}
     for r in rows:
         groups.setdefault((r["task"], r["method"], r["profile"]), []).append(r)
+        if r.get("dataset_recipe") is not None:
+            recipes.setdefault(r["task"], set()).add(
+                json.dumps(r["dataset_recipe"], sort_keys=True))
+    for task, rs in recipes.items():
+        if len(rs) > 1:
+            raise ValueError(f"the methods of {task} trained on datasets of different recipes "
+                             "(another recipe version, stream layout, artefact or seed); report "
+                             "them separately")
     out = {}
     for key, rs in sorted(groups.items()):
         out[key] = {"oracle": _stats([v for r in rs for v in r["oracle"]]),
                     "held_out": _stats([v for r in rs for v in r["held_out"]]),
                     "settings": sorted({r["settings"] for r in rs}),
                     "train_s": [r["train_s"] for r in rs if r["train_s"]],
-                    "devices": sorted({r["device_kind"] for r in rs if r["device_kind"]})}
+                    "devices": sorted({r["device_kind"] for r in rs if r["device_kind"]}),
+                    "data": sorted({r["dataset_sha256"][:8] for r in rs
+                                    if r.get("dataset_sha256")})}
     return out
 
 
@@ -445,15 +461,17 @@ def methods_table(rows: list[dict], paper: dict | None = None) -> str:
     every run of it, the seeds, the number of settings each score was picked from, and the
     paper's Table 1 number of that method (D4RL; ``PAPER_METHOD_COLUMNS``) where it has one."""
     out = ["| task | method | settings picked from | seeds | oracle | held-out | "
-           "training s per run (compile included) | device | paper (D4RL) |",
-           "|---|---|---:|---:|---|---|---:|---|---:|"]
+           "training s per run (compile included) | device | data (sha256) | paper (D4RL) |",
+           "|---|---|---:|---:|---|---|---:|---|---|---:|"]
     for (task, method, _), g in method_groups(rows).items():
         secs, n = g["train_s"], (g["oracle"] or (0, 0, 0))[2]
         ref = _paper_method(paper, task, method)
+        data = ", ".join(f"`{d}`" for d in g["data"]) or "–"
         out.append(f"| {task} | {method} | {','.join(map(str, g['settings']))} | {n} | "
                    f"{_fmt(g['oracle'])} | {_fmt(g['held_out'])} | "
                    f"{'–' if not secs else ', '.join(f'{x:.0f}' for x in secs)} | "
-                   f"{', '.join(g['devices']) or '–'} | {'–' if ref is None else f'{ref:.1f}'} |")
+                   f"{', '.join(g['devices']) or '–'} | {data} | "
+                   f"{'–' if ref is None else f'{ref:.1f}'} |")
     return "\n".join(out)
 
 
