@@ -552,9 +552,9 @@ def test_a_missing_generated_set_is_built_by_the_datasets_cli(tmp_path, monkeypa
     is_built: a v2 set counts once its record is written, a v1 one with its .sha256."""
     from qgdp_jax.data import generated as datasets
     monkeypatch.setenv("QGDP_DATA_DIR", str(tmp_path))
-    with pytest.raises(UserError, match=r"building ant-medium \(recipe v2\) failed with exit "
-                                        r"code 2"):
-        train_cli.build_dataset("ant-medium", 0, "v2")   # no ant artefact yet: the CLI refuses
+    with pytest.raises(UserError, match=r"building hopper-medium \(recipe v3\) failed with "
+                                        r"exit code 2"):
+        train_cli.build_dataset("hopper-medium", 0, "v3")   # the CLI refuses: no recipe v3
     folder = datasets.dataset_path("hopper-medium", 0, None, "v2")
     os.makedirs(folder)
     assert not datasets.is_built("hopper-medium", recipe="v2")
