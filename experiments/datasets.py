@@ -105,9 +105,12 @@ def _report_table(rows) -> str:
 
 def _normalized_now(row: dict, env: str) -> float | None:
     """The normalized score of an ``info`` row's complete-episode mean return under its
-    recipe's references as committed now (None where there are none yet)."""
+    recipe's references as committed now (None where there are none yet, or the row names
+    no recipe: which references apply is then unknown)."""
     from qgdp_jax.data import generated
-    ref = generated.eval_target(row["task"], row.get("recipe"))[1]
+    if not row.get("recipe"):
+        return None
+    ref = generated.eval_target(row["task"], row["recipe"])[1]
     try:
         return float(envs.normalized_score(
             env, row.get("complete_mean_return", row["mean_return"]), ref))

@@ -1124,7 +1124,7 @@ def test_reselect_from_the_full_snapshots_reproduces_the_scored_artefact(tmp_pat
 def test_report_normalizes_an_info_written_before_its_references(tmp_path, monkeypatch):
     """An `info` row without a normalized score (its env's mjx_v2 references came later) is
     normalized in the report with the references committed now, marked †; a row that has one
-    keeps it; with no references there is still none ('-')."""
+    keeps it; with no references, or no recipe named in the row, there is none ('-')."""
     from qgdp_jax.envs import registry
     lo, hi = dict((r, (a, b)) for r, a, b in registry.env_references("ant"))["mjx_v2"]
     row = dict(task="ant-medium", transitions=1000, episodes=2, terminals=1, mean_return=0.0,
@@ -1132,11 +1132,13 @@ def test_report_normalizes_an_info_written_before_its_references(tmp_path, monke
                complete_mean_return=(lo + hi) / 2, complete_std_return=0.0,
                normalized_score=None, recipe="v2", build_seconds=3.0)
     kept = dict(row, task="ant-expert", normalized_score=12.34)
+    unnamed = {k: v for k, v in row.items() if k != "recipe"}   # which references: unknown
     path = tmp_path / "info.json"
-    path.write_text(json.dumps([row, kept]))
+    path.write_text(json.dumps([row, kept, unnamed]))
     lines = cli.report(str(path)).splitlines()
     assert lines[2].split(" | ")[7] == "50.0†"
     assert lines[3].split(" | ")[7] == "12.3"
+    assert lines[4].split(" | ")[7] == "-"
     assert lines[-1].startswith("† normalized here with the references committed now")
     table = registry._reference_table()
     del table["mjx_v2"]["ant"]
