@@ -141,6 +141,8 @@ def _validate(a) -> None:
         check_task(a.task, "v2")
         if envs.parse_task(a.task)[1] != "medium-replay":
             raise UserError(f"replay-check: {a.task} is not a medium-replay task")
+        for step in a.totals_from or ():
+            at_least(step, 0, "--totals-from")
         return
     at_least(a.num_envs, 1, "--num-envs")
     at_least(a.transitions, 1, "--transitions")
@@ -222,6 +224,9 @@ def main(argv=None) -> int:
     rc.add_argument("task")
     rc.add_argument("--seed", type=int, default=0)
     rc.add_argument("--data-dir", default=None)
+    rc.add_argument("--totals-from", type=int, nargs="+", default=None, metavar="ENV_STEP",
+                    help="also the episodes pooled from each of these env steps on: prints "
+                         "{intervals, totals}")
     rs = sub.add_parser("record-sha256", help="commit the sha256 of v2 sets (an info "
                                               "--recipe v2 --json-out file) into the recipe")
     rs.add_argument("stats_json")
@@ -232,7 +237,11 @@ def main(argv=None) -> int:
         return 0
     _validate(a)
     if a.cmd == "replay-check":
-        print(json.dumps(datasets.replay_vs_curve(a.task, a.seed, a.data_dir), indent=1))
+        rows = datasets.replay_vs_curve(a.task, a.seed, a.data_dir)
+        if a.totals_from is not None:
+            rows = {"intervals": rows,
+                    "totals": [datasets.replay_totals(rows, s) for s in a.totals_from]}
+        print(json.dumps(rows, indent=1))
         return 0
     if a.cmd == "record-sha256":
         table = recipes.record_sha256(a.rows, a.recipe_file)

@@ -157,6 +157,8 @@ CASES = [
     ("datasets", ["replay-check", "hopper-medium"], "not a medium-replay task"),
     ("datasets", ["replay-check", "hopper-medium-replay", "--data-dir", "{root}/empty"],
      "not built"),
+    ("datasets", ["replay-check", "hopper-medium-replay", "--totals-from", "-1"],
+     "--totals-from"),
     ("datasets", ["record-sha256", "{root}/bad.json"], "not a JSON file"),
     ("datasets", ["record-sha256", "{root}/notlist.json", "--recipe-file", "{root}/afile"],
      "--recipe-file"),

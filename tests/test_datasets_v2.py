@@ -1145,3 +1145,22 @@ def test_report_normalizes_an_info_written_before_its_references(tmp_path, monke
     monkeypatch.setattr(registry, "_reference_table", lambda: table)
     lines = cli.report(str(path)).splitlines()
     assert lines[2].split(" | ")[7] == "-" and "†" not in lines[-1]
+
+
+def test_replay_totals_pool_intervals_by_their_episode_counts():
+    """replay_totals on constructed replay-check rows: means weighted by episode counts, from
+    the given env step on; an interval without training episodes (train_return None or NaN)
+    counts for none; no episodes at all gives None."""
+    rows = [dict(from_env_step=0, replay_episodes=2, replay_return=10.0, train_episodes=1,
+                 train_return=4.0),
+            dict(from_env_step=100, replay_episodes=1, replay_return=40.0, train_episodes=0,
+                 train_return=float("nan")),
+            dict(from_env_step=200, replay_episodes=3, replay_return=0.0, train_episodes=3,
+                 train_return=8.0)]
+    assert datasets.replay_totals(rows) == dict(
+        from_env_step=0, replay_episodes=6, replay_return=(20 + 40 + 0) / 6, train_episodes=4,
+        train_return=(4 + 24) / 4)
+    assert datasets.replay_totals(rows, 100) == dict(
+        from_env_step=100, replay_episodes=4, replay_return=10.0, train_episodes=3,
+        train_return=8.0)
+    assert datasets.replay_totals(rows, 300)["replay_return"] is None

@@ -911,3 +911,19 @@ def replay_vs_curve(task: str, seed: int = 0, root: str | None = None,
                         train_episodes=c.get("train_episodes"),
                         train_return=c.get("train_return")))
     return out
+
+
+def replay_totals(rows: list[dict], from_env_step: int = 0) -> dict:
+    """``replay_vs_curve`` rows from ``from_env_step`` on, pooled: the episodes of each side
+    and their mean return (each interval's mean weighted by its episode count; intervals
+    without episodes count for none)."""
+    out = {"from_env_step": int(from_env_step)}
+    for side in ("replay", "train"):
+        n = ret = 0.0
+        for r in rows:
+            k, m = r.get(f"{side}_episodes") or 0, r.get(f"{side}_return")
+            if r["from_env_step"] >= from_env_step and k and m is not None and np.isfinite(m):
+                n, ret = n + k, ret + k * m
+        out[f"{side}_episodes"] = int(n)
+        out[f"{side}_return"] = ret / n if n else None
+    return out
