@@ -87,7 +87,7 @@ def _report_table(rows) -> str:
             d = D4RL_COUNTS[kind]
             d = d[env] if isinstance(d, dict) else d
         ns = "-" if r.get("normalized_score") is None else f"{r['normalized_score']:.1f}"
-        late = None if ns != "-" or env == "antmaze" else _normalized_now(r, env)
+        late = None if ns != "-" or env == "antmaze" else _normalized_now(r)
         if late is not None:   # measured before its env's references were committed
             ns, marked = f"{late:.1f}†", True
         bs = r.get("build_seconds")
@@ -103,19 +103,15 @@ def _report_table(rows) -> str:
     return "\n".join(out)
 
 
-def _normalized_now(row: dict, env: str) -> float | None:
+def _normalized_now(row: dict) -> float | None:
     """The normalized score of an ``info`` row's complete-episode mean return under its
     recipe's references as committed now (None where there are none yet, or the row names
     no recipe: which references apply is then unknown)."""
     from qgdp_jax.data import generated
     if not row.get("recipe"):
         return None
-    ref = generated.eval_target(row["task"], row["recipe"])[1]
-    try:
-        return float(envs.normalized_score(
-            env, row.get("complete_mean_return", row["mean_return"]), ref))
-    except envs.EnvError:
-        return None
+    return generated.normalized_return(
+        row["task"], row.get("complete_mean_return", row["mean_return"]), row["recipe"])
 
 
 def check_task(task: str, recipe: str | None) -> None:

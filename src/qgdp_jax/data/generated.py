@@ -576,13 +576,19 @@ def stats(task: str, raw: dict, episode_length: int = envs.EPISODE_LENGTH,
                mean_length=float(lengths.mean()),
                complete_episodes=int(complete.sum()), complete_mean_return=float(cret.mean()),
                complete_std_return=float(cret.std()))
-    ref = eval_target(task, recipe)[1]
-    try:
-        out["normalized_score"] = float(envs.normalized_score(env_name, cret.mean(), ref))
-    except envs.EnvError:
-        out["normalized_score"] = None
+    out["normalized_score"] = normalized_return(task, float(cret.mean()), recipe)
     out["recipe"] = recipes.check_recipe(recipe)
     return out
+
+
+def normalized_return(task: str, mean_return: float, recipe: str | None = None) -> float | None:
+    """A locomotion task's mean return, normalized with the references its recipe's data is
+    scored with (``eval_target``) as committed now; None where there are none yet."""
+    env_name, _ = envs.parse_task(task)
+    try:
+        return float(envs.normalized_score(env_name, mean_return, eval_target(task, recipe)[1]))
+    except envs.EnvError:
+        return None
 
 
 def provenance(task: str, seed: int = 0, root: str | None = None,
@@ -817,7 +823,11 @@ def recipe_check_now(task: str, seed: int = 0, root: str | None = None) -> str:
     'mismatch' or 'unrecorded' (no digest for its platform and layout, or not the recipe's
     build: another size or behaviour artefact). The sidecar's ``recipe_check`` is the check
     made at build time, before any digest recorded since."""
-    side = _sidecar_v2(task, seed, root)
+    return _recipe_check(_sidecar_v2(task, seed, root), task, seed)
+
+
+def _recipe_check(side: dict, task: str, seed: int) -> str:
+    """``recipe_check_now`` of the set whose sidecar is ``side``."""
     rec, table = side["recipe"], recipes.load_recipe("v2")
     env_name, kind = envs.parse_task(task)
     beh = None if kind == "random" else {"sha256": rec["artefact_sha256"]}
@@ -836,7 +846,7 @@ def _provenance_v2(task, seed, root) -> dict:
             "platform": side.get("platform"), "layout": side.get("layout"),
             # the set against the recipe as committed now (what a run trained on it records),
             # and the build's own check
-            "recipe_check": recipe_check_now(task, seed, root),
+            "recipe_check": _recipe_check(side, task, seed),
             "recipe_check_at_build": side.get("recipe_check"), "host_cpu": side.get("host_cpu"),
             "resumed_from_env_steps": side.get("resumed_from_env_steps")}
 

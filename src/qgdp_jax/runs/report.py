@@ -128,6 +128,16 @@ def _same_score(a: float | None, b: float | None) -> bool:
     return (a is None and b is None) or (a is not None and b is not None and abs(a - b) < 1e-6)
 
 
+def check_one_recipe(rs: list[dict], who: str) -> None:
+    """The runs ``rs`` that record their data's recipe all record the same (ValueError
+    naming ``who`` otherwise)."""
+    recipes = {json.dumps(r["dataset_recipe"], sort_keys=True) for r in rs
+               if r.get("dataset_recipe") is not None}
+    if len(recipes) > 1:
+        raise ValueError(f"{who} trained on datasets of different recipes (another recipe version, "
+                         "stream layout, artefact or seed); report them separately")
+
+
 def dataset_files(rs: list[dict], where: str) -> dict:
     """{file: behaviour score} over the distinct dataset files the runs ``rs`` trained on.
 
@@ -135,11 +145,7 @@ def dataset_files(rs: list[dict], where: str) -> dict:
     layout; ValueError otherwise); a file is named by its sha256. A summary that predates
     recorded recipes is matched by its behaviour score to a file of the others (ValueError if
     none matches) or, if no run records a file, counts as ``"score:<score>"``."""
-    recipes = {json.dumps(r["dataset_recipe"], sort_keys=True) for r in rs
-               if r.get("dataset_recipe") is not None}
-    if len(recipes) > 1:
-        raise ValueError(f"runs of {where} used datasets of different recipes (another "
-                         "stream layout, artefact or seed); report them separately")
+    check_one_recipe(rs, f"runs of {where}")
     files = {r.get("dataset_sha256"): r["behaviour_score"] for r in rs
              if r.get("dataset_recipe") is not None}
     for r in rs:
@@ -425,17 +431,10 @@ def method_groups(rows: list[dict]) -> dict:
     The methods of one task must have trained on data of one recipe (ValueError otherwise):
     a baseline is only compared with qGDP on the same data."""
     groups: dict = {}
-    recipes: dict = {}
     for r in rows:
         groups.setdefault((r["task"], r["method"], r["profile"]), []).append(r)
-        if r.get("dataset_recipe") is not None:
-            recipes.setdefault(r["task"], set()).add(
-                json.dumps(r["dataset_recipe"], sort_keys=True))
-    for task, rs in recipes.items():
-        if len(rs) > 1:
-            raise ValueError(f"the methods of {task} trained on datasets of different recipes "
-                             "(another recipe version, stream layout, artefact or seed); report "
-                             "them separately")
+    for task in sorted({r["task"] for r in rows}):
+        check_one_recipe([r for r in rows if r["task"] == task], f"the methods of {task}")
     out = {}
     for key, rs in sorted(groups.items()):
         out[key] = {"oracle": _stats([v for r in rs for v in r["oracle"]]),
