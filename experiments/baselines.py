@@ -27,24 +27,41 @@ def knob_grid(cfg_or_policy, profile_name: str) -> tuple:
     return grid[:2] if profile_name == "tiny" else grid
 
 
-def evaluate(policy, params, task, *, knob, grid, profile, seed, out_dir, backend, reference,
-             info=None):
+def evaluate(name, policy, params, task, *, knob, grid, profile, seed, out_dir, backend,
+             reference, info=None):
     """Score one policy's per-seed ``params`` on its knob grid with qGDP's grid evaluation
     (the knob in the q slot, lambda fixed at 0): the same selection and report episodes as
     qGDP's evaluation with this seed, in env family ``backend`` with ``reference`` scores (the
     data's: train's LoadedData). Returns (grid.json dict, seconds)."""
+    t0 = time.perf_counter()
+    member = knob_member(name, policy, params, knob, grid, out_dir, info)
+    g, = evaluate_jointly([member], task, profile=profile, seed=seed, backend=backend,
+                          reference=reference)
+    return g, time.perf_counter() - t0
+
+
+def knob_member(name, policy, params, knob, grid, out_dir, info=None):
+    """A method scored on its knob grid (q slot, lambda 0) as a joint evaluation's member."""
+    from qgdp_jax.evaluation.grid import GridMember
+    return GridMember(name, policy, params, grid, (0.0,), out_dir,
+                      dict(info or {}, knob=knob, num_settings=len(grid),
+                           knob_values=list(grid)), plots=False)
+
+
+def evaluate_jointly(members, task, *, profile, seed, backend, reference) -> list[dict]:
+    """The ``GridMember``s' grids in one rollout (``grid.evaluate_grids``: a qGDP run and its
+    shared-parts baselines), each with the profile's episodes and steps, then re-scored on the
+    profile's final episodes where the task has them (AntMaze). Returns the grid.json dicts."""
+    from qgdp_jax.envs import get_task
     from qgdp_jax.evaluation import grid as grid_eval
     from qgdp_jax.runs import training
-    from qgdp_jax.envs import get_task
-    t0 = time.perf_counter()
     spec, steps = get_task(task, backend), training.eval_steps(profile, task)
-    g = grid_eval.evaluate_grid(
-        policy, params, spec, grid, (0.0,), episodes=profile.eval_episodes, steps=steps,
-        seed=seed, out_dir=out_dir, plots=False, reference=reference,
-        info=dict(info or {}, knob=knob, num_settings=len(grid), knob_values=list(grid)))
-    g = grid_eval.with_final(g, policy, params, spec, training.final_episodes(profile, spec),
-                             steps=steps, seed=seed, reference=reference, out_dir=out_dir)
-    return g, time.perf_counter() - t0
+    grids = grid_eval.evaluate_grids(members, spec, episodes=profile.eval_episodes,
+                                     steps=steps, seed=seed, reference=reference)
+    return [grid_eval.with_final(g, m.agent, m.seed_params, spec,
+                                 training.final_episodes(profile, spec), steps=steps,
+                                 seed=seed, reference=reference, out_dir=m.out_dir)
+            for m, g in zip(members, grids)]
 
 
 def score_line(name: str, g: dict) -> str:
@@ -119,7 +136,8 @@ def run(args, cfg, run_dir: str, profile, data, ds, data_s: float, t0: float) ->
     if not args.no_eval:
         agent = agents.make_baseline(cfg, ds.obs_dim, ds.action_dim)
         grid = knob_grid(cfg, profile.name)
-        g, secs = evaluate(agent, seed_params(agent.policy_params(result.state), args.seeds),
+        g, secs = evaluate(args.algo, agent,
+                           seed_params(agent.policy_params(result.state), args.seeds),
                            args.task, knob=cfg.knob, grid=grid, profile=profile, seed=args.seed,
                            out_dir=os.path.join(run_dir, "grid"), backend=data.backend,
                            reference=data.reference,
@@ -152,18 +170,17 @@ def _write_report(run_dir: str, s: dict) -> None:
     write_text(os.path.join(run_dir, "report.md"), "\n".join(lines) + "\n")
 
 
-def run_shared(names, args, run_dir: str, state, qcfg, ds, data, profile) -> dict:
+def shared_members(names, args, run_dir: str, state, qcfg, ds, data, profile):
     """The shared-parts baselines of one finished qGDP run (``state``: its seed-stacked
-    AgentState), scored with the run's evaluation seed: diffusion_bc and idql_qgdp without
-    training; iql_awr trained (checkpointed, resumable) on the frozen critic first. Writes
-    RUN/shared/NAME/{result.json, grid/grid.json, ...}; returns {name: light summary}."""
-    from experiments import train as train_cli
+    AgentState) as members of the run's joint evaluation, in RUN/shared/NAME/grid:
+    diffusion_bc and idql_qgdp without training; iql_awr trained (checkpointed, resumable) on
+    the frozen critic first. Returns (members, {name: its training facts})."""
     from qgdp_jax import agents
     from qgdp_jax.runs import training
     from qgdp_jax.agents import shared
     from qgdp_jax.evaluation import seed_params
 
-    out = {}
+    members, entries = [], {}
     n_seeds = args.seeds
     for name in names:
         where = os.path.join(run_dir, "shared", name)
@@ -188,14 +205,23 @@ def run_shared(names, args, run_dir: str, state, qcfg, ds, data, profile) -> dic
             policy = shared.make_policy(name, qcfg, ds.obs_dim, ds.action_dim)
             params = seed_params(shared.policy_params(name, state), n_seeds)
             knob, grid = policy.knob, knob_grid(policy, profile.name)
-        g, secs = evaluate(policy, params, args.task, knob=knob, grid=grid, profile=profile,
-                           seed=args.seed, out_dir=os.path.join(where, "grid"),
-                           backend=data.backend, reference=data.reference,
-                           info={"algo": name, "num_seeds": n_seeds})
-        entry.update(eval_seconds=secs, num_settings=len(grid),
+        members.append(knob_member(name, policy, params, knob, grid, os.path.join(where, "grid"),
+                                   {"algo": name, "num_seeds": n_seeds}))
+        entries[name] = entry
+    return members, entries
+
+
+def write_shared(entries: dict, grids: dict, eval_seconds: float, run_dir: str) -> dict:
+    """Each shared-parts baseline's RUN/shared/NAME/result.json (its training facts, its
+    grid.json without episodes, ``eval_seconds``: the joint evaluation's); returns them."""
+    from experiments import train as train_cli
+    out = {}
+    for name, entry in entries.items():
+        g = grids[name]
+        entry = dict(entry, eval_seconds=eval_seconds, num_settings=g["num_settings"],
                      grid=train_cli.grid_without_episodes(g))
         # result.json, not summary.json: the suite and report.collect take those for runs
-        write_json(os.path.join(where, "result.json"), entry, default=float)
+        write_json(os.path.join(run_dir, "shared", name, "result.json"), entry, default=float)
         out[name] = entry
         print("\n".join(SCORE_HEAD + [score_line(name, g)]), flush=True)
     return out

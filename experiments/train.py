@@ -345,21 +345,27 @@ def run(args) -> dict:
             print(f"{ph} phase done: {losses}", flush=True)
 
     if not args.no_eval:
-        from qgdp_jax.evaluation import evaluate_checkpoint
-        grid_dir = os.path.join(run_dir, "grid")
+        # qGDP's grid and its shared-parts baselines' knob grids in one rollout (iql_awr
+        # trains on the frozen critic first): one compile and one physics pass for them all
+        from qgdp_jax.evaluation.grid import checkpoint_member
+        task_spec = envs.get_task(spec, data.backend)
+        member, _, _ = checkpoint_member(ckpt_dir, task=task_spec, q_axis=profile.eval_q,
+                                         l_axis=profile.eval_guidance,
+                                         reference=data.reference,
+                                         out_dir=os.path.join(run_dir, "grid"))
+        others, entries = (baselines.shared_members(shared, args, run_dir, result.state, cfg,
+                                                    ds, data, profile)
+                           if shared else ([], {}))
         t_eval = time.perf_counter()
-        evaluate_checkpoint(ckpt_dir, task=envs.get_task(spec, data.backend),
-                            q_axis=profile.eval_q, l_axis=profile.eval_guidance,
-                            episodes=profile.eval_episodes,
-                            steps=training.eval_steps(profile, spec),
-                            final_episodes=training.final_episodes(profile, spec),
-                            seed=args.seed, reference=data.reference, out_dir=grid_dir)
+        grids = baselines.evaluate_jointly([member, *others], task_spec, profile=profile,
+                                           seed=args.seed, backend=data.backend,
+                                           reference=data.reference)
         summary["eval_seconds"] = time.perf_counter() - t_eval
-        with open(os.path.join(grid_dir, "grid.json")) as f:
-            summary["grid"] = grid_without_episodes(json.load(f))
+        summary["grid"] = grid_without_episodes(grids[0])
         if shared:
-            summary["shared"] = baselines.run_shared(shared, args, run_dir, result.state, cfg,
-                                                     ds, data, profile)
+            summary["shared"] = baselines.write_shared(
+                entries, {m.name: g for m, g in zip(others, grids[1:])},
+                summary["eval_seconds"], run_dir)
     summary["total_seconds"] = time.perf_counter() - t0
     # atomic: the suite takes a run with a summary.json as finished
     write_json(os.path.join(run_dir, "summary.json"), summary, default=float)

@@ -583,15 +583,29 @@ def test_short_floats_read_back_to_the_same_float32_in_fewer_characters():
 @pytest.mark.long
 def test_baselines_through_the_suite_with_grid_eval_and_the_methods_table(hopper_fixture,
                                                                            tmp_path):
-    """D4RL-format data -> experiments.suite --algos qgdp,iql,idql_pub -> each baseline trained,
-    checkpointed and scored in the Gymnasium-v5 MJX port -> suite report's methods table with
-    the paper's IDQL number beside the published form's row."""
+    """D4RL-format data -> experiments.suite --algos qgdp,iql,idql_pub --shared ... -> each
+    baseline trained, checkpointed and scored in the Gymnasium-v5 MJX port, the shared-parts
+    ones in the qGDP run's rollout -> suite report's methods table with the paper's IDQL
+    number beside the published form's row."""
     from experiments import suite
     root = str(tmp_path / "suite")
     argv = ["run", "--tasks", "hopper-medium", "--variants", "q", "--algos",
-            "qgdp,iql,idql_pub", "--seeds", "2", "--profile", "tiny", "--root", root, "--",
-            "--dataset", hopper_fixture, "--no-progress"]
+            "qgdp,iql,idql_pub", "--shared", "idql_qgdp,iql_awr", "--seeds", "2",
+            "--profile", "tiny", "--root", root, "--", "--dataset", hopper_fixture,
+            "--no-progress"]
     assert suite.main(argv) == 0
+    q_dir = os.path.join(root, "hopper-medium", "q", "tiny-seeds2")
+    q_summary = json.load(open(os.path.join(q_dir, "summary.json")))
+    joint = q_summary["grid"]["joint_rollout"]
+    assert joint["members"] == ["qgdp-q", "idql_qgdp", "iql_awr"]
+    # per seed: qGDP's 4 pairs, idql_qgdp's 2 settings (N = 16, 64), iql_awr's 1, x (2 + 2)
+    # episodes
+    assert joint["batch_envs"] == 2 * (4 + 2 + 1) * 4
+    for name in ("idql_qgdp", "iql_awr"):
+        entry = q_summary["shared"][name]
+        assert entry["grid"]["joint_rollout"] == dict(joint, seeds=[0, 1])
+        assert entry["grid"]["backend"] == "gym" and len(entry["grid"]["per_seed"]) == 2
+        assert json.load(open(os.path.join(q_dir, "shared", name, "result.json"))) == entry
     # IQL has no knob; the tiny profile's IDQL draws 16 candidates, so of N in (16, 64, 256)
     # only 16 is scored
     for algo, settings in (("iql", 1), ("idql_pub", 1)):

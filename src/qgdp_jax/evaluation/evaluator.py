@@ -187,6 +187,27 @@ def random_action(action_dim: int, max_action: float = 1.0) -> Callable:
     return act
 
 
+def _flat_envs(qs, lams, keys, mesh):
+    """The (pair, episode) envs of one grid as flat (q, lambda, key) arrays, padded to a
+    multiple of the mesh's devices and split over it; and (pairs, episodes). Checks them."""
+    keys = _typed_keys(keys)
+    qs = jnp.asarray(qs, jnp.float32).reshape(-1)
+    lams = jnp.asarray(lams, jnp.float32).reshape(-1)
+    if keys.ndim != 2:
+        raise EvaluationError(f"keys must have shape (pairs, episodes), got {keys.shape}")
+    n_pairs, n_eps = keys.shape
+    if qs.shape[0] != n_pairs or lams.shape[0] != n_pairs:
+        raise EvaluationError(f"qs {qs.shape}, lams {lams.shape} and keys {keys.shape} "
+                              "disagree on the number of pairs")
+    if not (bool(jnp.all(jnp.isfinite(qs))) and bool(jnp.all(jnp.isfinite(lams)))):
+        raise EvaluationError("q and guidance values must be finite")
+    if bool(jnp.any(lams < 0)):
+        raise EvaluationError("guidance (lambda) values must be >= 0")
+    flat = (jnp.repeat(qs, n_eps), jnp.repeat(lams, n_eps), keys.reshape(n_pairs * n_eps))
+    flat = dev.pad_leading(flat, dev.padded_size(n_pairs * n_eps, int(mesh.devices.size)))
+    return (*dev.shard_leading(flat, mesh), (n_pairs, n_eps))
+
+
 class GridEvaluator:
     """``evaluator(params, qs (P,), lams (P,), keys (P, E)) -> Rollout((P, E) numpy arrays)``;
     with ``stacked_params``, params carry a leading seed axis S and the result is (S, P, E).
@@ -216,28 +237,9 @@ class GridEvaluator:
             out_specs=Rollout(out_spec, out_spec), check_vma=False))
 
     def prepare(self, params, qs, lams, keys):
-        keys = _typed_keys(keys)
-        qs = jnp.asarray(qs, jnp.float32).reshape(-1)
-        lams = jnp.asarray(lams, jnp.float32).reshape(-1)
-        if keys.ndim != 2:
-            raise EvaluationError(f"keys must have shape (pairs, episodes), got {keys.shape}")
-        n_pairs, n_eps = keys.shape
-        if qs.shape[0] != n_pairs or lams.shape[0] != n_pairs:
-            raise EvaluationError(f"qs {qs.shape}, lams {lams.shape} and keys {keys.shape} "
-                                  "disagree on the number of pairs")
-        if not (bool(jnp.all(jnp.isfinite(qs))) and bool(jnp.all(jnp.isfinite(lams)))):
-            raise EvaluationError("q and guidance values must be finite")
-        if bool(jnp.any(lams < 0)):
-            raise EvaluationError("guidance (lambda) values must be >= 0")
-        b = n_pairs * n_eps
-        q_flat = jnp.repeat(qs, n_eps)
-        l_flat = jnp.repeat(lams, n_eps)
-        k_flat = keys.reshape(b)
-        size = dev.padded_size(b, self.num_devices)
-        q_flat, l_flat, k_flat = dev.pad_leading((q_flat, l_flat, k_flat), size)
-        q_flat, l_flat, k_flat = dev.shard_leading((q_flat, l_flat, k_flat), self.mesh)
+        q_flat, l_flat, k_flat, shape = _flat_envs(qs, lams, keys, self.mesh)
         params = dev.replicate(params, self.mesh) if params is not None else params
-        return _Args(params, q_flat, l_flat, k_flat, (n_pairs, n_eps))
+        return _Args(params, q_flat, l_flat, k_flat, shape)
 
     def compile(self, args: "_Args"):
         return self.rollout.lower(*args[:4]).compile()
@@ -278,16 +280,134 @@ def make_grid_evaluator(agent, env, num_steps: int = 1000, mesh=None,
     and ``make_eval_env`` are cached, so equal inputs give the same objects); an entry holds
     its agent and env, so their ids cannot be reused while it is cached.
     """
-    key = (id(agent), id(env), num_steps, mesh, bool(stacked_params))
+    return _cached((id(agent), id(env), num_steps, mesh, bool(stacked_params)), (agent, env),
+                   lambda: GridEvaluator(env, num_steps, policy_action(agent), mesh,
+                                         stacked_params))
+
+
+def make_joint_evaluator(agents: Sequence, env, num_steps: int = 1000,
+                         mesh=None) -> "JointEvaluator":
+    """``JointEvaluator`` of the agents' policies (each ``agent.sample``, as
+    ``policy_action``) side by side in ``env``; cached as ``make_grid_evaluator`` is."""
+    agents = tuple(agents)
+    return _cached(("joint", tuple(map(id, agents)), id(env), num_steps, mesh), (agents, env),
+                   lambda: JointEvaluator(env, num_steps, [policy_action(a) for a in agents],
+                                          mesh))
+
+
+def _cached(key, holds, build):
+    """The evaluator cached under ``key``, else ``build()`` cached; the entry holds ``holds``
+    (the objects whose ids are in the key) so those ids cannot be reused while it is cached."""
     hit = _EVALUATORS.get(key)
     if hit is not None:
         _EVALUATORS.move_to_end(key)
-        return hit[2]
-    evaluator = GridEvaluator(env, num_steps, policy_action(agent), mesh, stacked_params)
-    _EVALUATORS[key] = (agent, env, evaluator)
+        return hit[1]
+    evaluator = build()
+    _EVALUATORS[key] = (holds, evaluator)
     while len(_EVALUATORS) > _MAX_EVALUATORS:
         _EVALUATORS.popitem(last=False)
     return evaluator
+
+
+def make_joint_rollout(env, num_steps: int, acts: Sequence[Callable]) -> Callable:
+    """Pure ``rollout(params, qs, lams, keys) -> tuple of Rollout((S_m, B_m), (S_m, B_m))``: the
+    policies ``acts[m]`` side by side in ONE batch of envs. Segment m runs each of the S_m
+    seeds of ``params[m]`` (a tree with a leading seed axis) on every env of ``qs[m], lams[m],
+    keys[m]`` (each (B_m,)). All segments' envs step together, one batched physics call per
+    step (the step is latency-bound: a bigger batch costs little more), and each segment's
+    actions come from its own policy. An env's result depends on its key, q, lambda and params
+    alone, as in ``make_rollout``, so it is what a rollout of that policy alone gives."""
+    if not (isinstance(num_steps, int) and num_steps >= 1):
+        raise EvaluationError(f"num_steps must be an integer >= 1, got {num_steps!r}")
+    acts = tuple(acts)
+    # seeds x envs of one segment: each seed's policy on every env, as GridEvaluator stacks them
+    seg_acts = [jax.vmap(jax.vmap(a, in_axes=(None, 0, 0, 0, 0)), in_axes=(0, 0, 0, 0, 0))
+                for a in acts]
+
+    def rollout(params, qs, lams, keys):
+        seeds = [jax.tree.leaves(p)[0].shape[0] for p in params]
+        shapes = [(s, k.shape[0]) for s, k in zip(seeds, keys)]
+
+        def flat(xs):  # per segment (B_m,) -> seed-major (S_m * B_m,), all segments joined
+            return jnp.concatenate([jnp.broadcast_to(x[None], sh).reshape(-1)
+                                    for x, sh in zip(xs, shapes)])
+
+        def split(x):  # (sum S_m * B_m, ...) -> per segment (S_m, B_m, ...)
+            ends = np.cumsum([a * b for a, b in shapes])
+            return [x[e - a * b:e].reshape((a, b) + x.shape[1:])
+                    for e, (a, b) in zip(ends, shapes)]
+
+        q, lam = flat(qs), flat(lams)
+        k_reset, k_act = jax.vmap(env_keys)(flat(keys))
+        state = jax.vmap(env.reset)(k_reset)
+
+        def body(carry, t):
+            state, ret, length, alive = carry
+            step_keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(k_act, t)
+            parts = zip(params, split(state.obs), split(q), split(lam), split(step_keys))
+            action = jnp.concatenate([_merge_seeds(a(p, o, qq, ll, kk))
+                                      for a, (p, o, qq, ll, kk) in zip(seg_acts, parts)])
+            state = jax.vmap(env.step)(state, action)
+            ret = ret + jnp.where(alive, state.reward, 0.0)
+            length = length + alive.astype(jnp.int32)
+            alive = alive & (state.done == 0)
+            return (state, ret, length, alive), None
+
+        n = q.shape[0]
+        init = (state, jnp.zeros((n,), jnp.float32), jnp.zeros((n,), jnp.int32),
+                jnp.ones((n,), bool))
+        (_, ret, length, _), _ = jax.lax.scan(body, init, jnp.arange(num_steps))
+        return tuple(Rollout(r, l) for r, l in zip(split(ret), split(length)))
+
+    return rollout
+
+
+def _merge_seeds(x):  # (S, B, ...) -> (S * B, ...)
+    return x.reshape((-1,) + x.shape[2:])
+
+
+class JointEvaluator:
+    """Several policies' grids in one compiled rollout (``make_joint_rollout``):
+    ``evaluator(params, qs, lams, keys)`` with per-policy sequences (params[m] seed-stacked,
+    qs[m] (P_m,), lams[m] (P_m,), keys[m] (P_m, E_m)) -> per-policy Rollout((S_m, P_m, E_m)).
+    ``prepare``, ``compile`` and ``finish`` as ``GridEvaluator``'s; every policy's envs are
+    padded and split over the mesh on their own, so each device rolls a share of each."""
+
+    def __init__(self, env, num_steps: int, acts: Sequence[Callable], mesh=None):
+        self.env = env
+        self.num_steps = int(num_steps)
+        self.mesh = dev.batch_mesh() if mesh is None else mesh
+        self.num_devices = int(self.mesh.devices.size)
+        self.num_policies = len(acts)
+        spec, out = (P(dev.AXIS),) * len(acts), P(None, dev.AXIS)
+        self.rollout = jax.jit(jax.shard_map(
+            make_joint_rollout(env, num_steps, acts), mesh=self.mesh,
+            in_specs=(P(), spec, spec, spec), out_specs=(Rollout(out, out),) * len(acts),
+            check_vma=False))
+
+    def prepare(self, params, qs, lams, keys):
+        if not (len(params) == len(qs) == len(lams) == len(keys) == self.num_policies):
+            raise EvaluationError(f"need params, qs, lams and keys for each of the "
+                                  f"{self.num_policies} policies")
+        segs = [_flat_envs(q, l, k, self.mesh) for q, l, k in zip(qs, lams, keys)]
+        return _Args(dev.replicate(tuple(params), self.mesh), *(tuple(s[i] for s in segs)
+                                                               for i in range(3)),
+                     tuple(s[3] for s in segs))
+
+    def compile(self, args: "_Args"):
+        return self.rollout.lower(*args[:4]).compile()
+
+    def finish(self, out, args: "_Args") -> list[Rollout]:
+        res = []
+        for o, (n_pairs, n_eps) in zip(out, args.shape):
+            b = n_pairs * n_eps
+            res.append(Rollout(np.asarray(o.returns)[..., :b].reshape(-1, n_pairs, n_eps),
+                               np.asarray(o.lengths)[..., :b].reshape(-1, n_pairs, n_eps)))
+        return res
+
+    def __call__(self, params, qs, lams, keys) -> list[Rollout]:
+        args = self.prepare(params, qs, lams, keys)
+        return self.finish(self.rollout(*args[:4]), args)
 
 
 def make_env_rollout(env, action_dim: int, num_steps: int = 1000, mesh=None,

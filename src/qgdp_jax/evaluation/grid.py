@@ -18,6 +18,7 @@ import json
 import os
 import shutil
 import time
+from typing import Any, NamedTuple
 
 from qgdp_jax.envs.registry import EnvError, TaskSpec, get_task
 from qgdp_jax.evaluation import evaluator as ev
@@ -109,10 +110,28 @@ def evaluate_checkpoint(checkpoint: str, step: int | None = None,
     """``evaluate_grid`` of the checkpoint in ``checkpoint`` (newest ``step`` by default) on
     ``task`` (default: the checkpoint's extra.task) and ``backend`` (``"auto"``: its
     extra.backend, else brax) with ``reference`` (``"auto"``: its extra.reference, else the
-    spec's default). Dims and references are checked before the state is restored.
-    A baseline's checkpoint (meta ``algo``) is scored on its knob grid (q slot) unless axes
-    are given. ``final_episodes`` > 0: the oracle and held-out pairs are scored again on that
-    many fresh episodes per seed (``rescore_selected``), kept as ``"final"`` in grid.json."""
+    spec's default): ``checkpoint_member``'s policy. ``final_episodes`` > 0: the oracle and
+    held-out pairs are scored again on that many fresh episodes per seed
+    (``rescore_selected``), kept as ``"final"`` in grid.json."""
+    m, spec, reference = checkpoint_member(checkpoint, step, task, q_axis, l_axis,
+                                           reference=reference, backend=backend,
+                                           out_dir=out_dir)
+    g = evaluate_grid(m.agent, m.seed_params, spec, m.q_axis, m.l_axis, episodes=episodes,
+                      report_episodes=report_episodes, steps=steps, seed=seed,
+                      seeds_per_rollout=seeds_per_rollout, reference=reference,
+                      out_dir=m.out_dir, plots=plots, info=m.info)
+    return with_final(g, m.agent, m.seed_params, spec, final_episodes, steps=steps, seed=seed,
+                      reference=reference, out_dir=m.out_dir)
+
+
+def checkpoint_member(checkpoint: str, step: int | None = None,
+                      task: str | TaskSpec | None = None, q_axis=None, l_axis=None, *,
+                      reference="auto", backend="auto", out_dir=None, name=None):
+    """(``GridMember``, task spec, references) of the policy in a checkpoint, as
+    ``evaluate_checkpoint`` scores it: dims and references are checked before the state is
+    restored; a baseline's checkpoint (meta ``algo``) is scored on its knob grid (q slot,
+    lambda 0) unless axes are given. ``name``: default the checkpoint's algo, or ``qgdp-V``
+    for variant V."""
     from qgdp_jax.agent import make_agent
     from qgdp_jax.runs import checkpoint as ckpt
 
@@ -144,16 +163,12 @@ def evaluate_checkpoint(checkpoint: str, step: int | None = None,
     else:
         agent = make_agent(config, meta["obs_dim"], meta["action_dim"])
         seeds = ev.seed_params(state.actor.params, meta.get("num_seeds"))
-    out_dir = out_dir or os.path.join("runs", "grid_eval", spec.name)
-    g = evaluate_grid(agent, seeds, spec, q_axis, l_axis, episodes=episodes,
-                      report_episodes=report_episodes, steps=steps, seed=seed,
-                      seeds_per_rollout=seeds_per_rollout, reference=reference,
-                      out_dir=out_dir, plots=plots,
-                      info={"checkpoint": os.path.abspath(checkpoint),
-                            "checkpoint_step": meta.get("step"),
-                            "num_seeds": meta.get("num_seeds"), **info})
-    return with_final(g, agent, seeds, spec, final_episodes, steps=steps, seed=seed,
-                      reference=reference, out_dir=out_dir)
+    info = {"checkpoint": os.path.abspath(checkpoint), "checkpoint_step": meta.get("step"),
+            "num_seeds": meta.get("num_seeds"), **info}
+    name = name or meta.get("algo") or f"qgdp-{config.variant}"
+    return (GridMember(name, agent, seeds, q_axis, l_axis,
+                       out_dir or os.path.join("runs", "grid_eval", spec.name), info),
+            spec, reference)
 
 
 def with_final(grid: dict, agent, seed_params, spec: TaskSpec, final_episodes: int, *, steps,
@@ -244,7 +259,8 @@ def _load_partial(path: str):
 def _load_from_grid_json(path: str, fingerprints: list, with_report: bool):
     """Per seed, the arrays of an earlier OUT/grid.json with that seed's rollout fingerprint
     (a call cut after writing it, while plotting or writing train's summary), or None; and
-    that file's (compile_s, rollout_s). A missing or unreadable file gives Nones."""
+    that file's (compile_s, rollout_s) and joint_rollout record. A missing or unreadable file
+    gives Nones."""
     import numpy as np
 
     out = [None] * len(fingerprints)
@@ -260,37 +276,173 @@ def _load_from_grid_json(path: str, fingerprints: list, with_report: bool):
                 out[i] = {"returns": np.asarray(parts[0], np.float32),
                           "lengths": np.asarray(parts[1], np.int32),
                           "run_s": float(g["per_seed"][j]["run_s"])}
-        return out, (float(g.get("compile_s", 0.0)), list(g.get("rollout_s", [])))
+        return (out, (float(g.get("compile_s", 0.0)), list(g.get("rollout_s", []))),
+                g.get("joint_rollout"))
     except (OSError, ValueError, AttributeError, KeyError, IndexError, TypeError):
-        return [None] * len(fingerprints), (0.0, [])  # roll out again
+        return [None] * len(fingerprints), (0.0, []), None  # roll out again
+
+
+def _episode_counts(episodes, report_episodes, steps) -> tuple[int, int]:
+    """(selection, report) episodes per pair, checked; report defaults to selection's."""
+    n_sel = int(episodes)
+    n_rep = n_sel if report_episodes is None else int(report_episodes)
+    if n_sel < 1 or n_rep < 0 or steps < 1:
+        raise ev.EvaluationError(f"need episodes >= 1, report_episodes >= 0, steps >= 1; got "
+                                 f"{n_sel}, {n_rep}, {steps}")
+    return n_sel, n_rep
+
+
+def _axes(agent, spec: TaskSpec, q_axis, l_axis):
+    """The grid's axes (the paper's by default), checked, once the agent fits the task."""
+    ev.check_dims({"obs_dim": agent.obs_dim, "action_dim": agent.action_dim}, spec.env,
+                  (spec.obs_dim, spec.action_dim))
+    return ev.validate_grid(ev.PAPER_Q if q_axis is None else q_axis,
+                            ev.PAPER_GUIDANCE if l_axis is None else l_axis)
+
+
+def _rollout_setup(agent, spec: TaskSpec, q_axis, l_axis, n_sel, n_rep, steps, seed,
+                   devices) -> dict:
+    """Everything a grid rollout depends on but the params: with their bytes, it names the
+    rollout's saved results (``rollout_fingerprint``)."""
+    return dict(task=spec.name, backend=spec.backend, steps=int(steps), episodes=n_sel,
+                report_episodes=n_rep, seed=int(seed), q=q_axis.tolist(),
+                guidance=l_axis.tolist(), config=agent.config.to_dict(),
+                obs_dim=agent.obs_dim, action_dim=agent.action_dim, devices=devices)
+
+
+class _Saved(NamedTuple):
+    """Per seed: the rollout's fingerprint, its partial file (or grid.json where it came from
+    there) and its saved arrays (None: still to roll out); OUT/grid.json; that file's timing
+    and joint record (read only where every seed came from it)."""
+
+    fingerprints: list
+    caches: list
+    done: list
+    grid_path: str
+    timing: tuple = (0.0, [])
+    joint: dict | None = None
+
+
+def _saved_rollouts(out_dir: str, setup: dict, seeds: list, with_report: bool) -> _Saved:
+    """What earlier calls left for these seeds' rollouts under ``out_dir``: each seed's file
+    OUT/partial/FINGERPRINT.npz (kept until grid.json is written, so a call cut mid-grid redoes
+    only the seeds it had not finished), else its arrays in an earlier OUT/grid.json of the same
+    fingerprints (a call cut after writing it, in the plots or train's summary)."""
+    fingerprints = [rollout_fingerprint(setup, p) for p in seeds]
+    caches = [os.path.join(out_dir, "partial", f"{fp}.npz") for fp in fingerprints]
+    grid_path = os.path.join(out_dir, "grid.json")
+    done = [_load_partial(c) for c in caches]
+    from_grid, timing, joint = _load_from_grid_json(grid_path, fingerprints, with_report)
+    for i, d in enumerate(from_grid):
+        if done[i] is None and d is not None:
+            done[i], caches[i] = d, grid_path
+    return _Saved(fingerprints, caches, done, grid_path, timing, joint)
+
+
+class GridMember(NamedTuple):
+    """One policy of a joint evaluation (``evaluate_grids``): what ``evaluate_grid`` takes for
+    it. name: how grid.json's ``joint_rollout`` lists it (e.g. ``qgdp-q``, ``idql_qgdp``);
+    plots: its heatmap and score-vs-q figures."""
+
+    name: str
+    agent: Any
+    seed_params: list
+    q_axis: Any
+    l_axis: Any
+    out_dir: str
+    info: dict | None = None
+    plots: bool = True
+
+
+def evaluate_grids(members, task: str | TaskSpec, *, episodes=10, report_episodes=None,
+                   steps=1000, seed=0, reference="auto",
+                   backend: str | None = None) -> list[dict]:
+    """``evaluate_grid`` of each ``GridMember`` (a qGDP run's grid and its baselines' knob
+    grids, on one task) with all their envs in ONE compiled rollout
+    (``evaluator.JointEvaluator``) instead of one rollout and one compile each: on a GPU the
+    physics step is latency-bound, so the bigger batch costs about one rollout. Each member's
+    seeds play the episodes ``evaluate_grid`` gives them (the same selection and report keys
+    for every member), so its results are those of its own evaluation up to float rounding;
+    the joint results are saved as each member's per-seed partial files, then each member's
+    ``evaluate_grid`` reads them and writes its OUT/grid.json, with ``joint_rollout`` (the
+    members rolled together, their envs, compile and rollout seconds; each seed's ``run_s`` is
+    its share of the envs; ``seeds``: the member's seeds rolled there). Seeds an earlier call
+    saved are not rolled out again. Returns the grid.json dicts in ``members``' order."""
+    import jax
+    import numpy as np
+
+    from qgdp_jax.util import devices as dev
+
+    spec = get_task(task, backend)
+    n_sel, n_rep = _episode_counts(episodes, report_episodes, steps)
+    scorer(spec, reference)  # the references exist: fail before any rollout
+    names = [m.name for m in members]
+    if len(set(names)) < len(names):
+        raise ev.EvaluationError(f"joint evaluation members need distinct names, got {names}")
+    devices = int(dev.batch_mesh().devices.size)
+    live = []  # (member, pairs, seeds to roll out, their partial files)
+    for m in members:
+        q_axis, l_axis = _axes(m.agent, spec, m.q_axis, m.l_axis)
+        setup = _rollout_setup(m.agent, spec, q_axis, l_axis, n_sel, n_rep, steps, seed,
+                               devices)
+        saved = _saved_rollouts(m.out_dir, setup, list(m.seed_params), n_rep > 0)
+        todo = [i for i, d in enumerate(saved.done) if d is None]
+        if todo:
+            live.append((m, ev.grid_pairs(q_axis, l_axis), todo, saved.caches))
+    joint = None
+    if len(live) > 1:  # one policy left: evaluate_grid rolls it out alone, as it always has
+        env = ev.make_eval_env(spec.env, steps, spec.backend)
+        evaluator = ev.make_joint_evaluator([m.agent for m, *_ in live], env, steps)
+        args = evaluator.prepare(
+            [ev.stack_seed_params([m.seed_params[i] for i in todo]) for m, _, todo, _ in live],
+            [qs for _, (qs, _), _, _ in live], [lams for _, (_, lams), _, _ in live],
+            [ev.selection_keys(seed, len(qs), n_sel, n_rep) for _, (qs, _), _, _ in live])
+        envs = [len(qs) * (n_sel + n_rep) for _, (qs, _), _, _ in live]  # per seed
+        total = sum(e * len(todo) for e, (_, _, todo, _) in zip(envs, live))
+        print(f"[grid_eval] {spec.name}: {', '.join(m.name for m, *_ in live)} in one rollout "
+              f"of {total} envs x {steps} steps", flush=True)
+        t0 = time.perf_counter()
+        exe = evaluator.compile(args)
+        compile_s = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        out = exe(*args[:4])
+        jax.block_until_ready(out)
+        rollout_s = time.perf_counter() - t1
+        for (m, _, todo, caches), n_env, res in zip(live, envs, evaluator.finish(out, args)):
+            for k, i in enumerate(todo):
+                _save_partial(caches[i], res.returns[k], res.lengths[k],
+                              rollout_s * n_env / total)
+        joint = {"members": [m.name for m, *_ in live], "batch_envs": int(total),
+                 "compile_s": compile_s, "rollout_s": [rollout_s]}
+        print(f"[grid_eval] compiled in {compile_s:.1f} s; {total} episodes in "
+              f"{rollout_s:.2f} s ({total * steps / rollout_s:.0f} env-steps/s)", flush=True)
+    rolled = {m.name: todo for m, _, todo, _ in live} if joint else {}
+    return [evaluate_grid(m.agent, m.seed_params, spec, m.q_axis, m.l_axis, episodes=n_sel,
+                          report_episodes=n_rep, steps=steps, seed=seed, reference=reference,
+                          out_dir=m.out_dir, plots=m.plots, info=m.info,
+                          joint=dict(joint, seeds=rolled[m.name]) if m.name in rolled else None)
+            for m in members]
 
 
 def evaluate_grid(agent, seed_params, task: str | TaskSpec, q_axis=None, l_axis=None, *,
                   episodes=10, report_episodes=None, steps=1000, seed=0, reference="auto",
                   out_dir=None, plots=True, info=None, backend: str | None = None,
-                  seeds_per_rollout=None) -> dict:
+                  seeds_per_rollout=None, joint: dict | None = None) -> dict:
     """Score ``agent`` with each actor-params tree in ``seed_params`` (one per training seed) on
     the (q, lambda) grid of ``task`` (a spec, or a name: ``get_task(task, backend)``): one
     compiled rollout of seeds x pairs x (selection + report episodes) envs
     (``seeds_per_rollout`` seeds at a time; default all). Writes OUT/grid.json (+ PNGs) to
-    ``out_dir`` (default runs/grid_eval/TASK) and returns the same dict."""
+    ``out_dir`` (default runs/grid_eval/TASK) and returns the same dict. ``joint``:
+    ``evaluate_grids``' record of the joint rollout whose saved results this call reads."""
     import jax
     import numpy as np
 
     spec = get_task(task, backend)
     task, env_name, backend = spec.name, spec.env, spec.backend
-    q_axis = ev.PAPER_Q if q_axis is None else q_axis
-    l_axis = ev.PAPER_GUIDANCE if l_axis is None else l_axis
-    q_axis, l_axis = ev.validate_grid(q_axis, l_axis)
-    n_sel = int(episodes)
-    n_rep = n_sel if report_episodes is None else int(report_episodes)
     if seeds_per_rollout is not None and int(seeds_per_rollout) < 1:
         raise ev.EvaluationError(f"seeds_per_rollout must be >= 1, got {seeds_per_rollout}")
-    if n_sel < 1 or n_rep < 0 or steps < 1:
-        raise ev.EvaluationError(f"need episodes >= 1, report_episodes >= 0, steps >= 1; got "
-                                 f"{n_sel}, {n_rep}, {steps}")
-    ev.check_dims({"obs_dim": agent.obs_dim, "action_dim": agent.action_dim}, env_name,
-                  (spec.obs_dim, spec.action_dim))
+    n_sel, n_rep = _episode_counts(episodes, report_episodes, steps)
+    q_axis, l_axis = _axes(agent, spec, q_axis, l_axis)
     score, reference, ref_note = scorer(spec, reference)
     seeds = list(seed_params)
     env = ev.make_eval_env(env_name, steps, backend)
@@ -306,31 +458,22 @@ def evaluate_grid(agent, seed_params, task: str | TaskSpec, q_axis=None, l_axis=
 
     out_dir = out_dir or os.path.join("runs", "grid_eval", task)
     os.makedirs(out_dir, exist_ok=True)
-    # Each seed's rollout is kept under OUT/partial/ until grid.json is written, so a call cut
-    # mid-grid redoes only the seeds it had not finished. The file is named
-    # by a hash of everything the rollout depends on, the params' bytes included.
     partial_dir = os.path.join(out_dir, "partial")
-    setup = dict(task=task, backend=backend, steps=int(steps), episodes=n_sel,
-                 report_episodes=n_rep, seed=int(seed), q=q_axis.tolist(), guidance=l_axis.tolist(),
-                 config=agent.config.to_dict(), obs_dim=agent.obs_dim, action_dim=agent.action_dim,
-                 devices=evaluator.num_devices)
-
-    # Seeds not saved by an earlier call roll out together, seeds_per_rollout at a time (all by
-    # default): one batch of S x pairs x episodes envs costs about one seed's time on a GPU.
-    # Seeds in an earlier grid.json with the same fingerprints (a call cut after writing it, in
-    # the plots or train's summary) count as saved too: a resumed run does not redo them.
-    fingerprints = [rollout_fingerprint(setup, p) for p in seeds]
-    caches = [os.path.join(partial_dir, f"{fp}.npz") for fp in fingerprints]
-    grid_path = os.path.join(out_dir, "grid.json")
-    done = [_load_partial(c) for c in caches]
-    from_grid, grid_timing = _load_from_grid_json(grid_path, fingerprints, n_rep > 0)
-    for i, d in enumerate(from_grid):
-        if done[i] is None and d is not None:
-            done[i], caches[i] = d, grid_path
-    earlier = [d is not None for d in done]
+    setup = _rollout_setup(agent, spec, q_axis, l_axis, n_sel, n_rep, steps, seed,
+                           evaluator.num_devices)
+    saved = _saved_rollouts(out_dir, setup, seeds, n_rep > 0)
+    fingerprints, caches, done, grid_path = saved[:4]
+    # seeds rolled out beside other policies just now (evaluate_grids) are not "earlier"
+    joint_seeds = set(joint["seeds"]) if joint is not None else set()
+    earlier = [d is not None and i not in joint_seeds for i, d in enumerate(done)]
     for i in np.flatnonzero(earlier):
         print(f"[grid_eval] seed {i}: {n_env} episodes from an earlier call ({caches[i]})",
               flush=True)
+    if joint_seeds:
+        print(f"[grid_eval] seed(s) {sorted(joint_seeds)}: rolled out with "
+              f"{', '.join(joint['members'])}", flush=True)
+    # Seeds not saved by an earlier call roll out together, seeds_per_rollout at a time (all by
+    # default): one batch of S x pairs x episodes envs costs about one seed's time on a GPU.
     todo = [i for i in range(len(seeds)) if done[i] is None]
     chunk = int(seeds_per_rollout or len(seeds))
     groups = [todo[j:j + chunk] for j in range(0, len(todo), chunk)]
@@ -361,7 +504,9 @@ def evaluate_grid(agent, seed_params, task: str | TaskSpec, q_axis=None, l_axis=
               f"{rollout_s[-1]:.2f} s ({len(group) * n_env * steps / rollout_s[-1]:.0f} "
               f"env-steps/s)", flush=True)
     if not groups and all(c == grid_path for c in caches):  # the earlier file, rewritten
-        compile_s, rollout_s = grid_timing
+        (compile_s, rollout_s), joint = saved.timing, saved.joint
+    elif not groups and joint is not None:  # rolled out beside other policies (evaluate_grids)
+        compile_s, rollout_s = joint["compile_s"], list(joint["rollout_s"])
     returns = np.stack([d["returns"] for d in done])  # (seeds, P, E_sel + E_rep)
     lengths = np.stack([d["lengths"] for d in done])
     run_s = [float(d["run_s"]) for d in done]
@@ -408,6 +553,7 @@ def evaluate_grid(agent, seed_params, task: str | TaskSpec, q_axis=None, l_axis=
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "compile_s": compile_s, "run_s": run_s, "rollout_s": rollout_s,
         "seeds_per_rollout": chunk, "rollout_fingerprints": fingerprints,
+        **({"joint_rollout": joint} if joint is not None and not groups else {}),
         "selection": selection, "per_seed": per_seed, "pairs": pairs,
     }
 
