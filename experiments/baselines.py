@@ -133,7 +133,9 @@ def run(args, cfg, run_dir: str, profile, data, ds, data_s: float, t0: float) ->
                "final": {"train": {k: v for k, v in last.items() if k != "per_seed"}}}
     print(f"{args.algo} training done: "
           + ", ".join(f"{k} {v:.4g}" for k, v in last.items() if k.endswith("loss")), flush=True)
-    if not args.no_eval:
+    if getattr(args, "defer_eval", False):  # scored later, in a qGDP run's joint rollout
+        summary["eval_pending"] = {"backend": data.backend, "reference": data.reference}
+    elif not args.no_eval:
         agent = agents.make_baseline(cfg, ds.obs_dim, ds.action_dim)
         grid = knob_grid(cfg, profile.name)
         g, secs = evaluate(args.algo, agent,
@@ -153,6 +155,91 @@ def run(args, cfg, run_dir: str, profile, data, ds, data_s: float, t0: float) ->
     return summary
 
 
+def check_pending(run_dirs, task: str, seed: int) -> None:
+    """Before a qGDP run trains: each of ``run_dirs`` is a ``--defer-eval`` run of ``task``
+    with base seed ``seed`` (its evaluation seed); UserError (one line) otherwise."""
+    from experiments.common import UserError
+    for run_dir in run_dirs:
+        if not is_pending(run_dir):
+            raise UserError(f"--joint-with {run_dir}: not a run waiting for its evaluation "
+                            "(a baseline trained with --defer-eval)")
+        s = _read_summary(run_dir)
+        if (s["task"], s["seed"]) != (task, seed):
+            raise UserError(f"--joint-with {run_dir}: task {s['task']}, seed {s['seed']}; this "
+                            f"run is {task}, seed {seed} (one evaluation seed for all)")
+
+
+def pending_members(run_dirs, profile) -> list:
+    """The baseline runs in ``run_dirs`` trained with ``--defer-eval`` (summary.json's
+    ``eval_pending``) as joint-evaluation members, each on its knob grid as ``run`` scores it,
+    restored from its checkpoints; the runs must share task, base seed, env family and
+    references (one evaluation). UserError (one line) for a run that is not pending or does
+    not fit."""
+    from experiments.common import UserError
+    from qgdp_jax.evaluation.grid import checkpoint_member
+    members, first = [], None
+    for run_dir in run_dirs:
+        s = _read_summary(run_dir)
+        pending = s.get("eval_pending")
+        if not pending:
+            raise UserError(f"{run_dir}: not a run waiting for its evaluation (no eval_pending "
+                            "in summary.json)")
+        key = (s["task"], s["seed"], pending["backend"], pending["reference"])
+        if first is not None and key != first:
+            raise UserError(f"{run_dir}: task, seed, env family or references {key} differ "
+                            f"from the other runs' {first}; they cannot share one evaluation")
+        first = key
+        ckpt = os.path.abspath(os.path.join(run_dir, "checkpoints"))
+        m, _, _ = checkpoint_member(ckpt, task=s["task"], backend=pending["backend"],
+                                    reference=pending["reference"])
+        cfg = m.agent.config
+        members.append(knob_member(s["algo"], m.agent, m.seed_params, cfg.knob,
+                                   knob_grid(cfg, profile.name), os.path.join(run_dir, "grid"),
+                                   {"checkpoint": ckpt, "num_seeds": s["seeds"],
+                                    "algo": s["algo"]}))
+    return members
+
+
+def complete_pending(run_dir: str, grid: dict, eval_seconds: float) -> dict:
+    """A ``--defer-eval`` run's summary.json and report.md, with its grid evaluation."""
+    from experiments import train as train_cli
+    s = _read_summary(run_dir)
+    s.pop("eval_pending", None)
+    s.update(eval_seconds=eval_seconds, num_settings=grid["num_settings"],
+             grid=train_cli.grid_without_episodes(grid))
+    write_json(os.path.join(run_dir, "summary.json"), s, default=float)
+    _write_report(run_dir, s)
+    return s
+
+
+def evaluate_pending(run_dirs, profile) -> list[dict]:
+    """The ``--defer-eval`` runs in ``run_dirs`` scored together in one rollout (no qGDP run
+    to join); their summaries completed. Returns the grid.json dicts."""
+    members = pending_members(run_dirs, profile)
+    s = _read_summary(run_dirs[0])
+    t0 = time.perf_counter()
+    grids = evaluate_jointly(members, s["task"], profile=profile, seed=s["seed"],
+                             backend=s["eval_pending"]["backend"],
+                             reference=s["eval_pending"]["reference"])
+    secs = time.perf_counter() - t0
+    for run_dir, g in zip(run_dirs, grids):
+        complete_pending(run_dir, g, secs)
+    return grids
+
+
+def is_pending(run_dir: str) -> bool:
+    """Whether the run in ``run_dir`` was trained with ``--defer-eval`` and waits for its
+    evaluation."""
+    path = os.path.join(run_dir, "summary.json")
+    return os.path.exists(path) and bool(_read_summary(run_dir).get("eval_pending"))
+
+
+def _read_summary(run_dir: str) -> dict:
+    import json
+    with open(os.path.join(run_dir, "summary.json")) as f:
+        return json.load(f)
+
+
 def _write_report(run_dir: str, s: dict) -> None:
     lines = [f"# {s['algo']} on {s['task']} ({s['profile']} profile)", "",
              f"- dataset: {s['dataset']}, {s['transitions']} transitions",
@@ -162,6 +249,9 @@ def _write_report(run_dir: str, s: dict) -> None:
     lines += ["- final metrics: " + ", ".join(
         f"{k} {v:.4g}" for k, v in s["final"]["train"].items()
         if isinstance(v, float) and k not in ("seconds", "chunk", "phase_step"))]
+    if s.get("eval_pending"):
+        lines += ["- evaluation: pending (--defer-eval: scored with the task's qGDP run, in "
+                  "its rollout)"]
     if s.get("grid"):
         g = s["grid"]
         lines += ["", f"Normalized score ({g['reference']} references), mean ± std over "

@@ -20,6 +20,8 @@
 # passed on to experiments.train, e.g. TRAIN_ARGS="--override critic_pass=split". ALGOS (default
 # qgdp) adds baselines (suite --algos), SHARED the shared-parts ones of the qGDP runs
 # (suite --shared), e.g. ALGOS=qgdp,iql,dql SHARED=diffusion_bc,idql_qgdp,iql_awr.
+# JOINT (default 1) runs the suite with --joint-eval: a task's baselines train first and are
+# scored in its qGDP run's rollout (JOINT=0: each run scored on its own).
 # Each spec's locomotion datasets are built first by the datasets CLI (cached: once per
 # machine; the recipe of a `--recipe R` in TRAIN_ARGS), which turns on XLA's deterministic GPU
 # ops, so the runs train on data whose digest the recipe can record (a build inside train would
@@ -52,6 +54,7 @@ print(' '.join(t for t in suite._tasks(sys.argv[1]) if not t.startswith('antmaze
   echo "[device_suite] $(date -u +%FT%TZ) ${spec%%:*} ${seed_args[*]} (${left} s left)" >> "$out/suite_log.txt"
   timeout -k 15 -s INT "$left" python -m experiments.suite run --tasks "${spec%%:*}" \
     --variants "${VARIANTS:-q}" --algos "${ALGOS:-qgdp}" ${SHARED:+--shared "$SHARED"} \
+    $([ "${JOINT:-1}" = 1 ] && echo --joint-eval) \
     "${seed_args[@]}" --profile "${PROFILE:-paper}" \
     --root "$cache/suite" --export "$out/suite.tar.gz" ${TRAIN_ARGS:+-- $TRAIN_ARGS} \
     >> "$out/suite_log.txt" 2>&1

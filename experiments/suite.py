@@ -2,7 +2,7 @@
 
     python -m experiments.suite run [--tasks table1|T1,T2] [--variants q,geq] [--seeds 3] [--seed 0]
         [--seed-runs 0,1,2] [--profile paper] [--root runs/suite] [--export OUT.tar.gz]
-        [--wall-budget SECONDS] [--algos qgdp,iql,dql,idql,td3bc,bc]
+        [--wall-budget SECONDS] [--algos qgdp,iql,dql,idql,td3bc,bc] [--joint-eval]
     python -m experiments.suite report [--root runs/suite] [--profile paper]
         [--out docs/results/locomotion_table.md]
 
@@ -20,7 +20,10 @@ Table 4 analogs (``qgdp_jax.runs.report``) with the paper's numbers beside them,
 analog as a bar chart (OUT.png beside ``--out OUT.md``, else ROOT/table1.png).
 ``--algos`` adds baselines (docs/baselines.md), one run per (task, baseline) in
 ROOT/TASK/ALGO/... (``qgdp``, the default, stands for the ``--variants``); ``--shared`` is
-handed to the qGDP runs only.
+handed to the qGDP runs only. ``--joint-eval`` trains a task's baselines first, with
+``--defer-eval``, and scores them in the task's first qGDP run's rollout (``--joint-with``),
+beside its grid and shared-parts baselines: one rollout and one compile per task instead of
+one per method; baselines with no qGDP run to join are scored together after the task's runs.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ import os
 import sys
 import tarfile
 import time
+from typing import NamedTuple
 
 from experiments.common import (ArgumentParser, UserError, at_least, atomic_open, choice_list,
                                 cli_main, exit_status, finite_positive, output_dir, output_file,
@@ -50,10 +54,11 @@ def _tasks(spec: str) -> list[str]:
 
 
 def _export(root: str, path: str) -> None:
+    from experiments import baselines
     with atomic_open(path, "wb") as out, tarfile.open(fileobj=out, mode="w:gz") as tar:
         for dirpath, _, files in os.walk(root):
-            if "summary.json" not in files:
-                continue
+            if "summary.json" not in files or baselines.is_pending(dirpath):
+                continue  # unfinished, or trained and waiting for its evaluation
             for name in LIGHT:
                 f = os.path.join(dirpath, name)
                 if os.path.exists(f):
@@ -111,42 +116,95 @@ def _plan(a) -> list[tuple[str, str, list[str]]]:
     shared = ["--shared", a.shared] if a.shared else []
     methods = [(v, ["--variant", v, *shared]) for v in (variants if "qgdp" in algos else [])]
     methods += [(x, ["--algo", x]) for x in algos if x != "qgdp"]
+    if a.joint_eval and any(x.split("=", 1)[0] in ("--no-eval", "--defer-eval", "--joint-with")
+                            for x in a.train_args):
+        raise UserError("--joint-eval sets --defer-eval and --joint-with itself; no "
+                        "--no-eval, --defer-eval or --joint-with after --")
     runs = []
     for task in tasks:
+        task_runs = []
         for variant, method_args in methods:
             for folder, n_seeds, seed in layouts:
                 run_dir = os.path.join(a.root, task, variant, folder)
                 argv = ["--task", task, *method_args, "--seeds", str(n_seeds),
                         "--seed", str(seed), "--profile", a.profile,
                         "--run-dir", run_dir] + a.train_args
-                if "--algo" not in method_args and not os.path.exists(
+                baseline = "--algo" in method_args
+                if not baseline and not os.path.exists(
                         os.path.join(run_dir, "summary.json")):  # a baseline checks its own
                     train.validate(train._parser().parse_args(argv))
-                runs.append((f"{task} {variant} {folder}", run_dir, argv))
+                task_runs.append(Run(f"{task} {variant} {folder}", run_dir, argv, task,
+                                     baseline, seed))
+        # --joint-eval: a task's baselines train first, to be scored in its qGDP run's rollout
+        runs += sorted(task_runs, key=lambda r: not r.baseline) if a.joint_eval else task_runs
     return runs
 
 
+class Run(NamedTuple):
+    """One run of the suite: a label, its folder, train's argv; its task, whether it is a
+    baseline, its base (evaluation) seed."""
+
+    what: str
+    run_dir: str
+    argv: list
+    task: str
+    baseline: bool
+    seed: int
+
+
 def run(a) -> int:
-    from experiments import train
+    from experiments import baselines, train
     runs = _plan(a)
     t0 = time.time()
-    for what, run_dir, argv in runs:
-        if os.path.exists(os.path.join(run_dir, "summary.json")):
-            print(f"[suite] {what}: done, skipped", flush=True)
-            continue
-        if a.wall_budget and time.time() - t0 > a.wall_budget:
+    for i, r in enumerate(runs):
+        last_of_task = i + 1 == len(runs) or runs[i + 1].task != r.task
+        if baselines.is_pending(r.run_dir):
+            print(f"[suite] {r.what}: trained, its evaluation waits for the task's qGDP run",
+                  flush=True)
+        elif os.path.exists(os.path.join(r.run_dir, "summary.json")):
+            print(f"[suite] {r.what}: done, skipped", flush=True)
+        elif a.wall_budget and time.time() - t0 > a.wall_budget:
             print(f"[suite] wall budget {a.wall_budget:.0f} s spent; stopping before "
-                  f"{what}", flush=True)
+                  f"{r.what}", flush=True)
             return 0
-        print(f"[suite] {what}: python -m experiments.train {' '.join(argv)}", flush=True)
-        rc = train.main(argv)
-        if rc:
-            if rc != 2:  # exit 2: train's own line on stderr already says what was wrong
-                print(f"[suite] {what} failed (exit {rc})", file=sys.stderr)
-            return rc
-        if a.export:
-            _export(a.root, a.export)
+        else:
+            argv = list(r.argv)
+            if a.joint_eval and r.baseline:
+                argv.append("--defer-eval")
+            elif a.joint_eval:  # the task's waiting baselines join this run's rollout
+                waiting = _waiting(runs, r.task, r.seed)
+                argv += ["--joint-with", ",".join(waiting)] if waiting else []
+            print(f"[suite] {r.what}: python -m experiments.train {' '.join(argv)}", flush=True)
+            rc = train.main(argv)
+            if rc:
+                if rc != 2:  # exit 2: train's own line on stderr already says what was wrong
+                    print(f"[suite] {r.what} failed (exit {rc})", file=sys.stderr)
+                return rc
+            if a.export:
+                _export(a.root, a.export)
+        if a.joint_eval and last_of_task:  # waiting baselines without a qGDP run to join
+            for seed in sorted({x.seed for x in runs if x.task == r.task}):
+                waiting = _waiting(runs, r.task, seed)
+                if waiting:
+                    print(f"[suite] {r.task}: scoring {', '.join(waiting)} in one rollout",
+                          flush=True)
+                    baselines.evaluate_pending(waiting, _profile(a.profile))
+                    if a.export:
+                        _export(a.root, a.export)
     return 0
+
+
+def _waiting(runs, task: str, seed: int) -> list[str]:
+    """The folders of the task's baseline runs of this base seed that wait for their
+    evaluation (trained with --defer-eval)."""
+    from experiments import baselines
+    return [r.run_dir for r in runs
+            if r.baseline and r.task == task and r.seed == seed and baselines.is_pending(r.run_dir)]
+
+
+def _profile(name: str):
+    from qgdp_jax.runs import training
+    return training.get_profile(name)
 
 
 def report(a) -> int:
@@ -233,6 +291,9 @@ def main(argv=None) -> int:
     r.add_argument("--root", default="runs/suite")
     r.add_argument("--export", default=None, help="tar.gz of the finished runs' light files")
     r.add_argument("--wall-budget", type=float, default=None)
+    r.add_argument("--joint-eval", action="store_true",
+                   help="per task: the baselines train first (--defer-eval) and are scored in "
+                        "the qGDP run's rollout (--joint-with); without one, together")
     r.add_argument("train_args", nargs="*", help="passed on to experiments.train (after --)")
     q = sub.add_parser("report")
     q.add_argument("--root", default="runs/suite")

@@ -52,6 +52,12 @@ def _parser() -> argparse.ArgumentParser:
                         "default) or v1 (brax's MJX envs, the earlier results'); AntMaze: v1")
     p.add_argument("--run-dir", default=None, help="output folder (default runs/TASK/VARIANT/...)")
     p.add_argument("--no-eval", action="store_true", help="skip the grid evaluation")
+    p.add_argument("--defer-eval", action="store_true",
+                   help="a baseline: train only; its evaluation waits for a qGDP run's "
+                        "--joint-with (or the suite's --joint-eval)")
+    p.add_argument("--joint-with", default=None, metavar="RUN_DIRS",
+                   help="qGDP: also score these --defer-eval baseline runs (comma list) in "
+                        "this run's evaluation rollout")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--stop-after", type=int, default=None, help=argparse.SUPPRESS)  # resume tests
     p.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
@@ -296,8 +302,16 @@ def run(args) -> dict:
     if shared and args.no_eval:
         raise UserError("--shared scores baselines beside qGDP's grid; it cannot run with "
                         "--no-eval")
+    joint_with = [d for d in (args.joint_with or "").split(",") if d]
+    if args.defer_eval and (args.algo == "qgdp" or args.no_eval):
+        raise UserError("--defer-eval is for a baseline (--algo) that is evaluated later; "
+                        "with --algo qgdp or --no-eval it has no meaning")
+    if joint_with and (args.algo != "qgdp" or args.no_eval):
+        raise UserError("--joint-with scores baseline runs in a qGDP run's evaluation; it "
+                        "needs --algo qgdp and no --no-eval")
     if args.algo != "qgdp":
         return _run_baseline(args)
+    baselines.check_pending(joint_with, args.task, args.seed)
     env_name, profile, cfg, run_dir, ckpt_dir = validate(args)
     t0 = time.perf_counter()
     # the data is read (and checked: shapes, NaN/inf) before anything is written to the run
@@ -356,16 +370,19 @@ def run(args) -> dict:
         others, entries = (baselines.shared_members(shared, args, run_dir, result.state, cfg,
                                                     ds, data, profile)
                            if shared else ([], {}))
+        pending = baselines.pending_members(joint_with, profile)
         t_eval = time.perf_counter()
-        grids = baselines.evaluate_jointly([member, *others], task_spec, profile=profile,
-                                           seed=args.seed, backend=data.backend,
-                                           reference=data.reference)
+        grids = baselines.evaluate_jointly([member, *others, *pending], task_spec,
+                                           profile=profile, seed=args.seed,
+                                           backend=data.backend, reference=data.reference)
         summary["eval_seconds"] = time.perf_counter() - t_eval
         summary["grid"] = grid_without_episodes(grids[0])
         if shared:
             summary["shared"] = baselines.write_shared(
                 entries, {m.name: g for m, g in zip(others, grids[1:])},
                 summary["eval_seconds"], run_dir)
+        for run, g in zip(joint_with, grids[1 + len(others):]):
+            baselines.complete_pending(run, g, summary["eval_seconds"])
     summary["total_seconds"] = time.perf_counter() - t0
     # atomic: the suite takes a run with a summary.json as finished
     write_json(os.path.join(run_dir, "summary.json"), summary, default=float)

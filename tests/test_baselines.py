@@ -368,6 +368,10 @@ def test_qgdp_checkpoint_meta_has_no_algo_key(tmp_path):
     (["--algo", "iql", "--override", "beta=-1"], "beta"),
     (["--algo", "iql", "--override", "algo=bc"], "algo"),
     (["--shared", "iql_awr", "--no-eval"], "--no-eval"),
+    (["--defer-eval"], "--defer-eval"),
+    (["--algo", "iql", "--defer-eval", "--no-eval"], "--defer-eval"),
+    (["--algo", "iql", "--joint-with", "x"], "--joint-with"),
+    (["--joint-with", "no/such/run"], "--joint-with"),
 ])
 def test_train_cli_rejects_bad_algo_input(argv, needle, capsys, tmp_path):
     from experiments import train as train_cli

@@ -591,16 +591,17 @@ def test_baselines_through_the_suite_with_grid_eval_and_the_methods_table(hopper
     root = str(tmp_path / "suite")
     argv = ["run", "--tasks", "hopper-medium", "--variants", "q", "--algos",
             "qgdp,iql,idql_pub", "--shared", "idql_qgdp,iql_awr", "--seeds", "2",
-            "--profile", "tiny", "--root", root, "--", "--dataset", hopper_fixture,
-            "--no-progress"]
+            "--profile", "tiny", "--root", root, "--joint-eval", "--", "--dataset",
+            hopper_fixture, "--no-progress"]
     assert suite.main(argv) == 0
     q_dir = os.path.join(root, "hopper-medium", "q", "tiny-seeds2")
     q_summary = json.load(open(os.path.join(q_dir, "summary.json")))
     joint = q_summary["grid"]["joint_rollout"]
-    assert joint["members"] == ["qgdp-q", "idql_qgdp", "iql_awr"]
-    # per seed: qGDP's 4 pairs, idql_qgdp's 2 settings (N = 16, 64), iql_awr's 1, x (2 + 2)
-    # episodes
-    assert joint["batch_envs"] == 2 * (4 + 2 + 1) * 4
+    # --joint-eval: the baselines trained first and were scored in the qGDP run's rollout
+    assert joint["members"] == ["qgdp-q", "idql_qgdp", "iql_awr", "iql", "idql_pub"]
+    # per seed: qGDP's 4 pairs, idql_qgdp's 2 settings (N = 16, 64), iql_awr's 1, iql's 1,
+    # idql_pub's 1, x (2 + 2) episodes
+    assert joint["batch_envs"] == 2 * (4 + 2 + 1 + 1 + 1) * 4
     for name in ("idql_qgdp", "iql_awr"):
         entry = q_summary["shared"][name]
         assert entry["grid"]["joint_rollout"] == dict(joint, seeds=[0, 1])
@@ -616,6 +617,9 @@ def test_baselines_through_the_suite_with_grid_eval_and_the_methods_table(hopper
         assert grid["selection"]["full_grid"]["num_pairs"] == settings, algo
         assert len(grid["per_seed"]) == 2 and summary["seeds"] == 2
         assert os.path.isdir(os.path.join(run_dir, "checkpoints"))
+        assert grid["joint_rollout"] == dict(joint, seeds=[0, 1]) and "eval_pending" not in summary
+        assert summary["grid"]["joint_rollout"] == grid["joint_rollout"]
+        assert "oracle" in open(os.path.join(run_dir, "report.md")).read()
     out = tmp_path / "t.md"
     assert suite.main(["report", "--root", root, "--out", str(out)]) == 0
     text = out.read_text()
@@ -625,3 +629,41 @@ def test_baselines_through_the_suite_with_grid_eval_and_the_methods_table(hopper
     idql_row = next(l for l in text.splitlines() if l.startswith("| hopper-medium | idql_pub |"))
     assert "65.4" in idql_row
     assert (tmp_path / "t_methods.png").read_bytes()[:4] == b"\x89PNG"
+
+
+@pytest.mark.long
+def test_joint_eval_suite_without_a_qgdp_run_scores_the_baselines_together(hopper_fixture,
+                                                                           tmp_path):
+    """--joint-eval with no qGDP run: the task's baselines train with --defer-eval (a cut
+    suite leaves them trained and waiting, not exported, not in the report), then are scored
+    together in one rollout once the task's runs are done; a rerun skips them."""
+    from experiments import baselines, suite
+    root = str(tmp_path / "suite")
+    argv = ["run", "--tasks", "hopper-medium", "--algos", "bc,td3bc", "--seeds", "2",
+            "--profile", "tiny", "--root", root, "--joint-eval", "--export",
+            str(tmp_path / "x.tar.gz"), "--", "--dataset", hopper_fixture, "--no-progress"]
+    dirs = [os.path.join(root, "hopper-medium", a, "tiny-seeds2") for a in ("bc", "td3bc")]
+    from experiments import train
+    assert train.main(["--task", "hopper-medium", "--algo", "bc", "--seeds", "2",
+                       "--profile", "tiny", "--run-dir", dirs[0], "--defer-eval",
+                       "--dataset", hopper_fixture, "--no-progress"]) == 0
+    assert baselines.is_pending(dirs[0]) and not os.path.exists(os.path.join(dirs[0], "grid"))
+    assert "pending" in open(os.path.join(dirs[0], "report.md")).read()
+    assert suite.main(["report", "--root", root]) == 2   # no scored run yet
+    import tarfile
+    suite._export(root, str(tmp_path / "early.tar.gz"))
+    with tarfile.open(tmp_path / "early.tar.gz") as tar:
+        assert tar.getnames() == []   # a waiting run is not exported as finished
+    assert suite.main(argv) == 0
+    grids = [json.load(open(os.path.join(d, "grid", "grid.json"))) for d in dirs]
+    for d, g in zip(dirs, grids):
+        s = json.load(open(os.path.join(d, "summary.json")))
+        assert not baselines.is_pending(d) and s["grid"]["selection"] == g["selection"]
+        assert g["joint_rollout"]["members"] == ["bc", "td3bc"]
+        assert g["joint_rollout"]["batch_envs"] == 2 * 2 * (2 + 2)
+    with tarfile.open(tmp_path / "x.tar.gz") as tar:
+        names = tar.getnames()
+    assert all(any(n.startswith(f"hopper-medium/{a}/") for n in names) for a in ("bc", "td3bc"))
+    assert suite.main(argv) == 0   # all done: skipped
+    assert [json.load(open(os.path.join(d, "grid", "grid.json")))["pairs"] for d in dirs] == \
+        [g["pairs"] for g in grids]
