@@ -39,13 +39,7 @@ def _grid(args, k, agent, params):
     lams = np.full(args.pairs, 1.0)
     keys = ev.episode_keys(jax.random.key(0), args.pairs, args.episodes)
     a = evaluator.prepare(params, qs, lams, keys)
-    t0 = time.perf_counter()
-    exe = evaluator.compile(a)
-    compile_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    out = exe(*a[:4])
-    jax.block_until_ready(out)
-    run_s = time.perf_counter() - t0
+    out, compile_s, run_s = ev.compile_and_run(evaluator, a)
     return compile_s, run_s, evaluator.finish(out, a).returns
 
 

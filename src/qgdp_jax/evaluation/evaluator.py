@@ -410,6 +410,18 @@ class JointEvaluator:
         return self.finish(self.rollout(*args[:4]), args)
 
 
+def compile_and_run(evaluator, args) -> tuple[Any, float, float]:
+    """(raw output, compile seconds, rollout seconds) of one ``GridEvaluator`` or
+    ``JointEvaluator`` rollout of ``args`` (``prepare``'s), compiled ahead of time so the two
+    times are measured apart; ``evaluator.finish(out, args)`` gives the results."""
+    import time
+    t0 = time.perf_counter()
+    exe = evaluator.compile(args)
+    t1 = time.perf_counter()
+    out = jax.block_until_ready(exe(*args[:4]))
+    return out, t1 - t0, time.perf_counter() - t1
+
+
 def make_env_rollout(env, action_dim: int, num_steps: int = 1000, mesh=None,
                      max_action: float = 1.0) -> GridEvaluator:
     """The same batched rollout with random actions and no sampling (physics floor)."""

@@ -368,9 +368,6 @@ def evaluate_grids(members, task: str | TaskSpec, *, episodes=10, report_episode
     members rolled together, their envs, compile and rollout seconds; each seed's ``run_s`` is
     its share of the envs; ``seeds``: the member's seeds rolled there). Seeds an earlier call
     saved are not rolled out again. Returns the grid.json dicts in ``members``' order."""
-    import jax
-    import numpy as np
-
     from qgdp_jax.util import devices as dev
 
     spec = get_task(task, backend)
@@ -401,13 +398,7 @@ def evaluate_grids(members, task: str | TaskSpec, *, episodes=10, report_episode
         total = sum(e * len(todo) for e, (_, _, todo, _) in zip(envs, live))
         print(f"[grid_eval] {spec.name}: {', '.join(m.name for m, *_ in live)} in one rollout "
               f"of {total} envs x {steps} steps", flush=True)
-        t0 = time.perf_counter()
-        exe = evaluator.compile(args)
-        compile_s = time.perf_counter() - t0
-        t1 = time.perf_counter()
-        out = exe(*args[:4])
-        jax.block_until_ready(out)
-        rollout_s = time.perf_counter() - t1
+        out, compile_s, rollout_s = ev.compile_and_run(evaluator, args)
         for (m, _, todo, caches), n_env, res in zip(live, envs, evaluator.finish(out, args)):
             for k, i in enumerate(todo):
                 _save_partial(caches[i], res.returns[k], res.lengths[k],
