@@ -4,10 +4,12 @@ checkpoints -> grid evaluation -> a run folder with config, metrics, plots and r
     python -m experiments.train --task walker2d-medium-replay [--variant q|geq] [--seeds N]
         [--profile paper|cpu|tiny] [--seed S] [--dataset generated|PATH.hdf5|minari:ID]
         [--run-dir DIR] [--algo qgdp|bc|iql|td3bc|dql|idql] [--recipe v2|v1]
-        [--shared diffusion_bc,idql_qgdp,iql_awr]
+        [--shared diffusion_bc,idql_qgdp,iql_awr] [--defer-eval] [--joint-with RUN_DIRS]
 
 ``--algo`` trains a baseline instead (docs/baselines.md; folder runs/TASK/ALGO/...);
-``--shared`` adds the baselines built from the qGDP run's own parts, scored with its seeds.
+``--shared`` adds the baselines built from the qGDP run's own parts, scored with its seeds;
+``--defer-eval`` trains a baseline only, and a qGDP run's ``--joint-with`` scores such runs in
+its own rollout.
 Generated data is scored in the physics it came from: v2 (the default recipe) in the
 Gymnasium-v5 port with its ``mjx_v2`` references, v1 in brax's MJX envs (``mjx``).
 
