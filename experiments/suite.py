@@ -70,7 +70,7 @@ SUITE_FLAGS = ("--task", "--variant", "--algo", "--shared", "--seeds", "--seed",
                "--run-dir")
 
 
-def _plan(a) -> list[tuple[str, str, list[str]]]:
+def _plan(a) -> list["Run"]:
     """Every run of the suite as (what, run folder, train's argv), after checking every flag,
     every name and each pending run's train command line (``train.validate``: overrides,
     dataset file, run folder), so that a bad value is refused before the first run starts."""
@@ -159,8 +159,8 @@ def run(a) -> int:
     for i, r in enumerate(runs):
         last_of_task = i + 1 == len(runs) or runs[i + 1].task != r.task
         if baselines.is_pending(r.run_dir):
-            print(f"[suite] {r.what}: trained, its evaluation waits for the task's qGDP run",
-                  flush=True)
+            print(f"[suite] {r.what}: trained (--defer-eval), its evaluation waits"
+                  + ("" if a.joint_eval else " for a --joint-eval suite"), flush=True)
         elif os.path.exists(os.path.join(r.run_dir, "summary.json")):
             print(f"[suite] {r.what}: done, skipped", flush=True)
         elif a.wall_budget and time.time() - t0 > a.wall_budget:
