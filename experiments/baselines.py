@@ -133,7 +133,7 @@ def run(args, cfg, run_dir: str, profile, data, ds, data_s: float, t0: float) ->
                "final": {"train": {k: v for k, v in last.items() if k != "per_seed"}}}
     print(f"{args.algo} training done: "
           + ", ".join(f"{k} {v:.4g}" for k, v in last.items() if k.endswith("loss")), flush=True)
-    if getattr(args, "defer_eval", False):  # scored later, in a qGDP run's joint rollout
+    if args.defer_eval:  # scored later, in a qGDP run's joint rollout
         summary["eval_pending"] = {"backend": data.backend, "reference": data.reference}
     elif not args.no_eval:
         agent = agents.make_baseline(cfg, ds.obs_dim, ds.action_dim)

@@ -154,22 +154,29 @@ def make_rollout(env, num_steps: int, act: Callable) -> Callable:
 
     def one(params, q, lam, key):
         k_reset, k_act = env_keys(key)
-        state = env.reset(k_reset)
-
-        def body(carry, t):
-            state, ret, length, alive = carry
-            action = act(params, state.obs, q, lam, jax.random.fold_in(k_act, t))
-            state = env.step(state, action)
-            ret = ret + jnp.where(alive, state.reward, 0.0)
-            length = length + alive.astype(jnp.int32)
-            alive = alive & (state.done == 0)
-            return (state, ret, length, alive), None
-
-        init = (state, jnp.zeros((), jnp.float32), jnp.zeros((), jnp.int32), jnp.ones((), bool))
-        (_, ret, length, _), _ = jax.lax.scan(body, init, jnp.arange(num_steps))
-        return Rollout(ret, length)
+        return _run_episodes(
+            env.step, env.reset(k_reset), (), num_steps,
+            lambda state, t: act(params, state.obs, q, lam, jax.random.fold_in(k_act, t)))
 
     return jax.vmap(one, in_axes=(None, 0, 0, 0))
+
+
+def _run_episodes(step, state, shape, num_steps: int, action_at) -> Rollout:
+    """``num_steps`` steps of ``step(state, action_at(state, t))`` from ``state`` (envs of batch
+    ``shape``) in one ``lax.scan``: each env's return and length until its first done; a done
+    env keeps being stepped with its rewards masked, so the batch never changes shape."""
+    def body(carry, t):
+        state, ret, length, alive = carry
+        state = step(state, action_at(state, t))
+        ret = ret + jnp.where(alive, state.reward, 0.0)
+        length = length + alive.astype(jnp.int32)
+        alive = alive & (state.done == 0)
+        return (state, ret, length, alive), None
+
+    init = (state, jnp.zeros(shape, jnp.float32), jnp.zeros(shape, jnp.int32),
+            jnp.ones(shape, bool))
+    (_, ret, length, _), _ = jax.lax.scan(body, init, jnp.arange(num_steps))
+    return Rollout(ret, length)
 
 
 def policy_action(agent) -> Callable:
@@ -245,16 +252,20 @@ class GridEvaluator:
         return self.rollout.lower(*args[:4]).compile()
 
     def finish(self, out: Rollout, args: "_Args") -> Rollout:
-        n_pairs, n_eps = args.shape
-        b = n_pairs * n_eps
-        shape = (-1, n_pairs, n_eps) if self.stacked_params else (n_pairs, n_eps)
-        ret = np.asarray(out.returns)[..., :b].reshape(shape)
-        length = np.asarray(out.lengths)[..., :b].reshape(shape)
-        return Rollout(ret, length)
+        return _unpad(out, args.shape, self.stacked_params)
 
     def __call__(self, params, qs, lams, keys) -> Rollout:
         args = self.prepare(params, qs, lams, keys)
         return self.finish(self.rollout(*args[:4]), args)
+
+
+def _unpad(out: Rollout, shape: tuple[int, int], stacked: bool) -> Rollout:
+    """A flat, padded rollout of (pairs, episodes) = ``shape`` envs as numpy arrays of that
+    shape (with the leading seed axis where ``stacked``), the padding envs dropped."""
+    n_pairs, n_eps = shape
+    b = n_pairs * n_eps
+    to = (-1, n_pairs, n_eps) if stacked else (n_pairs, n_eps)
+    return Rollout(*(np.asarray(x)[..., :b].reshape(to) for x in (out.returns, out.lengths)))
 
 
 class _Args(NamedTuple):
@@ -339,24 +350,15 @@ def make_joint_rollout(env, num_steps: int, acts: Sequence[Callable]) -> Callabl
 
         q, lam = flat(qs), flat(lams)
         k_reset, k_act = jax.vmap(env_keys)(flat(keys))
-        state = jax.vmap(env.reset)(k_reset)
 
-        def body(carry, t):
-            state, ret, length, alive = carry
+        def action_at(state, t):  # each segment's policy on its own envs, joined again
             step_keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(k_act, t)
             parts = zip(params, split(state.obs), split(q), split(lam), split(step_keys))
-            action = jnp.concatenate([_merge_seeds(a(p, o, qq, ll, kk))
-                                      for a, (p, o, qq, ll, kk) in zip(seg_acts, parts)])
-            state = jax.vmap(env.step)(state, action)
-            ret = ret + jnp.where(alive, state.reward, 0.0)
-            length = length + alive.astype(jnp.int32)
-            alive = alive & (state.done == 0)
-            return (state, ret, length, alive), None
+            return jnp.concatenate([_merge_seeds(a(p, o, qq, ll, kk))
+                                    for a, (p, o, qq, ll, kk) in zip(seg_acts, parts)])
 
-        n = q.shape[0]
-        init = (state, jnp.zeros((n,), jnp.float32), jnp.zeros((n,), jnp.int32),
-                jnp.ones((n,), bool))
-        (_, ret, length, _), _ = jax.lax.scan(body, init, jnp.arange(num_steps))
+        ret, length = _run_episodes(jax.vmap(env.step), jax.vmap(env.reset)(k_reset),
+                                    q.shape, num_steps, action_at)
         return tuple(Rollout(r, l) for r, l in zip(split(ret), split(length)))
 
     return rollout
@@ -398,12 +400,7 @@ class JointEvaluator:
         return self.rollout.lower(*args[:4]).compile()
 
     def finish(self, out, args: "_Args") -> list[Rollout]:
-        res = []
-        for o, (n_pairs, n_eps) in zip(out, args.shape):
-            b = n_pairs * n_eps
-            res.append(Rollout(np.asarray(o.returns)[..., :b].reshape(-1, n_pairs, n_eps),
-                               np.asarray(o.lengths)[..., :b].reshape(-1, n_pairs, n_eps)))
-        return res
+        return [_unpad(o, shape, stacked=True) for o, shape in zip(out, args.shape)]
 
     def __call__(self, params, qs, lams, keys) -> list[Rollout]:
         args = self.prepare(params, qs, lams, keys)
