@@ -175,6 +175,9 @@ def test_configs_validate_in_one_line_and_round_trip():
     assert agents.make_config("dql", task="walker2d-medium").max_grad_norm == 1.0
     assert agents.make_config("dql", task="hopper-medium-replay").max_grad_norm == 4.0
     assert agents.make_config("dql", profile="paper").batch_size == 2560
+    for algo in ("dql", "idql", "idql_pub"):   # qGDP's paper-profile Mish backward
+        assert agents.make_config(algo, profile="paper").mish_backward == "recompute"
+        assert agents.make_config(algo).mish_backward == "autodiff"
     ant = agents.make_config("iql", task="antmaze-umaze")
     assert (ant.expectile, ant.beta) == (0.9, 10.0)
     # DQL's AntMaze eta and gradient-norm clip per task (umaze 0.5 / 2, large-play 4.5 / 10)
@@ -183,6 +186,34 @@ def test_configs_validate_in_one_line_and_round_trip():
         c = agents.make_config("dql", task=task)
         assert (c.eta, c.max_grad_norm) == (eta, clip), task
     assert agents.make_config("dql", task="hopper-medium").eta == 1.0
+    for algo in ("dql", "idql", "idql_pub"):
+        with pytest.raises(ConfigError, match="mish_backward must be one of autodiff"):
+            agents.make_config(algo, mish_backward="checkpoint")
+
+
+@pytest.mark.parametrize("algo", ["dql", "idql", "idql_pub"])
+def test_recompute_mish_backward_gives_the_autodiff_updates_of_the_mish_baselines(algo):
+    """DQL's and IDQL's mish_backward="recompute" (qGDP's custom-VJP Mish in their eps-nets
+    and DQL's critics) trains the same networks as "autodiff": every leaf of the state after
+    15 updates agrees to float rounding, and the updates did move the parameters."""
+    data = bandit(n=256)
+
+    def run(**kw):
+        cfg = agents.make_config(algo, profile="tiny", num_steps=15, steps_per_dispatch=15,
+                                 learning_rate=3e-3, **kw)
+        agent = agents.make_baseline(cfg, 1, 2)
+        return agent.init(jax.random.key(0)), jax.jit(agents.make_train(agent))(
+            jax.random.key(0), data)[0]
+
+    init, ref = run()
+    _, got = run(mish_backward="recompute")
+    params = {"dql": lambda s: s.actor.params, "idql": lambda s: s.eps.params,
+              "idql_pub": lambda s: s.eps.params}[algo]
+    moved = [float(np.abs(np.asarray(x) - np.asarray(y)).max())
+             for x, y in zip(jax.tree.leaves(params(init)), jax.tree.leaves(params(ref)))]
+    assert max(moved) > 1e-3
+    for x, y in zip(jax.tree.leaves(ref), jax.tree.leaves(got)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-5)
 
 
 # ----------------------------------------------------------------------------- learning

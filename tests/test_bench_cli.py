@@ -137,3 +137,27 @@ def test_write_text_keeps_the_earlier_file_when_a_write_fails(tmp_path):
         f.write(b"whole")
     with open(path, "rb") as f:
         assert f.read() == b"whole"
+
+
+def test_bench_baselines_times_each_mish_backward(tmp_path, capsys):
+    """experiments.bench_baselines --mish-backward: one record per setting for the Mish
+    baselines (DQL here), one for the others (IQL), each with its setting and the step's HLO
+    counts; the recomputed backward moves fewer bytes per DQL step by XLA's count (the reason
+    for it), with the same dots; a bad setting is refused in one line."""
+    import json
+
+    from experiments import bench_baselines
+    out = tmp_path / "bb.json"
+    assert bench_baselines.main(["--profile", "tiny", "--algos", "dql,iql", "--seeds", "2",
+                                 "--steps", "2", "--repeats", "1", "--transitions", "64",
+                                 "--mish-backward", "autodiff,recompute",
+                                 "--out", str(out)]) == 0
+    res = json.loads(out.read_text())["results"]
+    assert sorted(res) == ["dql", "dql_recompute", "iql"]
+    assert [res[k]["mish_backward"] for k in sorted(res)] == ["autodiff", "recompute", None]
+    auto, rec = res["dql"]["hlo"], res["dql_recompute"]["hlo"]
+    assert rec["dots"] == auto["dots"] > 0
+    assert rec["step_gbytes"] < 0.9 * auto["step_gbytes"]
+    assert all(r["step_ms"] > 0 and r["algo"] in ("dql", "iql") for r in res.values())
+    assert bench_baselines.main(["--mish-backward", "remat", "--transitions", "64"]) == 2
+    assert "--mish-backward" in capsys.readouterr().err

@@ -174,20 +174,22 @@ class LNResNetEps(nn.Module):
     time_dim: int = 64
     cond_dim: int = 128
     dropout_rate: float = 0.1
+    recompute_mish: bool = False
 
     @nn.compact
     def __call__(self, a_t, t, label, is_null, s, training: bool = False):
         del label, is_null
+        act = _activation(self.recompute_mish)
         w = self.param("time_fourier", nn.initializers.normal(0.2), (self.time_dim // 2, 1))
         f = 2.0 * jnp.pi * t.astype(jnp.float32)[:, None] @ w.T
         cond = jnp.concatenate([jnp.cos(f), jnp.sin(f)], axis=-1)
-        cond = nn.Dense(self.cond_dim)(mish(nn.Dense(self.cond_dim)(cond)))
+        cond = nn.Dense(self.cond_dim)(act(nn.Dense(self.cond_dim)(cond)))
         x = nn.Dense(self.hidden_dim)(jnp.concatenate([a_t, s, cond], axis=-1))
         for _ in range(self.num_blocks):
             h = nn.Dropout(self.dropout_rate)(x, deterministic=not training)
             h = nn.Dense(4 * self.hidden_dim)(nn.LayerNorm()(h))
-            x = x + nn.Dense(self.hidden_dim)(mish(h))
-        return nn.Dense(self.action_dim)(mish(x))
+            x = x + nn.Dense(self.hidden_dim)(act(h))
+        return nn.Dense(self.action_dim)(act(x))
 
 
 def init_ensemble(module: nn.Module, key: jax.Array, size: int, *example: jax.Array):

@@ -93,6 +93,18 @@ def positive_int(name: str, value) -> None:
         raise ConfigError(f"{name} must be an integer > 0, got {value!r}")
 
 
+MISH_BACKWARDS = ("autodiff", "recompute")
+
+
+def check_mish_backward(cfg) -> None:
+    """``mish_backward`` of a baseline with Mish networks (DQL, IDQL), as qGDP's
+    (``QGDPConfig.mish_backward``): "recompute" is the same updates to float rounding with
+    fewer activation bytes per step; ConfigError in one line."""
+    if cfg.mish_backward not in MISH_BACKWARDS:
+        raise ConfigError(f"mish_backward must be one of {', '.join(MISH_BACKWARDS)}, got "
+                          f"{cfg.mish_backward!r}")
+
+
 def check_chain(cfg) -> None:
     """A diffusion baseline's VP chain fields (``beta_min``, ``beta_max``, ``sample_variance``);
     ConfigError in one line."""

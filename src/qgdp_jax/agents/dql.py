@@ -19,8 +19,9 @@ from flax import struct
 from qgdp_jax import critic as iql_losses
 from qgdp_jax import diffusion, sampler
 from qgdp_jax.agents.common import (Baseline, BaselineConfig, TrainState, adam, apply_gradients,
-                                    check_chain, ema, in_range, make_scan, new_train_state,
-                                    positive, positive_int, select_tree)
+                                    check_chain, check_mish_backward, ema, in_range,
+                                    make_scan, new_train_state, positive, positive_int,
+                                    select_tree)
 from qgdp_jax.networks import MLP, EpsNet, apply_ensemble, critic_input, init_ensemble
 
 NUM_Q = 2
@@ -49,6 +50,9 @@ class DQLConfig(BaselineConfig):
     beta_max: float = 10.0
     sample_variance: str = "posterior"  # DQL's p_sample: the posterior variance
     clip_denoised: bool = True
+    # Mish's backward from its input alone in the eps-net and the critics (networks.
+    # mish_recompute): the same updates to float rounding, fewer bytes per step
+    mish_backward: str = "autodiff"
 
     def validate(self) -> None:
         super().validate()
@@ -68,6 +72,7 @@ class DQLConfig(BaselineConfig):
         positive_int("embed_dim", self.embed_dim)
         positive_int("diffusion_steps", self.diffusion_steps)
         check_chain(self)
+        check_mish_backward(self)
 
 
 @struct.dataclass
@@ -108,8 +113,10 @@ def make_agent(cfg: DQLConfig, obs_dim: int, action_dim: int) -> Baseline:
 
 @functools.lru_cache(maxsize=8)
 def _make_agent(cfg: DQLConfig, obs_dim: int, action_dim: int) -> Baseline:
-    eps_net = EpsNet(action_dim, cfg.hidden_dim, cfg.num_layers, cfg.embed_dim)
-    critic_net = MLP(cfg.hidden_dim, cfg.num_layers, 1)
+    rm = cfg.mish_backward == "recompute"
+    eps_net = EpsNet(action_dim, cfg.hidden_dim, cfg.num_layers, cfg.embed_dim,
+                     recompute_mish=rm)
+    critic_net = MLP(cfg.hidden_dim, cfg.num_layers, 1, recompute_mish=rm)
     sched = diffusion.make_schedule(cfg.diffusion_steps, cfg.beta_min, cfg.beta_max)
     actor_tx = adam(cfg.learning_rate, cfg.num_steps, cfg.max_grad_norm)
     critic_tx = adam(cfg.learning_rate, cfg.num_steps, cfg.max_grad_norm)

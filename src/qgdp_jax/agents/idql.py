@@ -25,8 +25,9 @@ from qgdp_jax import diffusion, sampler
 from qgdp_jax.agents import iql
 from qgdp_jax.config import ConfigError
 from qgdp_jax.agents.common import (Baseline, BaselineConfig, TrainState, adam, apply_gradients,
-                                    check_chain, in_range, knob_mask, make_scan, new_train_state,
-                                    positive, positive_int, relu_mlp)
+                                    check_chain, check_mish_backward, in_range, knob_mask,
+                                    make_scan, new_train_state, positive, positive_int,
+                                    relu_mlp)
 from qgdp_jax.networks import EpsNet, LNResNetEps, apply_ensemble, critic_input, init_ensemble
 
 IDQL_N = (16, 64, 256)
@@ -62,6 +63,7 @@ class IDQLConfig(BaselineConfig):
     dropout_rate: float = 0.1
     actor_ema: float = 0.0      # > 0: candidates come from an EMA of the score network
     clip_every_step: bool = False   # clip each a^{i-1} to the bounds (the published sampler)
+    mish_backward: str = "autodiff"  # the score net's Mish backward, as DQLConfig's
 
     def validate(self) -> None:
         super().validate()
@@ -80,6 +82,7 @@ class IDQLConfig(BaselineConfig):
             raise ConfigError(f"dropout_rate must be in [0, 1), got {self.dropout_rate!r}")
         in_range("actor_ema", self.actor_ema, 0.0, 1.0, closed=True)
         check_chain(self)
+        check_mish_backward(self)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -126,11 +129,13 @@ def make_agent(cfg: IDQLConfig, obs_dim: int, action_dim: int) -> Baseline:
 
 @functools.lru_cache(maxsize=8)
 def _make_agent(cfg: IDQLConfig, obs_dim: int, action_dim: int) -> Baseline:
+    rm = cfg.mish_backward == "recompute"
     if cfg.score_net == "ln_resnet":
         eps_net = LNResNetEps(action_dim, cfg.hidden_dim, cfg.num_blocks, cfg.time_dim,
-                              cfg.cond_dim, cfg.dropout_rate)
+                              cfg.cond_dim, cfg.dropout_rate, recompute_mish=rm)
     else:
-        eps_net = EpsNet(action_dim, cfg.hidden_dim, cfg.num_layers, cfg.embed_dim)
+        eps_net = EpsNet(action_dim, cfg.hidden_dim, cfg.num_layers, cfg.embed_dim,
+                         recompute_mish=rm)
     dropout = cfg.score_net == "ln_resnet" and cfg.dropout_rate > 0
     qnet = relu_mlp(1, cfg.critic_hidden_dim, cfg.critic_layers)
     vnet = relu_mlp(1, cfg.critic_hidden_dim, cfg.critic_layers)
