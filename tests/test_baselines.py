@@ -175,9 +175,11 @@ def test_configs_validate_in_one_line_and_round_trip():
     assert agents.make_config("dql", task="walker2d-medium").max_grad_norm == 1.0
     assert agents.make_config("dql", task="hopper-medium-replay").max_grad_norm == 4.0
     assert agents.make_config("dql", profile="paper").batch_size == 2560
-    for algo in ("dql", "idql", "idql_pub"):   # qGDP's paper-profile Mish backward
-        assert agents.make_config(algo, profile="paper").mish_backward == "recompute"
+    # DQL's paper profile takes qGDP's paper-profile Mish backward; IDQL's keep autodiff
+    assert agents.make_config("dql", profile="paper").mish_backward == "recompute"
+    for algo in ("dql", "idql", "idql_pub"):
         assert agents.make_config(algo).mish_backward == "autodiff"
+    assert agents.make_config("idql", profile="paper").mish_backward == "autodiff"
     ant = agents.make_config("iql", task="antmaze-umaze")
     assert (ant.expectile, ant.beta) == (0.9, 10.0)
     # DQL's AntMaze eta and gradient-norm clip per task (umaze 0.5 / 2, large-play 4.5 / 10)

@@ -36,16 +36,14 @@ DQL_GRAD_NORM = {"halfcheetah-medium": 9.0, "hopper-medium": 9.0, "walker2d-medi
                  "hopper-medium-expert": 5.0, "walker2d-medium-expert": 5.0}
 
 # Steps and batch per profile. paper: each method's published budget, except DQL's 2M steps
-# at batch 256, run as the same number of samples at batch 2560 (2e5 steps); the Mish
-# networks' backward from the input (as qGDP's paper profile: the same updates to float
-# rounding; XLA counts 32% fewer bytes per DQL step, docs/results/bench_baselines.md).
-_RECOMPUTE = dict(mish_backward="recompute")
+# at batch 256, run as the same number of samples at batch 2560 (2e5 steps), with Mish's
+# backward from its input as in qGDP's paper profile (the same updates to float rounding; XLA
+# counts 32% fewer bytes per DQL step, 4-6% per IDQL step: docs/results/bench_baselines.md).
 PROFILES = {
     "paper": {"bc": dict(num_steps=1_000_000), "iql": dict(num_steps=1_000_000),
               "td3bc": dict(num_steps=1_000_000),
-              "dql": dict(num_steps=200_000, batch_size=2560, **_RECOMPUTE),
-              "idql": dict(num_steps=1_000_000, **_RECOMPUTE),
-              "idql_pub": dict(num_steps=3_000_000, **_RECOMPUTE),
+              "dql": dict(num_steps=200_000, batch_size=2560, mish_backward="recompute"),
+              "idql": dict(num_steps=1_000_000), "idql_pub": dict(num_steps=3_000_000),
               "iql_awr": dict(num_steps=1_000_000)},
     "cpu": {a: dict(num_steps=6000, steps_per_dispatch=500) for a in CONFIGS},
     "tiny": {a: dict(num_steps=40, steps_per_dispatch=10, batch_size=64) for a in CONFIGS},
