@@ -549,14 +549,16 @@ def plot_methods(rows: list[dict], path: str) -> dict:
     try:
         for j, m in enumerate(d["methods"]):
             xs = x - 0.4 + width * (j + 0.5)
-            ax.bar(xs, d["mean"][:, j], width, yerr=d["std"][:, j], capsize=2, label=m)
+            ax.bar(xs, d["mean"][:, j], width, yerr=d["std"][:, j], capsize=2, label=m,
+                   color=plt.cm.tab20(j % 20))  # the default cycle repeats after 10
             ax.plot(xs, d["held_out"][:, j], "k.", markersize=4)
         ax.plot([], [], "k.", label="held-out")
         ax.set_xticks(x)
         ax.set_xticklabels(d["tasks"], rotation=20, ha="right", fontsize=8)
         ax.set_ylabel("normalized score (oracle, mean ± std over seeds)")
         ax.set_title("all methods on the same data and evaluation", fontsize=10)
-        ax.legend(fontsize=7, ncol=min(nm + 1, 5))
+        # beside the axes, not over the bars (the best scores reach the top)
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
         fig.tight_layout()
         with atomic_path(path) as tmp:
             fig.savefig(tmp, dpi=120, format="png")
