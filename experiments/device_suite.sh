@@ -18,8 +18,8 @@
 # suite_log.txt, card.txt.
 # VARIANTS (default q) and PROFILE (default paper) choose the runs; TRAIN_ARGS (word-split) is
 # passed on to experiments.train, e.g. TRAIN_ARGS="--override critic_pass=split". ALGOS (default
-# qgdp) adds baselines (suite --algos), SHARED the shared-parts ones of the qGDP runs
-# (suite --shared), e.g. ALGOS=qgdp,iql,dql SHARED=diffusion_bc,idql_qgdp,iql_awr.
+# qgdp) adds baselines (suite --algos), SHARED the shared-parts ones of the first variant's
+# qGDP runs (suite --shared), e.g. ALGOS=qgdp,iql,dql SHARED=diffusion_bc,idql_qgdp,iql_awr.
 # JOINT (default 1) runs the suite with --joint-eval: a task's baselines train first and are
 # scored in its qGDP run's rollout (JOINT=0: each run scored on its own).
 # Each spec's locomotion datasets are built first by the datasets CLI (cached: once per

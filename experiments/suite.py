@@ -20,7 +20,8 @@ Table 4 analogs (``qgdp_jax.runs.report``) with the paper's numbers beside them,
 analog as a bar chart (OUT.png beside ``--out OUT.md``, else ROOT/table1.png).
 ``--algos`` adds baselines (docs/baselines.md), one run per (task, baseline) in
 ROOT/TASK/ALGO/... (``qgdp``, the default, stands for the ``--variants``); ``--shared`` is
-handed to the qGDP runs only. ``--joint-eval`` trains a task's baselines first, with
+handed to the runs of the first of ``--variants`` only (qGDP-Q in ``q,geq``): one set of
+shared-parts baselines per task, each from one qGDP run. ``--joint-eval`` trains a task's baselines first, with
 ``--defer-eval``, and scores them in the task's first qGDP run's rollout (``--joint-with``),
 beside its grid and shared-parts baselines: one rollout and one compile per task instead of
 one per method; baselines with no qGDP run to join are scored together after the task's runs.
@@ -113,8 +114,11 @@ def _plan(a) -> list["Run"]:
     if a.export:
         output_file(a.export, "--export")
     # (folder name, train arguments): qGDP's variants, then each baseline
+    # the shared-parts baselines from the first variant's run only: a second set (from the
+    # GeQ run) would cost its training and rollout again and is another parent's model
     shared = ["--shared", a.shared] if a.shared else []
-    methods = [(v, ["--variant", v, *shared]) for v in (variants if "qgdp" in algos else [])]
+    methods = [(v, ["--variant", v, *(shared if i == 0 else [])])
+               for i, v in enumerate(variants if "qgdp" in algos else [])]
     methods += [(x, ["--algo", x]) for x in algos if x != "qgdp"]
     if a.joint_eval and any(x.split("=", 1)[0] in ("--no-eval", "--defer-eval", "--joint-with")
                             for x in a.train_args):
@@ -281,7 +285,8 @@ def main(argv=None) -> int:
     r.add_argument("--algos", default="qgdp",
                    help="qgdp (its --variants) and/or baselines: bc, iql, td3bc, dql, idql, idql_pub")
     r.add_argument("--shared", default=None, metavar="NAMES",
-                   help="qGDP runs also score diffusion_bc,idql_qgdp,iql_awr from their parts")
+                   help="the first variant's qGDP runs also score diffusion_bc,idql_qgdp,"
+                        "iql_awr from their parts")
     r.add_argument("--seeds", type=int, default=None, help="seeds vmapped in one run (3)")
     r.add_argument("--seed", type=int, default=None,
                    help="base seed of the vmapped run, 0 (its seeds are split from this key)")

@@ -474,3 +474,18 @@ def test_methods_table_pools_seeds_and_names_the_settings(tmp_path):
     for table_of in (report.methods_table, report.verdicts_table):
         with pytest.raises(ValueError, match="hopper-medium trained on datasets of different"):
             table_of(rows)
+
+
+def test_suite_hands_shared_parts_to_the_first_variants_runs_only(tmp_path, monkeypatch):
+    """suite run --variants q,geq --shared ...: the shared-parts baselines come from the qGDP-Q
+    run alone (one set per task); the GeQ run and the baselines get no --shared."""
+    from experiments import suite
+    seen = {}
+    monkeypatch.setattr(suite, "run", lambda a: seen.setdefault("a", a) and 0)
+    suite.main(["run", "--tasks", "hopper-medium", "--variants", "q,geq", "--algos",
+                "qgdp,iql", "--shared", "diffusion_bc,iql_awr", "--seeds", "2",
+                "--profile", "tiny", "--root", str(tmp_path / "root")])
+    shared = {os.path.basename(os.path.dirname(r.run_dir)):
+              r.argv[r.argv.index("--shared") + 1] if "--shared" in r.argv else None
+              for r in suite._plan(seen["a"])}
+    assert shared == {"q": "diffusion_bc,iql_awr", "geq": None, "iql": None}

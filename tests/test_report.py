@@ -244,3 +244,24 @@ def test_suite_report_adds_the_baselines_table_verdicts_and_figure(tmp_path):
     assert "![all methods](t_methods.png)" in md
     assert (tmp_path / "t_methods.png").read_bytes()[:4] == b"\x89PNG"
     assert (tmp_path / "t.png").exists() and not (tmp_path / "t_antmaze.png").exists()
+
+
+def test_shared_parts_of_a_geq_run_are_not_pooled_with_qgdp_qs(tmp_path):
+    """A shared-parts baseline is named by its parent run: diffusion_bc from the qGDP-Q run
+    and from a qGDP-GeQ run are two methods (``diffusion_bc``, ``diffusion_bc@geq``), each with
+    its own parent's seeds, not one method of four seeds."""
+    import json
+    for variant, scores in (("q", [50.0, 60.0]), ("geq", [10.0, 20.0])):
+        s = _summary("hopper-medium", 0, 2, [70.0, 80.0], [70.0, 80.0], variant=variant)
+        s["grid"]["selection"] = {"full_grid": {"num_pairs": 70}}
+        shared = _summary("hopper-medium", 0, 2, scores, scores)["grid"]
+        shared["selection"] = {"full_grid": {"num_pairs": 1}}
+        s["shared"] = {"diffusion_bc": {"grid": shared}}
+        (tmp_path / variant).mkdir()
+        (tmp_path / variant / "summary.json").write_text(json.dumps(s))
+    rows = report.method_rows(str(tmp_path))
+    assert sorted(r["method"] for r in rows) == ["diffusion_bc", "diffusion_bc@geq",
+                                                 "qgdp-geq", "qgdp-q"]
+    groups = report.method_groups(rows)
+    assert groups[("hopper-medium", "diffusion_bc", "paper")]["oracle"] == (55.0, 5.0, 2)
+    assert groups[("hopper-medium", "diffusion_bc@geq", "paper")]["oracle"] == (15.0, 5.0, 2)

@@ -394,8 +394,10 @@ def plot_table1(rows: list[dict], path: str, paper: dict | None = None,
 
 def method_rows(root: str) -> list[dict]:
     """One row per method of every finished run under ``root``: qGDP's variant, a baseline
-    (``summary["algo"]``) and each shared-parts baseline of a qGDP run (``summary["shared"]``).
-    Row: task, method, profile, seeds' oracle / held-out means, settings picked from."""
+    (``summary["algo"]``) and each shared-parts baseline of a qGDP run (``summary["shared"]``;
+    named ``NAME@VARIANT`` when the run is not qGDP-Q's, so the parts of two parents are never
+    pooled as one method's seeds). Row: task, method, profile, seeds' oracle / held-out means,
+    settings picked from."""
     out = []
     for path in sorted(glob.glob(os.path.join(root, "**", "summary.json"), recursive=True)):
         with open(path) as f:
@@ -403,7 +405,8 @@ def method_rows(root: str) -> list[dict]:
         if "grid" not in s or "task" not in s:
             continue  # an unscored run
         entries = [(s.get("algo") or f"qgdp-{s['variant']}", s["grid"], s)]
-        entries += [(name, e["grid"], e) for name, e in (s.get("shared") or {}).items()]
+        parent = "" if s.get("algo") or s.get("variant") == "q" else f"@{s.get('variant')}"
+        entries += [(name + parent, e["grid"], e) for name, e in (s.get("shared") or {}).items()]
         for method, g, e in entries:
             train_s = sum((e.get("dispatch_seconds") or {}).values()) or None
             out.append({"task": s["task"], "method": method, "profile": s["profile"],
