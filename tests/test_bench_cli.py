@@ -139,6 +139,7 @@ def test_write_text_keeps_the_earlier_file_when_a_write_fails(tmp_path):
         assert f.read() == b"whole"
 
 
+@pytest.mark.long
 def test_bench_baselines_times_each_mish_backward(tmp_path, capsys):
     """experiments.bench_baselines --mish-backward: one record per setting for the Mish
     baselines (DQL here), one for the others (IQL), each with its setting and the step's HLO
