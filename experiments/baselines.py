@@ -117,7 +117,8 @@ def run(args, cfg, run_dir: str, profile, data, ds, data_s: float, t0: float) ->
         metrics_path=os.path.join(run_dir, "metrics.jsonl"),
         extra_meta=data.meta(args.task, profile.name),
         progress=not args.no_progress, stop_after=args.stop_after)
-    if args.stop_after is not None and len(result.metrics_rows) < len(training.baseline_chunks(cfg)):
+    if (args.stop_after is not None
+            and len(result.metrics_rows) < len(training.baseline_chunks(cfg))):
         print(f"stopped after {args.stop_after} dispatches (--stop-after)", flush=True)
         return {"stopped": True}
     last = result.metrics_rows[-1]

@@ -144,7 +144,8 @@ def _kernel_counts(jitted, *args) -> dict:
         m = re.search(r"lhs_batch_dims=\{([\d,]*)\}", line)
         n = len(m.group(1).split(",")) if m and m.group(1) else 0
         axes[str(n)] = axes.get(str(n), 0) + 1
-    out = {"fusions": text.count(" fusion("), "gemm_calls": text.count("custom_call_target=\"__cublas"),
+    out = {"fusions": text.count(" fusion("),
+           "gemm_calls": text.count("custom_call_target=\"__cublas"),
            "while_loops": text.count(" while("), "dots": len(dots),
            "dot_batch_axes": dict(sorted(axes.items()))}
     for tag, stage in (("", compiled), ("_hlo", lowered)):
@@ -238,14 +239,16 @@ def _bench_seeds(args, ds, obs_dim, act_dim, cfg, n_seeds, record) -> None:
 def main(argv=None):
     """The benchmark's record (2 on bad input: one line on stderr, nothing run or written)."""
     p = ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--steps", type=int, default=1000, help="steps per scan (>= 1000 for the record)")
+    p.add_argument("--steps", type=int, default=1000,
+                   help="steps per scan (>= 1000 for the record)")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--batch", type=int, default=2560)
     p.add_argument("--transitions", type=int, default=1_000_000)
     p.add_argument("--variants", default="q,geq")
     p.add_argument("--unroll", default="1", help="comma-separated scan_unroll values to time")
     p.add_argument("--precision", default=None,
-                   help="jax_default_matmul_precision (e.g. highest, tensorfloat32); default: jax's")
+                   help="jax_default_matmul_precision (e.g. highest, tensorfloat32); "
+                        "default: jax's")
     p.add_argument("--no-parts", action="store_true", help="only the full steps")
     p.add_argument("--seeds", default="1",
                    help="comma-separated seed counts: 1 times the one-seed steps (and parts), "

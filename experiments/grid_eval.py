@@ -42,7 +42,8 @@ def _parser() -> argparse.ArgumentParser:
                         "training data's; else MJX if measured, else D4RL's)")
     p.add_argument("--backend", choices=("auto", "brax", "gym", "antmaze"), default="auto",
                    help="env: brax's MJX envs (generated datasets) or the MJX port of Gymnasium v5 "
-                        "(policies trained on D4RL/Minari data); auto: the checkpoint's extra.backend")
+                        "(policies trained on D4RL/Minari data); auto: the checkpoint's "
+                        "extra.backend")
     p.add_argument("--final-episodes", type=int, default=0,
                    help="score the oracle and held-out pairs again on N fresh episodes per seed "
                         "(AntMaze's protocol: 100; make train does so for AntMaze tasks)")

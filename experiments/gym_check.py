@@ -3,7 +3,8 @@ in the MJX port (``qgdp_jax.envs.gym_mjx``) from the same start state, with the 
 deterministic action computed by the same numpy code from each simulator's own observation;
 prints one JSON line: both returns, episode ends, per-step max |obs difference|.
 
-    JAX_ENABLE_X64=1 python -m experiments.gym_check hopper --steps 1000 [--recipe v2] [--snapshot expert]
+    JAX_ENABLE_X64=1 python -m experiments.gym_check hopper --steps 1000 [--recipe v2] \\
+        [--snapshot expert]
 
 Run with JAX_ENABLE_X64=1 for the float64 comparison (Gymnasium runs in float64).
 """

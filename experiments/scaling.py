@@ -83,7 +83,8 @@ def main(argv=None):
     p.add_argument("--steps", type=int, default=1000)
     p.add_argument("--seeds", type=int, default=8)
     p.add_argument("--train-steps", type=int, default=2000)
-    p.add_argument("--devices", default=None, help="comma-separated device counts (default 1,2,4,..)")
+    p.add_argument("--devices", default=None,
+                   help="comma-separated device counts (default 1,2,4,..)")
     p.add_argument("--skip-grid", action="store_true")
     p.add_argument("--skip-train", action="store_true")
     p.add_argument("--out", default=None)

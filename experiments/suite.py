@@ -21,10 +21,11 @@ analog as a bar chart (OUT.png beside ``--out OUT.md``, else ROOT/table1.png).
 ``--algos`` adds baselines (docs/baselines.md), one run per (task, baseline) in
 ROOT/TASK/ALGO/... (``qgdp``, the default, stands for the ``--variants``); ``--shared`` is
 handed to the runs of the first of ``--variants`` only (qGDP-Q in ``q,geq``): one set of
-shared-parts baselines per task, each from one qGDP run. ``--joint-eval`` trains a task's baselines first, with
-``--defer-eval``, and scores them in the task's first qGDP run's rollout (``--joint-with``),
-beside its grid and shared-parts baselines: one rollout and one compile per task instead of
-one per method; baselines with no qGDP run to join are scored together after the task's runs.
+shared-parts baselines per task, each from one qGDP run. ``--joint-eval`` trains a task's
+baselines first, with ``--defer-eval``, and scores them in the task's first qGDP run's rollout
+(``--joint-with``), beside its grid and shared-parts baselines: one rollout and one compile per
+task instead of one per method; baselines with no qGDP run to join are scored together after
+the task's runs.
 """
 
 from __future__ import annotations
@@ -279,11 +280,13 @@ def main(argv=None) -> int:
     p = ArgumentParser(prog="python -m experiments.suite", description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("run")
-    r.add_argument("--tasks", default="table1", help="'table1' (the 9 locomotion tasks), 'antmaze' (the 6 "
-                   "AntMaze tasks) or a comma list")
+    r.add_argument("--tasks", default="table1",
+                   help="'table1' (the 9 locomotion tasks), 'antmaze' (the 6 "
+                        "AntMaze tasks) or a comma list")
     r.add_argument("--variants", default="q,geq")
     r.add_argument("--algos", default="qgdp",
-                   help="qgdp (its --variants) and/or baselines: bc, iql, td3bc, dql, idql, idql_pub")
+                   help="qgdp (its --variants) and/or baselines: bc, iql, td3bc, dql, idql, "
+                        "idql_pub")
     r.add_argument("--shared", default=None, metavar="NAMES",
                    help="the first variant's qGDP runs also score diffusion_bc,idql_qgdp,"
                         "iql_awr from their parts")

@@ -37,7 +37,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--task", default="hopper-medium-replay", help="D4RL-style task name")
     p.add_argument("--variant", default="q", help="q (qGDP-Q, eq. 12) or geq (qGDP-GeQ, eq. 13)")
     p.add_argument("--algo", default="qgdp",
-                   help="qgdp, or a baseline: bc, iql, td3bc, dql, idql, idql_pub (docs/baselines.md)")
+                   help="qgdp, or a baseline: bc, iql, td3bc, dql, idql, idql_pub "
+                        "(docs/baselines.md)")
     p.add_argument("--shared", default=None, metavar="NAMES",
                    help="qGDP only: also score diffusion_bc, idql_qgdp, iql_awr (comma list) "
                         "from this run's parts")
@@ -47,7 +48,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="base random seed")
     p.add_argument("--profile", default="cpu", help="paper | cpu | tiny")
     p.add_argument("--dataset", default="generated",
-                   help="'generated' (MJX-D4RL, built on first use), a D4RL .hdf5 path, or minari:ID")
+                   help="'generated' (MJX-D4RL, built on first use), a D4RL .hdf5 path, "
+                        "or minari:ID")
     p.add_argument("--data-seed", type=int, default=0, help="seed of the generated dataset")
     p.add_argument("--recipe", default=None,
                    help="recipe of the generated dataset: v2 (Gymnasium-v5 physics, the "
@@ -447,10 +449,11 @@ def _wall_time_line(s) -> str:
 
 
 def _write_report(run_dir, s, cfg) -> None:
+    beh = s.get("behaviour_score")
     lines = [f"# qGDP-{s['variant'].upper()} on {s['task']} ({s['profile']} profile)", "",
              f"- dataset: {s['dataset']}, {s['transitions']} transitions",
              f"- behaviour (the dataset's own normalized score): "
-             f"{'n/a' if s.get('behaviour_score') is None else format(s['behaviour_score'], '.1f')}",
+             f"{'n/a' if beh is None else format(beh, '.1f')}",
              f"- seeds: {s['seeds']} (base seed {s['seed']}), trained together "
              + ("in one program, folded into the networks' member axis"
                 if cfg.seed_batching == "fold" and s["seeds"] > 1 else "with vmap"),
@@ -470,8 +473,8 @@ def _write_report(run_dir, s, cfg) -> None:
         pooled = (f"{g['episodes']} selection episodes per pair" if k == 1 else
                   f"{k} seeds × {g['episodes']} selection episodes per pair, pooled")
         lines += ["", "## Grid evaluation", "",
-                  f"Normalized score ({g['reference']} references, {g['backend']} env), mean ± std "
-                  f"over {pooled}, {g['steps']} steps; "
+                  f"Normalized score ({g['reference']} references, {g['backend']} env), "
+                  f"mean ± std over {pooled}, {g['steps']} steps; "
                   f"compile {g['compile_s']:.1f} s, run {sum(g['run_s']):.1f} s "
                   f"({k} seed(s)).", "",
                   "| q \\ λ | " + " | ".join(f"{l:g}" for l in lams) + " |",

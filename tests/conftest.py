@@ -22,7 +22,8 @@ def tiny_dataset():
     n, s, a = 256, 3, 2
     obs = rng.normal(size=(n, s))
     act = rng.uniform(-1, 1, size=(n, a))
-    return make_dataset(obs, act, act.sum(-1), obs + 0.1, (rng.uniform(size=n) < 0.05).astype(float))
+    return make_dataset(obs, act, act.sum(-1), obs + 0.1,
+                        (rng.uniform(size=n) < 0.05).astype(float))
 
 
 @pytest.fixture

@@ -79,7 +79,8 @@ def test_quantile_network_recovers_gaussian_quantiles():
         k1, k2 = jax.random.split(key)
         s = jax.random.uniform(k1, (512, 1), minval=-1, maxval=1)
         y = 2 * s[:, 0] + jax.random.normal(k2, (512,))
-        loss, g = jax.value_and_grad(lambda p: quantile_regression_loss(net.apply(p, s), y, taus))(params)
+        loss, g = jax.value_and_grad(
+            lambda p: quantile_regression_loss(net.apply(p, s), y, taus))(params)
         up, opt = tx.update(g, opt)
         return (optax.apply_updates(params, up), opt), loss
 
@@ -259,7 +260,8 @@ def test_state_nets_ignore_the_action_slots(small_cfg, tiny_dataset):
     """V and the quantile net read s only: their first-layer action weights never change."""
     agent = make_agent(small_cfg, 3, 2)
     state = agent.init(jax.random.key(0))
-    new, _ = jax.jit(lambda s, k: agent.critic_scan(s, tiny_dataset, k, 5))(state, jax.random.key(1))
+    new, _ = jax.jit(lambda s, k: agent.critic_scan(s, tiny_dataset, k, 5))(
+        state, jax.random.key(1))
     k0 = state.critic.params["Dense_0"]["kernel"]  # (members, obs + act, hidden)
     k1 = new.critic.params["Dense_0"]["kernel"]
     np.testing.assert_array_equal(k1[2:, 3:], k0[2:, 3:])  # V, quantile: action rows frozen

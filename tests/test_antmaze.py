@@ -1,5 +1,5 @@
-"""AntMaze in MJX (``qgdp_jax.envs.antmaze``, ``qgdp_jax.data.antmaze_data``): geometry, task semantics,
-BFS waypoints, MJX against C MuJoCo, and the dataset protocol at a reduced size.
+"""AntMaze in MJX (``qgdp_jax.envs.antmaze``, ``qgdp_jax.data.antmaze_data``): geometry, task
+semantics, BFS waypoints, MJX against C MuJoCo, and the dataset protocol at a reduced size.
 
 The MJX parts compile an RK4 ant in a maze (minutes on a 2-core CPU), so they run once, in two
 subprocesses started together (``_worker`` below): "physics" (float64; one compile of reset and
@@ -292,8 +292,8 @@ def _physics(out):
                                                                np.asarray(ps.qvel)[:14]]).max()))
         flags.append([float(s.reward), float(s.info["terminal"]), float(s.info["truncation"]),
                       float(s.done)])
-    res.update(qpos_err=errs, wall_contacts=wall_contacts, wall_effect=wall_effect, obs_err=obs_err, flags=flags,
-               obs_shape=list(s.obs.shape))
+    res.update(qpos_err=errs, wall_contacts=wall_contacts, wall_effect=wall_effect, obs_err=obs_err,
+               flags=flags, obs_shape=list(s.obs.shape))
     # goal reward and termination: a goal at the torso vs one 0.8 away
     s = reset_to(jax.random.PRNGKey(2), jnp.array([0.0, 8.0]), jnp.array([0.0, 8.0]))
     near = step(s, jnp.zeros(8))

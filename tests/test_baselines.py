@@ -36,7 +36,8 @@ def test_bc_nll_hand_value():
 
 
 def test_gaussian_log_prob_hand_value():
-    got = gaussian_log_prob(jnp.asarray([[1.0]]), jnp.asarray([[0.0]]), jnp.asarray([math.log(2.0)]))
+    got = gaussian_log_prob(jnp.asarray([[1.0]]), jnp.asarray([[0.0]]),
+                            jnp.asarray([math.log(2.0)]))
     assert float(got[0]) == pytest.approx(-0.5 * 0.25 - math.log(2.0) - 0.5 * LOG_2PI, rel=1e-6)
 
 
@@ -330,7 +331,8 @@ def test_iql_awr_reads_qgdps_frozen_critic(qgdp_state):
     assert float(m["actor_loss"]) == pytest.approx(float(want), rel=1e-6)
     for x, y in zip(jax.tree.leaves(new.critic), jax.tree.leaves(state.critic)):
         np.testing.assert_array_equal(x, y)  # the critic is read, never updated
-    assert not np.allclose(jax.tree.leaves(new.actor.params)[0], jax.tree.leaves(st.actor.params)[0])
+    assert not np.allclose(jax.tree.leaves(new.actor.params)[0],
+                           jax.tree.leaves(st.actor.params)[0])
 
 
 # ----------------------------------------------------------------------------- checkpoints
@@ -444,11 +446,11 @@ def test_methods_table_pools_seeds_and_names_the_settings(tmp_path):
     paper = {"columns": ["DQL", "IDQL", "qGDP-Q", "qGDP-GeQ"], "hopper-medium-v2": [90.5, 63.1,
                                                                                     98.6, 97.2]}
     table = report.methods_table(rows, paper).splitlines()
-    assert ("| hopper-medium | qgdp-q | 70 | 2 | 55.0 ± 5.0 | 45.0 ± 5.0 | – | – | `6296462a` | "
-            "98.6 |") in table
+    assert ("| hopper-medium | qgdp-q | 70 | 2 | 55.0 ± 5.0 | 45.0 ± 5.0 | – | – | "
+            "`6296462a` | 98.6 |") in table
     # the paper has no per-task column for IQL or the shared-parts forms (which read qGDP's data)
-    assert ("| hopper-medium | idql_qgdp | 3 | 2 | 32.0 ± 2.0 | 29.0 ± 1.0 | – | – | `6296462a` | "
-            "– |") in table
+    assert ("| hopper-medium | idql_qgdp | 3 | 2 | 32.0 ± 2.0 | 29.0 ± 1.0 | – | – | "
+            "`6296462a` | – |") in table
     assert ("| hopper-medium | iql | 1 | 1 | 45.0 | 44.0 | 300 | 1x H100 | `6296462a` | "
             "– |") in table
     # qGDP-Q against each: held-out gap 45 - 44 = +1.0 inside the spread 5.0 + 0.0; against

@@ -106,7 +106,8 @@ def test_device_parallel_refuses_a_bad_job_list_in_one_line(tmp_path):
     out.mkdir()
     for args, msg in (
             (["90"], "usage: device_parallel.sh BUDGET_S \"RUNNER MODE [ARG ...]\" [...]"),
-            (["x", "suite a"], "usage: device_parallel.sh BUDGET_S \"RUNNER MODE [ARG ...]\" [...]"),
+            (["x", "suite a"], "usage: device_parallel.sh BUDGET_S "
+                               "\"RUNNER MODE [ARG ...]\" [...]"),
             (["90", "nope train"], "unknown runner 'nope' in job 'nope train' "
                                    "(behaviour|antmaze|suite)"),
             (["90", "parallel a"], "unknown runner 'parallel' in job 'parallel a' "
@@ -304,7 +305,8 @@ def test_device_carry_slim_holds_the_snapshots_here(tmp_path):
         carried = json.load(tar.extractfile("hopper_curve.json"))
     assert names == ["hopper_curve.json", "light/60/x"]
     assert carried["snapshots_held_back"] == {"count": 3, "last_step": 60}
-    got_steps, got = behaviour.read_snapshots(str(tmp_path / ".device_held" / "hopper_policies.npz"))
+    got_steps, got = behaviour.read_snapshots(
+        str(tmp_path / ".device_held" / "hopper_policies.npz"))
     assert got_steps == steps and [int(s["Dense_0/kernel"][0, 0]) for s in got] == [0, 1, 2]
 
 

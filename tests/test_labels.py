@@ -117,14 +117,16 @@ def test_upper_unit_q_labels_by_hand():
     k = jnp.asarray([0, 1, 2, 4, 5], jnp.int32)
     np.testing.assert_allclose(labels.quantile_labels(k, 5, "upper"), [0.0, 0.25, 0.5, 1.0, 1.25])
     np.testing.assert_allclose(labels.quantile_labels(k, 5, "lower"), [-0.25, 0.0, 0.25, 0.75, 1.0])
-    # N = 11: a sample between the 0.9 and 0.9999 quantiles (k = 10) carries 1.0 ("upper"), 0.9 ("lower")
+    # N = 11: a sample between the 0.9 and 0.9999 quantiles (k = 10) carries 1.0 ("upper"),
+    # 0.9 ("lower")
     ten = jnp.asarray([10], jnp.int32)
     np.testing.assert_allclose(labels.quantile_labels(ten, 11, "upper"), [1.0])
     np.testing.assert_allclose(labels.quantile_labels(ten, 11, "lower"), [0.9], rtol=1e-6)
 
 
 def test_upper_unit_geq_labels_by_hand():
-    counts = jnp.full((200_000,), 3, jnp.int32)  # exceeds levels 0, .25, .5 -> upper ends .25, .5, .75
+    # exceeds levels 0, .25, .5 -> upper ends .25, .5, .75
+    counts = jnp.full((200_000,), 3, jnp.int32)
     y = np.asarray(labels.geq_labels(jax.random.key(0), counts, 5, "upper"))
     values, freq = np.unique(y, return_counts=True)
     np.testing.assert_allclose(values, [0.25, 0.5, 0.75])

@@ -67,7 +67,8 @@ def test_d4rl_missing_file_message(tmp_path, monkeypatch):
         d4rl_io.load_d4rl("hopper-medium-replay-v2")
     msg = str(e.value)
     assert "\n" not in msg and str(tmp_path / "hopper_medium_replay-v2.hdf5") in msg
-    assert "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2/hopper_medium_replay-v2.hdf5" in msg
+    assert ("http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2/"
+            "hopper_medium_replay-v2.hdf5") in msg
 
 
 def test_minari_roundtrip_exact(tmp_path, monkeypatch):

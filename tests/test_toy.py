@@ -68,7 +68,8 @@ def test_metrics_on_the_data_itself():
 
 
 def test_seed_summary_by_hand():
-    base = {"n": 4, "mean_radius": 1.0, "radius_std": 0.0, "diversity": 1.0, "angular_coverage": 1.0}
+    base = {"n": 4, "mean_radius": 1.0, "radius_std": 0.0, "diversity": 1.0,
+            "angular_coverage": 1.0}
     per_seed = [{**base, "mean_reward": 1.0, "frac_outside": 0.0},
                 {**base, "mean_reward": 3.0, "frac_outside": 0.5}]
     s = toy.seed_summary(per_seed)
@@ -81,7 +82,8 @@ def test_seed_summary_by_hand():
 
 def test_reward_curves_sorts_and_keeps_std():
     recs = [{"method": "qgdp-q", "dataset": "increasing", "guidance": 1.0, "value": v,
-             "mean_reward": m, "mean_reward_std": s} for v, m, s in ((1.1, 9.0, 0.3), (0.5, 5.0, 0.1))]
+             "mean_reward": m, "mean_reward_std": s}
+            for v, m, s in ((1.1, 9.0, 0.3), (0.5, 5.0, 0.1))]
     q, mu, sd = toy.reward_curves(recs, "qgdp-q", "increasing", 1.0)
     np.testing.assert_allclose(q, [0.5, 1.1]), np.testing.assert_allclose(mu, [5.0, 9.0])
     np.testing.assert_allclose(sd, [0.1, 0.3])

@@ -344,7 +344,8 @@ def test_suite_end_to_end_with_grid_eval_on_real_data_format(hopper_fixture, tmp
     assert (one["seeds"], one["seed"]) == (1, 3)
     pooled, = report.merge_runs(report.collect(root))
     per += [p["full_grid"]["oracle"]["mean"] for p in one["grid"]["per_seed"]]
-    assert pooled["seeds"] == 3 and pooled["oracle"] == pytest.approx((np.mean(per), np.std(per), 3))
+    assert (pooled["seeds"] == 3
+            and pooled["oracle"] == pytest.approx((np.mean(per), np.std(per), 3)))
     assert suite.main(run1[:6] + ["1,1"] + run1[7:]) == 2
     # --seed-runs names its seeds itself: a --seed beside it is refused, not ignored
     assert suite.main(run1[:7] + ["--seed", "5"] + run1[7:]) == 2
@@ -522,7 +523,8 @@ def test_generated_data_is_scored_in_the_physics_of_its_recipe(monkeypatch):
         args = train_cli._parser().parse_args(argv)
         data = train_cli._load_data(args, args.task)
         assert (data.backend, data.reference, data.data_id) == want
-        assert seen["recipe"] == want[2][-2:] and data.provenance["recipe"]["version"] == want[2][-2:]
+        assert (seen["recipe"] == want[2][-2:]
+                and data.provenance["recipe"]["version"] == want[2][-2:])
         assert data.meta("hopper-medium", "tiny") == {
             "task": "hopper-medium", "backend": want[0], "reference": want[1],
             "data": want[2], "profile": "tiny"}

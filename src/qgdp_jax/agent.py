@@ -256,7 +256,8 @@ def _make_agent(cfg: QGDPConfig, obs_dim: int, action_dim: int) -> Agent:
         return state.replace(critic=critic_update(c, grads)), metrics
 
     def critic_scan(state: AgentState, dataset: Dataset, key: jax.Array, num_steps: int):
-        """``num_steps`` critic steps in one lax.scan, batches drawn inside. Metrics: chunk means."""
+        """``num_steps`` critic steps in one lax.scan, batches drawn inside. Metrics: chunk
+        means."""
         n = dataset.observations.shape[0]
 
         def body(st, k):
@@ -423,8 +424,9 @@ CRITIC_PHASE, ACTOR_PHASE = 0, 1
 
 def dispatch_key(key: jax.Array, phase: int, chunk) -> jax.Array:
     """The key of dispatch ``chunk`` of ``phase``: fold_in(fold_in(key, phase), chunk). The same
-    schedule drives ``make_train`` and the chunked driver (``qgdp_jax.runs.training``), so the two give
-    the same result for the same key, and a resumed run redraws exactly the keys it would have."""
+    schedule drives ``make_train`` and the chunked driver (``qgdp_jax.runs.training``), so the two
+    give the same result for the same key, and a resumed run redraws exactly the keys it would
+    have."""
     return jax.random.fold_in(jax.random.fold_in(key, phase), chunk)
 
 

@@ -41,7 +41,8 @@ class QGDPConfig:
     critic_steps: int = 400_000
     actor_steps: int = 400_000
     # Steps fused into one jitted dispatch with lax.scan, and how many of them are unrolled
-    # into one loop iteration (a GPU while-loop iteration has a fixed cost; see docs/results/bench.md).
+    # into one loop iteration (a GPU while-loop iteration has a fixed cost; see
+    # docs/results/bench.md).
     steps_per_dispatch: int = 1000
     scan_unroll: int = 1
     # How a critic step runs its seven forward passes (2 Q, V(s), quantiles(s) with gradients;

@@ -12,8 +12,10 @@ def expectile_loss(u: jax.Array, expectile: float) -> jax.Array:
     return weight * jnp.square(u)
 
 
-def td_target(rewards: jax.Array, terminals: jax.Array, v_next: jax.Array, discount: float) -> jax.Array:
-    """r + gamma * (1 - terminal) * V(s'), all (B,). Timeouts are not terminals, so they bootstrap."""
+def td_target(rewards: jax.Array, terminals: jax.Array, v_next: jax.Array,
+              discount: float) -> jax.Array:
+    """r + gamma * (1 - terminal) * V(s'), all (B,). Timeouts are not terminals, so they
+    bootstrap."""
     return rewards + discount * (1.0 - terminals) * v_next
 
 

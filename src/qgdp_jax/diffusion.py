@@ -43,7 +43,8 @@ def make_schedule(num_steps: int, beta_min: float = 0.1, beta_max: float = 10.0)
 
 
 def q_sample(sched: Schedule, x0: jax.Array, t: jax.Array, noise: jax.Array) -> jax.Array:
-    """Forward noising: sqrt(abar_t) x0 + sqrt(1 - abar_t) eps. x0, noise (B, A); t (B,) in [0, T)."""
+    """Forward noising: sqrt(abar_t) x0 + sqrt(1 - abar_t) eps. x0, noise (B, A);
+    t (B,) in [0, T)."""
     abar = sched.alphas_cumprod[t][:, None]
     return jnp.sqrt(abar) * x0 + jnp.sqrt(1.0 - abar) * noise
 
@@ -72,7 +73,8 @@ def cfg_inputs(sched: Schedule, key: jax.Array, actions: jax.Array, labels: jax.
 
 
 def cfg_loss_from(pred: jax.Array, x: NoisedBatch):
-    """Eq. 14's loss mean_B ||eps - eps_theta||^2 / A from the prediction (B, A): (loss, metrics)."""
+    """Eq. 14's loss mean_B ||eps - eps_theta||^2 / A from the prediction (B, A):
+    (loss, metrics)."""
     loss = jnp.mean(jnp.square(pred - x.noise))
     return loss, {"diffusion_loss": loss, "null_fraction": x.is_null.mean()}
 

@@ -1,5 +1,6 @@
 """Networks of appendix C.1: 3 x 256 Mish MLPs, sinusoidal embeddings, a vmapped Q ensemble,
-a non-crossing quantile head and the conditional noise-prediction network eps_theta(a^i | s, y, i)."""
+a non-crossing quantile head and the conditional noise-prediction network
+eps_theta(a^i | s, y, i)."""
 
 from __future__ import annotations
 
@@ -46,7 +47,8 @@ def _activation(recompute_mish: bool):
 def sinusoidal_embedding(x: jax.Array, dim: int, max_period: float = 10_000.0) -> jax.Array:
     """Transformer-style sinusoidal embedding (DQL's SinusoidalPosEmb).
 
-    x: (...,) float or int -> (..., dim) with [sin(x w_k), cos(x w_k)], w_k = max_period^(-k/(dim/2-1)).
+    x: (...,) float or int -> (..., dim) with [sin(x w_k), cos(x w_k)],
+    w_k = max_period^(-k/(dim/2-1)).
     The lowest frequencies are near-linear in x, which is what lets a label q > 1 extrapolate.
     """
     half = dim // 2
@@ -105,7 +107,8 @@ def monotone_quantiles(raw: jax.Array) -> jax.Array:
 
 class QuantileMLP(nn.Module):
     """N quantiles of Q(s, a), a ~ behaviour policy, as a function of s: an MLP with a
-    ``monotone_quantiles`` head, so quantile crossing is prevented by construction. (B, S) -> (B, N).
+    ``monotone_quantiles`` head, so quantile crossing is prevented by construction.
+    (B, S) -> (B, N).
     """
 
     num_quantiles: int

@@ -29,7 +29,8 @@ def pinball_loss(u: jax.Array, taus: jax.Array) -> jax.Array:
     return u * (taus - (u < 0).astype(u.dtype))
 
 
-def quantile_regression_loss(v_quantiles: jax.Array, q_target: jax.Array, taus: jax.Array) -> jax.Array:
+def quantile_regression_loss(v_quantiles: jax.Array, q_target: jax.Array,
+                             taus: jax.Array) -> jax.Array:
     """Eq. 10: sum_i mean_B L^{tau_i}(Q(s, a) - V^i(s)). v_quantiles (B, N), q_target (B,)."""
     u = jax.lax.stop_gradient(q_target)[:, None] - v_quantiles
     return pinball_loss(u, taus).sum(-1).mean()

@@ -13,7 +13,8 @@ from qgdp_jax.diffusion import Schedule
 
 
 def cfg_eps(eps_cond: jax.Array, eps_null: jax.Array, guidance: jax.Array) -> jax.Array:
-    """Eq. 16: eps(.|null) + lambda (eps(.|y) - eps(.|null)). lambda 0 -> unconditional, 1 -> conditional."""
+    """Eq. 16: eps(.|null) + lambda (eps(.|y) - eps(.|null)). lambda 0 -> unconditional,
+    1 -> conditional."""
     return eps_null + guidance * (eps_cond - eps_null)
 
 

@@ -73,5 +73,6 @@ def _make_agent(cfg: BCConfig, obs_dim: int, action_dim: int) -> Baseline:
         del knob, lam, key
         return jnp.clip(net.apply({"params": params}, states), -cfg.max_action, cfg.max_action)
 
-    return Baseline(cfg, obs_dim, action_dim, init, train_step, make_scan(train_step, cfg.batch_size),
+    return Baseline(cfg, obs_dim, action_dim, init, train_step,
+                    make_scan(train_step, cfg.batch_size),
                     policy_params, sample, {"loss": loss, "net": net})

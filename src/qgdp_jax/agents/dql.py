@@ -190,5 +190,5 @@ def _make_agent(cfg: DQLConfig, obs_dim: int, action_dim: int) -> Baseline:
 
     extra = {"eps_net": eps_net, "critic_net": critic_net, "schedule": sched, "bc_fn": bc_fn,
              "sample_fn": sample_fn, "q_all": q_all}
-    return Baseline(cfg, obs_dim, action_dim, init, train_step, make_scan(train_step, cfg.batch_size),
-                    policy_params, sample, extra)
+    return Baseline(cfg, obs_dim, action_dim, init, train_step,
+                    make_scan(train_step, cfg.batch_size), policy_params, sample, extra)

@@ -197,5 +197,5 @@ def _make_agent(cfg: IDQLConfig, obs_dim: int, action_dim: int) -> Baseline:
         return select_best(cands, q.reshape(b, m), n)
 
     extra = {"eps_net": eps_net, "schedule": sched, "bc_loss": bc_loss, "qnet": qnet}
-    return Baseline(cfg, obs_dim, action_dim, init, train_step, make_scan(train_step, cfg.batch_size),
-                    policy_params, sample, extra)
+    return Baseline(cfg, obs_dim, action_dim, init, train_step,
+                    make_scan(train_step, cfg.batch_size), policy_params, sample, extra)

@@ -167,5 +167,5 @@ def _make_agent(cfg: IQLConfig, obs_dim: int, action_dim: int) -> Baseline:
 
     extra = {"actor": actor, "qnet": qnet, "vnet": vnet, "q_min": q_min, "value": value,
              "actor_update": actor_update, "actor_tx": actor_tx, "critic_update": critic_update}
-    return Baseline(cfg, obs_dim, action_dim, init, train_step, make_scan(train_step, cfg.batch_size),
-                    policy_params, sample, extra)
+    return Baseline(cfg, obs_dim, action_dim, init, train_step,
+                    make_scan(train_step, cfg.batch_size), policy_params, sample, extra)

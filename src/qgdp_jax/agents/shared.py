@@ -166,8 +166,8 @@ def _make_iql_awr(cfg: IQLAWRConfig, obs_dim: int, action_dim: int) -> Baseline:
         return state.actor.params
 
     extra = {"frozen_q_v": frozen_q_v, "iql": base, "qgdp": qgdp}
-    return Baseline(cfg, obs_dim, action_dim, init, train_step, make_scan(train_step, cfg.batch_size),
-                    policy_params, base.sample, extra)
+    return Baseline(cfg, obs_dim, action_dim, init, train_step,
+                    make_scan(train_step, cfg.batch_size), policy_params, base.sample, extra)
 
 
 def with_critic(state: IQLAWRState, critic: CriticState) -> IQLAWRState:

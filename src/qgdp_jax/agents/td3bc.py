@@ -140,5 +140,5 @@ def _make_agent(cfg: TD3BCConfig, obs_dim: int, action_dim: int) -> Baseline:
         return pi(params["actor"], normalize(params["obs"], states))
 
     extra = {"pi": pi, "normalize": normalize, "actor_net": actor_net, "critic_net": critic_net}
-    return Baseline(cfg, obs_dim, action_dim, init, train_step, make_scan(train_step, cfg.batch_size),
-                    policy_params, sample, extra)
+    return Baseline(cfg, obs_dim, action_dim, init, train_step,
+                    make_scan(train_step, cfg.batch_size), policy_params, sample, extra)

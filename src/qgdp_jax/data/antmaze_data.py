@@ -191,7 +191,8 @@ def build(task: str, seed: int = 0, root: str | None = None, *, force: bool = Fa
     arrays["infos/goal"] = arrays.pop("goals")
     _write(path, arrays, dict(task=t.name, seed=seed, artefact_sha256=expert["sha256"],
                               episode_steps=episode_steps, transitions=transitions,
-                              eval_goal_x=float(goal[0]), eval_goal_y=float(goal[1]), action_noise=ACTION_NOISE,
+                              eval_goal_x=float(goal[0]), eval_goal_y=float(goal[1]),
+                              action_noise=ACTION_NOISE,
                               max_geom_pairs=-1 if max_geom_pairs is None else max_geom_pairs,
                               generator_version=GENERATOR_VERSION,
                               seconds=round(time.time() - t0, 2),

@@ -145,7 +145,8 @@ def split_rows(tree, n: int):
 
 
 def make_sac(env, obs_dim: int, action_dim: int, cfg: SACConfig = SACConfig()):
-    """Returns ``(init(key) -> TrainState, train_chunk(state, n_iters) -> (state, metrics), actor)``.
+    """Returns ``(init(key) -> TrainState, train_chunk(state, n_iters) -> (state, metrics),
+    actor)``.
 
     ``train_chunk`` is jitted with ``n_iters`` static; metrics hold per-chunk sums/counts of
     finished training episodes' returns and the last losses, and with ``cfg.eval_groups``
@@ -290,7 +291,8 @@ def make_sac(env, obs_dim: int, action_dim: int, cfg: SACConfig = SACConfig()):
 
         def skip(ts):
             z = jnp.zeros(())
-            return ts, dict(critic_loss=z, actor_loss=z, q=z, alpha=jnp.exp(ts.log_alpha), entropy=z)
+            return ts, dict(critic_loss=z, actor_loss=z, q=z, alpha=jnp.exp(ts.log_alpha),
+                            entropy=z)
 
         ts, m = jax.lax.cond(ts.env_steps >= jnp.maximum(cfg.warmup_steps, ts.learn_from),
                              learn, skip, ts)

@@ -1,4 +1,5 @@
-"""Loaders for real offline-RL data: D4RL hdf5 files and Minari datasets -> ``qgdp_jax.data.Dataset``.
+"""Loaders for real offline-RL data: D4RL hdf5 files and Minari datasets ->
+``qgdp_jax.data.Dataset``.
 
 Both return ``(Dataset, episode_ends)``: ``episode_ends`` (n,) bool marks the last transition of
 every episode (true terminal or time-limit cut), as ``data.normalize_rewards(...,
@@ -23,7 +24,8 @@ D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2/{nam
 
 
 class DatasetNotFoundError(FileNotFoundError):
-    """A dataset file/directory is missing; the message says where it is expected and how to get it."""
+    """A dataset file/directory is missing; the message says where it is expected and how to
+    get it."""
 
 
 def d4rl_filename(task: str) -> str:
@@ -138,7 +140,8 @@ def load_d4rl(path_or_task: str, *, obs_dim: int | None = None,
 # ----------------------------------------------------------------------------- Minari
 
 def minari_transitions(dataset) -> tuple[dict, np.ndarray]:
-    """A ``minari.MinariDataset`` (Box observations/actions) -> (transition arrays, episode_ends)."""
+    """A ``minari.MinariDataset`` (Box observations/actions) -> (transition arrays,
+    episode_ends)."""
     obs, act, rew, nobs, term, ends = [], [], [], [], [], []
     for ep in dataset.iterate_episodes():
         o = np.asarray(ep.observations, np.float32)

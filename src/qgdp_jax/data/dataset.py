@@ -55,7 +55,8 @@ def make_dataset(observations, actions, rewards, next_observations, terminals,
     return Dataset(**{k: jnp.asarray(v) for k, v in arrays.items()})
 
 
-def validate_arrays(arrays: dict, *, obs_dim: int | None = None, action_dim: int | None = None) -> None:
+def validate_arrays(arrays: dict, *, obs_dim: int | None = None,
+                    action_dim: int | None = None) -> None:
     missing = [k for k in FIELDS if k not in arrays]
     if missing:
         raise DataError(f"dataset is missing fields {missing}")

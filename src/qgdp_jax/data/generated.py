@@ -483,7 +483,8 @@ def _write(path: str, arrays: dict, attrs: dict) -> None:
 
 
 def verify(path: str) -> str:
-    """Check ``path`` against its ``.sha256``; returns the digest or raises DatasetIntegrityError."""
+    """Check ``path`` against its ``.sha256``; returns the digest or raises
+    DatasetIntegrityError."""
     side = path + ".sha256"
     if not os.path.exists(side):
         raise DatasetIntegrityError(f"{path} has no {os.path.basename(side)}; rebuild it with "

@@ -100,7 +100,8 @@ def parse_floats(text: str, name: str) -> list[float]:
     try:
         return [float(p) for p in parts]
     except ValueError:
-        raise EvaluationError(f"{name} grid must be comma-separated numbers, got {text!r}") from None
+        raise EvaluationError(f"{name} grid must be comma-separated numbers, "
+                              f"got {text!r}") from None
 
 
 def episode_keys(key: jax.Array, num_pairs: int, num_episodes: int) -> jax.Array:

@@ -104,7 +104,8 @@ def _plots(out_dir, qs_axis, lams_axis, mean, std, title, oracle):
 
 
 def evaluate_checkpoint(checkpoint: str, step: int | None = None,
-                        task: str | TaskSpec | None = None, q_axis=None, l_axis=None, *, episodes=10, report_episodes=None,
+                        task: str | TaskSpec | None = None, q_axis=None, l_axis=None, *,
+                        episodes=10, report_episodes=None,
                         steps=1000, seed=0, reference="auto", backend="auto", out_dir=None,
                         plots=True, seeds_per_rollout=None, final_episodes=0) -> dict:
     """``evaluate_grid`` of the checkpoint in ``checkpoint`` (newest ``step`` by default) on
@@ -567,14 +568,16 @@ def evaluate_grid(agent, seed_params, task: str | TaskSpec, q_axis=None, l_axis=
                 f"{o['mean']:.1f}±{o['std']:.1f}")
         if "held_out" in rep_:
             h = rep_["held_out"]
-            line += (f" | held-out q={h['q']:g} λ={h['guidance']:g} {h['mean']:.1f}±{h['std']:.1f}"
+            line += (f" | held-out q={h['q']:g} λ={h['guidance']:g} "
+                     f"{h['mean']:.1f}±{h['std']:.1f}"
                      f" (selected at {h['select_mean']:.1f})")
         print(line)
     print(f"compile {compile_s:.1f} s, run {sum(run_s):.2f} s; wrote {out_dir}/grid.json")
 
     if plots:
         o = selection["full_grid"]["oracle"]
-        oi = (int(np.argmin(np.abs(q_axis - o["q"]))), int(np.argmin(np.abs(l_axis - o["guidance"]))))
+        oi = (int(np.argmin(np.abs(q_axis - o["q"]))),
+              int(np.argmin(np.abs(l_axis - o["guidance"]))))
         _plots(out_dir, q_axis, l_axis, mean_g, std_g,
                f"{task} ({reference} refs), {sel_p.shape[1]} episodes/pair", oi)
     return result

@@ -24,7 +24,8 @@ class CheckpointError(RuntimeError):
     """A checkpoint is missing, unreadable or does not match what the caller expects."""
 
 
-def _manager(directory: str, max_to_keep: int | None = 3, create: bool = True) -> ocp.CheckpointManager:
+def _manager(directory: str, max_to_keep: int | None = 3,
+             create: bool = True) -> ocp.CheckpointManager:
     opts = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=create)
     return ocp.CheckpointManager(os.path.abspath(directory), options=opts)
 
@@ -62,7 +63,8 @@ def read_meta(directory: str, step: int | None = None) -> dict[str, Any]:
         try:
             return mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
         except Exception as e:  # orbax raises several types for unreadable files
-            raise CheckpointError(f"cannot read checkpoint metadata in {directory}/{step}: {e}") from e
+            raise CheckpointError("cannot read checkpoint metadata in "
+                                  f"{directory}/{step}: {e}") from e
 
 
 def _resolve_step(directory: str, step: int | None) -> int:

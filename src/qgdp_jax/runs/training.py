@@ -113,8 +113,8 @@ def check_resumable(checkpoint_dir: str, cfg, num_seeds: int, seed: int,
     meta = ckpt.read_meta(checkpoint_dir, done)
     algo = getattr(cfg, "algo", "qgdp")
     if meta.get("algo", "qgdp") != algo:
-        raise TrainingError(f"checkpoint in {checkpoint_dir} was made by {meta.get('algo', 'qgdp')}, "
-                            f"not {algo}; use another --run-dir")
+        raise TrainingError(f"checkpoint in {checkpoint_dir} was made by "
+                            f"{meta.get('algo', 'qgdp')}, not {algo}; use another --run-dir")
     saved = type(cfg).from_dict(meta["config"]).to_dict()
     differ = [f"{k} {saved[k]!r} there, {v!r} now" for k, v in cfg.to_dict().items()
               if saved[k] != v]
@@ -195,8 +195,9 @@ def train_seeds(cfg: QGDPConfig, dataset: Dataset, *, num_seeds: int, seed: int,
                 checkpoint_dir: str, checkpoint_every: int, metrics_path: str,
                 extra_meta: dict | None = None, progress: bool = True,
                 stop_after: int | None = None) -> RunResult:
-    """Train ``num_seeds`` agents together (one program, ``cfg.seed_batching``), resuming from ``checkpoint_dir`` if it holds a
-    checkpoint. ``stop_after`` ends after that many dispatches in total (for tests of resume).
+    """Train ``num_seeds`` agents together (one program, ``cfg.seed_batching``), resuming from
+    ``checkpoint_dir`` if it holds a checkpoint. ``stop_after`` ends after that many dispatches
+    in total (for tests of resume).
 
     The seed axis is sharded over ``jax.devices()`` when it divides evenly; the dataset is
     replicated.
@@ -364,7 +365,8 @@ def baseline_fns(cfg, obs_dim: int, action_dim: int):
 def baseline_chunks(cfg) -> list[tuple[str, int, int]]:
     """[("train", chunk, num_steps)] of a baseline's one phase."""
     n = math.ceil(cfg.num_steps / cfg.steps_per_dispatch)
-    return [(BASELINE_PHASE, c, min(cfg.steps_per_dispatch, cfg.num_steps - c * cfg.steps_per_dispatch))
+    return [(BASELINE_PHASE, c, min(cfg.steps_per_dispatch,
+                                    cfg.num_steps - c * cfg.steps_per_dispatch))
             for c in range(n)]
 
 

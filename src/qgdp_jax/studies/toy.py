@@ -118,7 +118,8 @@ def sample_metrics(points, reward_set) -> dict[str, float]:
     coverage = float((hist >= 0.25 * n / ANGLE_BINS).mean())
     return {
         "n": int(n),
-        "mean_reward": float(np.asarray(true_reward(jnp.asarray(p, jnp.float32), reward_set)).mean()),
+        "mean_reward": float(np.asarray(true_reward(jnp.asarray(p, jnp.float32),
+                                                    reward_set)).mean()),
         "mean_radius": float(radius.mean()),
         "radius_std": float(radius.std()),
         "frac_outside": float((radius > OUTSIDE_RADIUS).mean()),
@@ -209,7 +210,8 @@ class RewardNet:
         return jnp.concatenate([a_t, sinusoidal_embedding(t, self.embed_dim)], -1)
 
     def init(self, key):
-        return self.mlp.init(key, self.features(jnp.zeros((1, 2)), jnp.zeros((1,), jnp.int32)))["params"]
+        return self.mlp.init(key, self.features(jnp.zeros((1, 2)),
+                                                jnp.zeros((1,), jnp.int32)))["params"]
 
     def apply(self, params, a_t, t):
         return self.mlp.apply({"params": params}, self.features(a_t, t))[..., 0]
@@ -689,7 +691,8 @@ def markdown_tables(records) -> str:
         return f"{fmt.format(r[k])} ± {fmt.format(r.get(k + '_std', 0.0))}"
 
     seeds = sorted({r.get("num_seeds", 1) for r in records})
-    out = [f"Seeds per setting: {', '.join(map(str, seeds))}; cells are mean ± std over seeds.", ""]
+    out = [f"Seeds per setting: {', '.join(map(str, seeds))}; "
+           "cells are mean ± std over seeds.", ""]
     qv = sorted({r["value"] for r in records if r["method"] in QGDP_METHODS})
     head = "| dataset | method | λ | " + " | ".join(f"q={q:g}" for q in qv) + " |"
     rule = "|---" * (3 + len(qv)) + "|"
@@ -711,7 +714,8 @@ def markdown_tables(records) -> str:
     base = [r for r in records if r["method"] not in QGDP_METHODS]
     if base:
         out += ["**baselines** (mean_reward; frac_outside)", "",
-                "| dataset | method | setting | mean_reward | frac_outside |", "|---|---|---|---|---|"]
+                "| dataset | method | setting | mean_reward | frac_outside |",
+                "|---|---|---|---|---|"]
         for r in base:
             out.append(f"| {r['dataset']} | {METHOD_TITLES[r['method']]} | {r['param']} "
                        f"{r['value']:g} | {cell(r, 'mean_reward')} | {cell(r, 'frac_outside')} |")
