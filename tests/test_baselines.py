@@ -189,6 +189,10 @@ def test_configs_validate_in_one_line_and_round_trip():
         c = agents.make_config("dql", task=task)
         assert (c.eta, c.max_grad_norm) == (eta, clip), task
     assert agents.make_config("dql", task="hopper-medium").eta == 1.0
+    # DQL's max-Q backup on AntMaze but umaze, never on locomotion
+    assert [agents.make_config("dql", task=t).max_q_backup
+            for t in ("antmaze-umaze", "antmaze-umaze-diverse", "antmaze-large-diverse",
+                      "hopper-medium")] == [False, True, True, False]
     for algo in ("dql", "idql", "idql_pub"):
         with pytest.raises(ConfigError, match="mish_backward must be one of autodiff"):
             agents.make_config(algo, mish_backward="checkpoint")
@@ -491,3 +495,32 @@ def test_suite_hands_shared_parts_to_the_first_variants_runs_only(tmp_path, monk
               r.argv[r.argv.index("--shared") + 1] if "--shared" in r.argv else None
               for r in suite._plan(seen["a"])}
     assert shared == {"q": "diffusion_bc,iql_awr", "geq": None, "iql": None}
+
+
+def test_dql_max_q_backup_takes_each_critics_max_over_its_states_samples():
+    """DQL's max-Q backup: V(s') = min_i max_k Q_target_i(s', a'_k), a'_k the EMA actor's k
+    samples for that state (computed here state by state); with one sample it is the plain
+    backup min_i Q_target_i(s', a') exactly."""
+    s_next = jnp.asarray(np.random.default_rng(0).normal(size=(4, 3)), jnp.float32)
+    key = jax.random.key(7)
+
+    def make(**kw):
+        agent = agents.make_baseline(agents.make_config("dql", profile="tiny", **kw), 3, 2)
+        st = agent.init(jax.random.key(0))
+        return agent.extra, st.ema_actor, st.target_critic
+
+    ex, ema_p, tgt = make(max_q_backup=True, backup_samples=5)
+    got = np.asarray(ex["next_value"](ema_p, tgt, s_next, key))
+    rep = jnp.repeat(s_next, 5, axis=0)
+    acts = ex["sample_fn"](ema_p, rep, key)
+    for j in range(4):
+        q = ex["q_all"](tgt, rep[5 * j:5 * j + 5], acts[5 * j:5 * j + 5])  # (2, 5)
+        assert got[j] == pytest.approx(float(q.max(-1).min()), rel=1e-6)
+        assert got[j] >= float(q.mean(-1).min())
+    one = make(max_q_backup=True, backup_samples=1)
+    plain = make()
+    np.testing.assert_array_equal(np.asarray(one[0]["next_value"](one[1], one[2], s_next, key)),
+                                  np.asarray(plain[0]["next_value"](plain[1], plain[2], s_next,
+                                                                    key)))
+    with pytest.raises(ConfigError, match="backup_samples"):
+        agents.make_config("dql", backup_samples=0)

@@ -60,7 +60,8 @@ for _a, _o in _TINY_NETS.items():
 
 def task_defaults(algo: str, task: str | None) -> dict:
     """Per-task settings of the published code: antmaze's expectile 0.9 / beta 10 (IQL, IDQL),
-    DQL's gradient-norm clip (and on AntMaze its eta, ``envs.antmaze.TASKS``)."""
+    DQL's gradient-norm clip (and on AntMaze its eta and max-Q backup,
+    ``envs.antmaze.TASKS``)."""
     if task is None:
         return {}
     out = {}
@@ -74,7 +75,8 @@ def task_defaults(algo: str, task: str | None) -> dict:
     if algo == "dql" and task.startswith("antmaze"):
         from qgdp_jax.envs import antmaze
         t = antmaze.get_task(task)
-        out.update(eta=t.dql_eta, max_grad_norm=t.dql_grad_norm)
+        out.update(eta=t.dql_eta, max_grad_norm=t.dql_grad_norm,
+                   max_q_backup=t.dql_max_q_backup)
     return out
 
 

@@ -53,6 +53,10 @@ class DQLConfig(BaselineConfig):
     # Mish's backward from its input alone in the eps-net and the critics (networks.
     # mish_recompute): the same updates to float rounding, fewer bytes per step
     mish_backward: str = "autodiff"
+    # DQL's AntMaze backup (all but umaze): each target critic's max over backup_samples
+    # actions of the EMA actor on s', then the min of the two; else one action
+    max_q_backup: bool = False
+    backup_samples: int = 10
 
     def validate(self) -> None:
         super().validate()
@@ -73,6 +77,7 @@ class DQLConfig(BaselineConfig):
         positive_int("diffusion_steps", self.diffusion_steps)
         check_chain(self)
         check_mish_backward(self)
+        positive_int("backup_samples", self.backup_samples)
 
 
 @struct.dataclass
@@ -150,11 +155,21 @@ def _make_agent(cfg: DQLConfig, obs_dim: int, action_dim: int) -> Baseline:
         cp = init_ensemble(critic_net, k_c, NUM_Q, critic_input(s, a))
         return DQLState(new_train_state(actor_tx, ap), ap, new_train_state(critic_tx, cp), cp)
 
+    def next_value(ema_params, target_params, s_next, key):
+        """The backup's value of s' (B,): min_i Q_target_i(s', a') with a' from the EMA actor,
+        or with ``max_q_backup`` min_i max_k Q_target_i(s', a'_k) over backup_samples a'_k."""
+        if not cfg.max_q_backup:
+            return q_all(target_params, s_next, sample_fn(ema_params, s_next, key)).min(0)
+        b, k = s_next.shape[0], cfg.backup_samples
+        rep = jnp.repeat(s_next, k, axis=0)  # (B k, S), each state's k copies together
+        q = q_all(target_params, rep, sample_fn(ema_params, rep, key))  # (2, B k)
+        return q.reshape(NUM_Q, b, k).max(-1).min(0)
+
     def train_step(state: DQLState, batch, key):
         k_next, k_actor = jax.random.split(key)
         s, a = batch.observations, batch.actions
-        a_next = sample_fn(state.ema_actor, batch.next_observations, k_next)
-        q_next = q_all(state.target_critic, batch.next_observations, a_next).min(0)
+        q_next = next_value(state.ema_actor, state.target_critic, batch.next_observations,
+                            k_next)
         target = iql_losses.td_target(batch.rewards, batch.terminals, q_next, cfg.discount)
         g_c, m_c = jax.grad(critic_loss, has_aux=True)(state.critic.params, critic_net, s, a,
                                                        target)
@@ -189,6 +204,6 @@ def _make_agent(cfg: DQLConfig, obs_dim: int, action_dim: int) -> Baseline:
         return cand.reshape(b, n, action_dim)[jnp.arange(b), idx]
 
     extra = {"eps_net": eps_net, "critic_net": critic_net, "schedule": sched, "bc_fn": bc_fn,
-             "sample_fn": sample_fn, "q_all": q_all}
+             "sample_fn": sample_fn, "q_all": q_all, "next_value": next_value}
     return Baseline(cfg, obs_dim, action_dim, init, train_step,
                     make_scan(train_step, cfg.batch_size), policy_params, sample, extra)
