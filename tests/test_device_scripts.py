@@ -1,5 +1,6 @@
 """The GPU runners' shell (experiments/device_*.sh), run here without a GPU: their shared
-preamble (device_env.sh) and the AntMaze runner's exit 2 on an unknown mode."""
+preamble (device_env.sh), the AntMaze runner's exit 2 on an unknown mode, the Warp runner's
+parts."""
 import hashlib
 import os
 import shutil
@@ -9,7 +10,7 @@ import sys
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPTS = ("device_env.sh", "device_suite.sh", "device_behaviour.sh", "device_antmaze.sh",
            "device_parallel.sh", "device_carry.sh", "pack_behaviour_run.sh",
-           "split_for_return.sh")
+           "split_for_return.sh", "device_warp.sh", "pack_warp.sh")
 
 
 def _stand_in_layout(tmp_path, scripts=("device_env.sh", "device_parallel.sh")):
@@ -32,7 +33,7 @@ def test_every_runner_parses_and_sources_the_shared_preamble():
         path = os.path.join(ROOT, "experiments", name)
         assert subprocess.run(["bash", "-n", path]).returncode == 0, name
         if name not in ("device_env.sh", "device_carry.sh", "pack_behaviour_run.sh",
-                        "split_for_return.sh"):  # helpers
+                        "split_for_return.sh", "pack_warp.sh"):  # helpers
             assert '. "$(dirname "$0")/device_env.sh"' in open(path).read(), name
 
 
@@ -348,3 +349,46 @@ def test_a_returned_file_over_the_limit_comes_in_parts_and_device_carry_joins_th
     with tarfile.open(tmp_path / ".device_carry" / "ant_run.tar.gz") as tar:
         assert sorted(m.name for m in tar.getmembers() if m.isfile()) == [
             "ant_curve.json", "light/64/ckpt"]
+
+
+def test_device_warp_waits_for_every_part_then_unpacks_once_and_runs_the_bench(tmp_path):
+    """device_warp.sh: exit 3 naming the missing part while one is missing (no unpacking, no
+    bench); with all parts, the package unpacked once into .device_cache/site_warp, put first
+    on PYTHONPATH, and bench_warp run with the default flags and its JSON in $OUT."""
+    env = _stand_in_layout(tmp_path, ("device_env.sh", "device_warp.sh"))
+    for name in ("__init__.py", "common.py", "carry_parts.py"):
+        shutil.copy(os.path.join(ROOT, "experiments", name), tmp_path / "experiments")
+    calls = tmp_path / "calls.txt"
+    (tmp_path / "bin" / "python").write_text(
+        '#!/bin/sh\nif [ "$2" = experiments.carry_parts ]; then '
+        f'exec {sys.executable} "$@"; fi\necho "$PYTHONPATH $@" >> {calls}\n')
+    (tmp_path / "bin" / "python").chmod(0o755)
+    pkg = tmp_path / "pkg_src" / "warp"
+    pkg.mkdir(parents=True)
+    (pkg / "warp.so").write_bytes(os.urandom(5000))
+    parts = tmp_path / ".carry_parts" / "warp"
+    from experiments import carry_parts
+    carry_parts.pack(str(tmp_path / "pkg_src"), str(parts), 2048 / carry_parts.MIB)
+    os.replace(parts / "part001", tmp_path / "part001")
+    out = tmp_path / "out"
+    out.mkdir()
+    run = lambda: subprocess.run(["bash", "experiments/device_warp.sh", "300"], cwd=tmp_path,
+                                 env=dict(env, OUT=str(out)), capture_output=True, text=True)
+    p = run()
+    assert p.returncode == 3, p.stderr
+    assert "missing: part001" in p.stdout.splitlines()
+    site = tmp_path / ".device_cache" / "site_warp"
+    assert not site.exists() and not calls.exists()
+    os.replace(tmp_path / "part001", parts / "part001")
+    for _ in range(2):
+        p = run()
+        assert p.returncode == 0, p.stderr
+        assert (site / "warp" / "warp.so").read_bytes() == (pkg / "warp.so").read_bytes()
+        (site / "marker").touch()   # a second call must not unpack again
+    assert (site / "marker").exists()
+    lines = calls.read_text().splitlines()
+    assert len(lines) == 2
+    pythonpath, *words = lines[0].split()
+    assert pythonpath.split(":")[0] == str(site)
+    assert words == ["-m", "experiments.bench_warp", "--batch", "700", "7000", "--steps", "200",
+                     "--parity-steps", "300", "--json-out", f"{out}/bench_warp.json"]
