@@ -1,10 +1,10 @@
 """MJX's two implementations of the same physics, side by side: ``impl="jax"`` (what the envs
 use) against ``impl="warp"`` (MuJoCo Warp, NVIDIA Warp kernels called from JAX), on the
-Gymnasium-v5 MJCFs of ``gym_mjx`` (raw ``mjx.step``, ``frame_skip`` steps per env step, no
-env wrapper: the port's collider swap is JAX-only).
+Gymnasium-v5 MJCFs of ``gym_mjx`` and AntMaze's three mazes (raw ``mjx.step``, ``frame_skip``
+steps per env step, no env wrapper: the port's collider swap is JAX-only).
 
-    python -m experiments.bench_warp [--envs hopper walker2d halfcheetah ant] [--batch 700 7000]
-        [--steps 200] [--parity-steps 300] [--parity-batch 8] [--json-out FILE]
+    python -m experiments.bench_warp [--envs hopper walker2d halfcheetah ant antmaze-umaze ...]
+        [--batch 700 7000] [--steps 200] [--parity-steps 300] [--parity-batch 8] [--json-out FILE]
 
 Parity: ``--parity-batch`` worlds from the same perturbed initial states under the same
 uniform-random actions, both implementations; the max |qpos difference| over worlds after every
@@ -26,7 +26,11 @@ from experiments.common import (ArgumentParser, UserError, at_least, cli_main, e
                                 output_file, write_json)
 
 IMPLS = ("jax", "warp")
-ENVS = ("hopper", "walker2d", "halfcheetah", "ant")
+LOCOMOTION = ("hopper", "walker2d", "halfcheetah", "ant")
+# AntMaze's physics: the D4RL ant in each maze (antmaze.mj_model, walls and all; MJX-JAX's
+# max_geom_pairs filter as the envs use it), 5 frames per env step
+MAZES = ("antmaze-umaze", "antmaze-medium", "antmaze-large")
+ENVS = LOCOMOTION + MAZES
 
 
 def check_impls(impls) -> None:
@@ -44,6 +48,9 @@ def check_impls(impls) -> None:
 
 
 def _model(env: str):
+    if env in MAZES:
+        from qgdp_jax.envs import antmaze
+        return antmaze.mj_model(env.removeprefix("antmaze-")), antmaze.FRAME_SKIP
     from qgdp_jax.envs import gym_mjx
     return gym_mjx._mj_model(env), int(gym_mjx._DEFAULTS[env]["frame_skip"])
 
@@ -164,7 +171,8 @@ def speed(env: str, impl: str, batch: int, steps: int, repeats: int = 3) -> dict
 def main(argv=None) -> int:
     p = ArgumentParser(prog="python -m experiments.bench_warp",
                        description=__doc__.splitlines()[0])
-    p.add_argument("--envs", nargs="+", default=list(ENVS), choices=ENVS)
+    p.add_argument("--envs", nargs="+", default=list(LOCOMOTION), choices=ENVS,
+                   help="default: the locomotion four; antmaze-{umaze,medium,large} too")
     p.add_argument("--impls", nargs="+", default=list(IMPLS), help="jax and/or warp")
     p.add_argument("--batch", type=int, nargs="+", default=[700, 7000])
     p.add_argument("--steps", type=int, default=200)

@@ -50,3 +50,14 @@ def test_warp_follows_jax_on_hopper():
     pytest.importorskip("mujoco_warp")
     r = bench_warp.parity("hopper", batch=2, steps=20)
     assert r["max_qpos_gap"] < 1e-4, r["qpos_gap"]
+
+
+def test_mazes_are_the_ant_in_walls_at_five_frames_and_not_a_default():
+    ant, ant_skip = bench_warp._model("ant")
+    maze, maze_skip = bench_warp._model("antmaze-umaze")
+    assert (ant_skip, maze_skip) == (5, 5)
+    assert maze.nq == 15 and maze.nu == 8                    # the D4RL ant's joints and motors
+    assert maze.ngeom > ant.ngeom                            # plus the maze's wall boxes
+    assert set(bench_warp.MAZES).isdisjoint(bench_warp.LOCOMOTION)
+    # the default --envs stay the locomotion four; a maze is asked for by name
+    assert bench_warp.main(["--envs", "antmaze-tiny", "--impls", "jax"]) == 2
