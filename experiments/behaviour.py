@@ -117,7 +117,7 @@ def train(env_name: str, out: str, wall_seconds: float, snapshot_every: int, max
 def choose_expert(snap_eval) -> int:
     """The expert snapshot: the highest-scored one. A SAC actor is unsteady from one update to
     the next (walker2d's last actor scored 3,532 +- 2,095 where its snapshots of the plateau
-    score 4,400-4,560 +- 20-55, docs/datasets_v2.md), so the last one is not taken on trust;
+    score 4,400-4,560 +- 20-55, docs/results/datasets_v2.md), so the last one is not taken on trust;
     its reference return is then measured again, over fresh episodes."""
     return int(np.argmax(np.asarray(snap_eval, np.float64)))
 
@@ -166,7 +166,7 @@ def score_snapshots(env, actor, snaps, key, eval_episodes, ref_episodes,
     t0 = time.time()
     flat = {k: np.stack([s[k] for s in snaps]) for k in snaps[0]}
     # all snapshots and both references in one or two compiled calls: a batched step costs
-    # about the same from 128 to 1000+ envs (docs/datasets_v2.md), so a 1000-step rollout is
+    # about the same from 128 to 1000+ envs (docs/results/datasets_v2.md), so a 1000-step rollout is
     # the unit of cost
     ev, last_ret, rand_ret = sac.score_with_references(env, actor, flat, key, eval_episodes,
                                                        ref_episodes, episode_length,

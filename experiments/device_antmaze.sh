@@ -33,7 +33,7 @@ case $mode in
       cp .device_carry/ant_expert_state.npz "$run/"
     fi
     resume=(); [ -f "$run/ant_expert_state.npz" ] && resume=(--resume)
-    # 1024 envs at UTD 0.25 and in-loop evaluation (docs/datasets_v2.md: the physics step
+    # 1024 envs at UTD 0.25 and in-loop evaluation (docs/results/datasets_v2.md: the physics step
     # costs about the same for 8x the envs); no separate final rollout (~3 min of card time)
     timeout -k 15 -s INT "$((budget - 30))" python -m experiments.antmaze_expert train \
       --out "$run" --wall-seconds "$((budget - 60))" --num-envs 1024 --updates-per-iter 256 \

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Same bytes on every CPU of a class: build one small dataset under several XLA CPU
+# Same bytes on every machine of a class: build one small dataset under several XLA CPU
 # instruction-set caps and print the content sha256 of each (recipes.content_sha256 of the six
 # D4RL arrays: a v1 hdf5 file's own bytes also depend on the h5py/HDF5 that wrote it).
 #
@@ -9,7 +9,7 @@
 # "native" is XLA's default (the host's full instruction set). The AVX2 row is what the
 # datasets CLI builds (it caps XLA to AVX2); the rows below it show that the cap is in force
 # (other caps, other bytes). Run it on a second machine and compare its AVX2 row with
-# docs/datasets_v2.md ("Same bytes on every CPU of a class"; digests hold per CPU class).
+# docs/results/datasets_v2.md ("Bytes across machines"; digests hold per CPU class).
 set -eu
 task=${1:-hopper-random}; recipe=${2:-v1}; shift $(( $# < 2 ? $# : 2 ))
 caps=${*:-native AVX2 AVX}

@@ -1018,8 +1018,8 @@ def test_plot_draws_in_loop_evals_at_their_frozen_steps(tmp_path):
 
 # ----------------------------------------------------------------------------- same bytes
 
-# The reduced hopper-random builds of docs/datasets_v2.md ("Same bytes on every CPU of a
-# class"): 2,000 transitions on 4 streams, seed 0, XLA capped to AVX2; the content digest of
+# The reduced hopper-random builds of docs/results/datasets_v2.md ("Bytes across
+# machines"): 2,000 transitions on 4 streams, seed 0, XLA capped to AVX2; the content digest of
 # the six D4RL arrays (recipes.content_sha256: a v1 file's own bytes also depend on the
 # h5py/HDF5 version), per CPU class (recipes.cpu_tag: bytes hold per class). CI runs this test
 # on a fresh machine: where its CPU class is in the table, a pass is the same bytes reproduced

@@ -121,7 +121,7 @@ class EvalState(NamedTuple):
     ``eval_length`` steps, then reports its returns and restarts with the current actor. The
     groups start ``eval_length / K`` steps apart, so one evaluation ends every
     ``eval_length / K`` iterations. The eval envs ride in the training envs' batched physics
-    step, whose cost barely grows with the batch (docs/datasets_v2.md), so evaluating is
+    step, whose cost barely grows with the batch (docs/results/datasets_v2.md), so evaluating is
     almost free; a separate 1000-step rollout costs as much as ~1000 training iterations."""
     env_state: Any    # (K * E, ...)
     params: Any       # actor params stacked on a leading K axis
