@@ -12,7 +12,9 @@ env step (``qpos_gap``, its maximum ``max_qpos_gap``), beside the JAX rollout ag
 from states 1e-6 apart (``chaos_qpos_gap``: contacts amplify any float difference); and the
 step's own disagreement: one env step of each implementation from every state of the JAX
 rollout (``one_step_qpos_gap_*``; ``one_step_jax_refresh_gap_max`` is JAX's own step from a
-fresh data, which drops the solver's warm start). Speed: ``jit(lax.scan)`` of ``--steps``
+fresh data, which drops the solver's warm start). A maze's worlds start 1 m from a wall
+(``MAZE_START_XY``), and ``wall_contact_states`` counts the JAX rollout's states in which
+the ant touches one. Speed: ``jit(lax.scan)`` of ``--steps``
 env steps over a ``vmap`` of each ``--batch`` worlds, compile excluded, best of 3: env steps
 per second. Needs ``warp-lang`` and ``mujoco-warp`` (the registry has 1.19.0 and 4.0.0; not in
 the project's dependencies); without them ``--impls warp`` is refused in one line.
@@ -31,6 +33,10 @@ LOCOMOTION = ("hopper", "walker2d", "halfcheetah", "ant")
 # max_geom_pairs filter as the envs use it), 5 frames per env step
 MAZES = ("antmaze-umaze", "antmaze-medium", "antmaze-large")
 ENVS = LOCOMOTION + MAZES
+# A maze's worlds start here, not at the origin (cell (1, 1)'s centre): 1 m from the face of the
+# wall cell (0, 1) at y = -2, which the ant's legs (1.1 m reach) touch, so the parity rollouts
+# exercise the ant-wall contacts (the origin is 2 m from every wall: no contact in 50 steps)
+MAZE_START_XY = (0.0, -1.0)
 
 
 def check_impls(impls) -> None:
@@ -53,6 +59,37 @@ def _model(env: str):
         return antmaze.mj_model(env.removeprefix("antmaze-")), antmaze.FRAME_SKIP
     from qgdp_jax.envs import gym_mjx
     return gym_mjx._mj_model(env), int(gym_mjx._DEFAULTS[env]["frame_skip"])
+
+
+def start_qpos(env: str, m):
+    """(nq,) float64: the rollouts' mean initial qpos, ``m.qpos0`` (a maze: torso at
+    ``MAZE_START_XY``)."""
+    import numpy as np
+    q = np.array(m.qpos0, dtype=np.float64)
+    if env in MAZES:
+        q[:2] = MAZE_START_XY
+    return q
+
+
+def wall_contact_states(env: str, qpos) -> int | None:
+    """How many of the states ``qpos`` (..., nq) put the ant in contact with a wall (a C MuJoCo
+    contact, margin included, between an ant geom and a ``block_i_j`` wall box); None for an
+    env without walls."""
+    if env not in MAZES:
+        return None
+    import mujoco
+    import numpy as np
+    m, _ = _model(env)
+    walls = {g for g in range(m.ngeom)
+             if (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or "").startswith("block_")}
+    d = mujoco.MjData(m)
+    n = 0
+    for q in np.asarray(qpos, np.float64).reshape(-1, m.nq):
+        d.qpos[:] = q
+        mujoco.mj_forward(m, d)
+        n += any(int(c.geom[0]) in walls or int(c.geom[1]) in walls
+                 for c in d.contact[:d.ncon])
+    return n
 
 
 def _data(m, impl: str, batch: int):
@@ -85,10 +122,11 @@ def make_one_step(env: str, impl: str, batch: int):
 
 def make_rollout(env: str, impl: str, batch: int, steps: int, nudge: float = 0.0,
                  with_states: bool = False):
-    """jitted ``run(key) -> qpos`` of shape (steps, batch, nq): ``batch`` worlds from qpos0 +
-    0.005 N(0, 1) (+ ``nudge`` N(0, 1) more, another draw), ``steps`` env steps of uniform
-    actions in [-1, 1], all from ``key``, so two implementations given one key step the same
-    worlds under the same actions. ``with_states``: (qpos, qvel, action, next qpos) per step."""
+    """jitted ``run(key) -> qpos`` of shape (steps, batch, nq): ``batch`` worlds from
+    ``start_qpos`` + 0.005 N(0, 1) (+ ``nudge`` N(0, 1) more, another draw), ``steps`` env steps
+    of uniform actions in [-1, 1], all from ``key``, so two implementations given one key step
+    the same worlds under the same actions. ``with_states``: (qpos, qvel, action, next qpos)
+    per step."""
     import jax
     import jax.numpy as jnp
     from mujoco import mjx
@@ -96,7 +134,7 @@ def make_rollout(env: str, impl: str, batch: int, steps: int, nudge: float = 0.0
     m, frame_skip = _model(env)
     mx = mjx.put_model(m, impl=impl)
     d0 = _data(m, impl, batch)
-    qpos0 = jnp.asarray(m.qpos0, d0.qpos.dtype)
+    qpos0 = jnp.asarray(start_qpos(env, m), d0.qpos.dtype)
 
     def start(k):
         k, kn = jax.random.split(k)
@@ -152,6 +190,7 @@ def parity(env: str, batch: int, steps: int, seed: int = 0) -> dict:
                              - nxt.reshape(steps * batch, -1)).max(axis=1).reshape(steps, batch)
                 for impl in IMPLS}
     return dict(env=env, batch=batch, steps=steps,
+                wall_contact_states=wall_contact_states(env, q["jax"]),
                 one_step_qpos_gap_max=float(step_gap["warp"].max()),
                 one_step_qpos_gap_median=float(np.median(step_gap["warp"])),
                 one_step_jax_refresh_gap_max=float(step_gap["jax"].max()),
@@ -209,6 +248,9 @@ def main(argv=None) -> int:
                   f"x {a.parity_batch} worlds, first step above 1e-3: "
                   f"{r['first_step_above_1e_3']} (JAX against itself {NUDGE:g} apart: "
                   f"{r['chaos_first_step_above_1e_3']})", flush=True)
+            if r["wall_contact_states"] is not None:
+                print(f"{env}: {r['wall_contact_states']} of {a.parity_steps * a.parity_batch} "
+                      "states of the JAX rollout touch a wall", flush=True)
             save()
         for b in a.batch:
             for impl in a.impls:

@@ -61,3 +61,21 @@ def test_mazes_are_the_ant_in_walls_at_five_frames_and_not_a_default():
     assert set(bench_warp.MAZES).isdisjoint(bench_warp.LOCOMOTION)
     # the default --envs stay the locomotion four; a maze is asked for by name
     assert bench_warp.main(["--envs", "antmaze-tiny", "--impls", "jax"]) == 2
+
+
+def test_maze_worlds_start_by_a_wall_and_touching_it_is_counted():
+    from qgdp_jax.envs import antmaze
+    m, _ = bench_warp._model("antmaze-umaze")
+    q = bench_warp.start_qpos("antmaze-umaze", m)
+    assert tuple(q[:2]) == bench_warp.MAZE_START_XY and np.array_equal(q[2:], m.qpos0[2:])
+    assert np.array_equal(bench_warp.start_qpos("ant", m), m.qpos0)   # locomotion: qpos0
+    for maze in ("umaze", "medium", "large"):   # the wall 1 m beyond the start, in every maze
+        assert (0, 1) in antmaze.wall_cells(maze) and antmaze.start_cell(maze) == (1, 1)
+        assert tuple(antmaze.cell_xy(maze, 0, 1)) == (0.0, -4.0)   # box to y = -4 + 2
+    # the ant at the origin touches no wall; pushed against the wall face at y = -2, it does
+    near = q.copy()
+    far = np.array(m.qpos0, np.float64)
+    near[1] = -2.0 + 0.25 + 0.05          # torso sphere (radius 0.25) 5 cm from the face
+    near[2] = 0.3                         # low: the legs splay out into the wall
+    assert bench_warp.wall_contact_states("antmaze-umaze", np.stack([far, near, far])) == 1
+    assert bench_warp.wall_contact_states("ant", far) is None
