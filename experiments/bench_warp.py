@@ -14,7 +14,9 @@ step's own disagreement: one env step of each implementation from every state of
 rollout (``one_step_qpos_gap_*``; ``one_step_jax_refresh_gap_max`` is JAX's own step from a
 fresh data, which drops the solver's warm start). A maze's worlds start 1 m from a wall
 (``MAZE_START_XY``), and ``wall_contact_states`` counts the JAX rollout's states in which
-the ant touches one. Speed: ``jit(lax.scan)`` of ``--steps``
+the ant touches one. ``one_step_vs_c``: each implementation's one step against C MuJoCo's
+(float64, every contact pair) from the same states (a maze: apart for those touching a
+wall). Speed: ``jit(lax.scan)`` of ``--steps``
 env steps over a ``vmap`` of each ``--batch`` worlds, compile excluded, best of 3: env steps
 per second. Needs ``warp-lang`` and ``mujoco-warp`` (the registry has 1.19.0 and 4.0.0; not in
 the project's dependencies); without them ``--impls warp`` is refused in one line.
@@ -71,8 +73,8 @@ def start_qpos(env: str, m):
     return q
 
 
-def wall_contact_states(env: str, qpos) -> int | None:
-    """How many of the states ``qpos`` (..., nq) put the ant in contact with a wall (a C MuJoCo
+def touches_wall(env: str, qpos):
+    """(N,) bool for the states ``qpos`` (..., nq): the ant in contact with a wall (a C MuJoCo
     contact, margin included, between an ant geom and a ``block_i_j`` wall box); None for an
     env without walls."""
     if env not in MAZES:
@@ -83,13 +85,42 @@ def wall_contact_states(env: str, qpos) -> int | None:
     walls = {g for g in range(m.ngeom)
              if (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or "").startswith("block_")}
     d = mujoco.MjData(m)
-    n = 0
+    out = []
     for q in np.asarray(qpos, np.float64).reshape(-1, m.nq):
         d.qpos[:] = q
         mujoco.mj_forward(m, d)
-        n += any(int(c.geom[0]) in walls or int(c.geom[1]) in walls
-                 for c in d.contact[:d.ncon])
-    return n
+        out.append(any(int(c.geom[0]) in walls or int(c.geom[1]) in walls
+                       for c in d.contact[:d.ncon]))
+    return np.asarray(out, bool)
+
+
+def wall_contact_states(env: str, qpos) -> int | None:
+    """How many of the states ``qpos`` touch a wall (``touches_wall``); None without walls."""
+    t = touches_wall(env, qpos)
+    return None if t is None else int(t.sum())
+
+
+def c_one_step(env: str, qpos, qvel, ctrl):
+    """(N, nq) float64: one env step of C MuJoCo (all contact pairs, float64) from each of the N
+    states, each from a fresh data as ``make_one_step``'s; RK4 models by
+    ``gym_mjx.classic_rk4_step`` (the RK4 MJX implements), the others by ``mj_step``."""
+    import mujoco
+    import numpy as np
+    from qgdp_jax.envs.gym_mjx import classic_rk4_step
+    m, frame_skip = _model(env)
+    d = mujoco.MjData(m)
+    rk4 = m.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4
+    out = []
+    for q, v, a in zip(*(np.asarray(x, np.float64) for x in (qpos, qvel, ctrl))):
+        mujoco.mj_resetData(m, d)
+        d.qpos[:], d.qvel[:] = q, v
+        if rk4:
+            classic_rk4_step(m, d, a, frame_skip)
+        else:
+            d.ctrl[:] = a
+            mujoco.mj_step(m, d, frame_skip)
+        out.append(d.qpos.copy())
+    return np.asarray(out)
 
 
 def _data(m, impl: str, batch: int):
@@ -186,11 +217,25 @@ def parity(env: str, batch: int, steps: int, seed: int = 0) -> dict:
     qs, vs, acts, nxt = (np.asarray(x) for x in make_rollout(
         env, "jax", batch, steps, with_states=True)(key))
     flat = [x.reshape((steps * batch,) + x.shape[2:]) for x in (qs, vs, acts)]
-    step_gap = {impl: np.abs(np.asarray(make_one_step(env, impl, steps * batch)(*flat))
-                             - nxt.reshape(steps * batch, -1)).max(axis=1).reshape(steps, batch)
-                for impl in IMPLS}
+    one = {impl: np.asarray(make_one_step(env, impl, steps * batch)(*flat), np.float64)
+           for impl in IMPLS}
+    step_gap = {impl: np.abs(one[impl] - nxt.reshape(steps * batch, -1)).max(axis=1)
+                .reshape(steps, batch) for impl in IMPLS}
+    # the same steps in C MuJoCo (float64, all pairs): which implementation is nearer to it,
+    # in a maze apart for the states that touch a wall
+    c_gap = {impl: np.abs(one[impl] - c_one_step(env, *flat)).max(axis=1) for impl in IMPLS}
+    wall = touches_wall(env, flat[0])
+
+    def summary(g):
+        out = dict(max=float(g.max()), median=float(np.median(g)))
+        if wall is not None:
+            out.update(max_touching_wall=float(g[wall].max()) if wall.any() else None,
+                       max_elsewhere=float(g[~wall].max()) if (~wall).any() else None)
+        return out
+
     return dict(env=env, batch=batch, steps=steps,
-                wall_contact_states=wall_contact_states(env, q["jax"]),
+                wall_contact_states=None if wall is None else int(wall.sum()),
+                one_step_vs_c={impl: summary(c_gap[impl]) for impl in IMPLS},
                 one_step_qpos_gap_max=float(step_gap["warp"].max()),
                 one_step_qpos_gap_median=float(np.median(step_gap["warp"])),
                 one_step_jax_refresh_gap_max=float(step_gap["jax"].max()),
@@ -251,6 +296,10 @@ def main(argv=None) -> int:
             if r["wall_contact_states"] is not None:
                 print(f"{env}: {r['wall_contact_states']} of {a.parity_steps * a.parity_batch} "
                       "states of the JAX rollout touch a wall", flush=True)
+            for impl, g in r["one_step_vs_c"].items():
+                print(f"{env}: one env step against C MuJoCo, {impl}: max |qpos gap| "
+                      + ", ".join(f"{k} {v:.3g}" for k, v in g.items() if v is not None),
+                      flush=True)
             save()
         for b in a.batch:
             for impl in a.impls:

@@ -79,3 +79,20 @@ def test_maze_worlds_start_by_a_wall_and_touching_it_is_counted():
     near[2] = 0.3                         # low: the legs splay out into the wall
     assert bench_warp.wall_contact_states("antmaze-umaze", np.stack([far, near, far])) == 1
     assert bench_warp.wall_contact_states("ant", far) is None
+
+
+@pytest.mark.long
+@pytest.mark.parametrize("env", ["hopper", "halfcheetah"])   # RK4 and Euler
+def test_c_one_step_is_where_mjx_jax_steps_to(env):
+    import jax
+    m, _ = bench_warp._model(env)
+    rng = np.random.default_rng(0)
+    q = bench_warp.start_qpos(env, m) + 0.01 * rng.standard_normal((3, m.nq))
+    v = 0.1 * rng.standard_normal((3, m.nv))
+    a = rng.uniform(-1, 1, (3, m.nu))
+    c = bench_warp.c_one_step(env, q, v, a)
+    j = np.asarray(bench_warp.make_one_step(env, "jax", 3)(q, v, a), np.float64)
+    assert c.shape == (3, m.nq) and np.abs(c - q).max() > 1e-3        # the states did move
+    assert np.abs(c - j).max() < 1e-4                                  # float32 MJX: the same
+    # a wrong action is another step: the comparison can tell
+    assert np.abs(bench_warp.c_one_step(env, q, v, -a) - j).max() > 1e-3
