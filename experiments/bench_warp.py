@@ -16,9 +16,10 @@ fresh data, which drops the solver's warm start). A maze's worlds start 1 m from
 (``MAZE_START_XY``), and ``wall_contact_states`` counts the JAX rollout's states in which
 the ant touches one. ``one_step_vs_c``: each implementation's one step against C MuJoCo's
 (float64, every contact pair) from the same states (a maze: apart for those touching a
-wall). Speed: ``jit(lax.scan)`` of ``--steps``
-env steps over a ``vmap`` of each ``--batch`` worlds, compile excluded, best of 3: env steps
-per second. Needs ``warp-lang`` and ``mujoco-warp`` (the registry has 1.19.0 and 4.0.0; not in
+wall), and that of MJX-JAX with C's plane-capsule contact frames (``jax_c_frames``: what
+``gym_mjx`` and AntMaze's envs step; raw ``mjx.step`` of either implementation has MJX's).
+Speed: ``jit(lax.scan)`` of ``--steps`` env steps over a ``vmap`` of each ``--batch`` worlds,
+compile excluded, best of 3: env steps per second. Needs ``warp-lang`` and ``mujoco-warp`` (the registry has 1.19.0 and 4.0.0; not in
 the project's dependencies); without them ``--impls warp`` is refused in one line.
 """
 
@@ -192,6 +193,7 @@ def make_rollout(env: str, impl: str, batch: int, steps: int, nudge: float = 0.0
     return run
 
 
+JAX_C_FRAMES = "jax_c_frames"   # one_step_vs_c's third entry: the envs' own MJX-JAX step
 NUDGE = 1e-6   # the chaos reference: the JAX rollout against itself from states this far off
 
 
@@ -221,9 +223,16 @@ def parity(env: str, batch: int, steps: int, seed: int = 0) -> dict:
            for impl in IMPLS}
     step_gap = {impl: np.abs(one[impl] - nxt.reshape(steps * batch, -1)).max(axis=1)
                 .reshape(steps, batch) for impl in IMPLS}
+    # and MJX-JAX with MuJoCo C's plane-capsule contact frames, as gym_mjx's and AntMaze's envs
+    # step (the frames are JAX-only: traced while gym_mjx swaps them in)
+    from qgdp_jax.envs.gym_mjx import _c_contact_frames
+    with _c_contact_frames():
+        one[JAX_C_FRAMES] = np.asarray(make_one_step(env, "jax", steps * batch)(*flat),
+                                       np.float64)
     # the same steps in C MuJoCo (float64, all pairs): which implementation is nearer to it,
     # in a maze apart for the states that touch a wall
-    c_gap = {impl: np.abs(one[impl] - c_one_step(env, *flat)).max(axis=1) for impl in IMPLS}
+    c_next = c_one_step(env, *flat)
+    c_gap = {impl: np.abs(x - c_next).max(axis=1) for impl, x in one.items()}
     wall = touches_wall(env, flat[0])
 
     def summary(g):
@@ -235,7 +244,7 @@ def parity(env: str, batch: int, steps: int, seed: int = 0) -> dict:
 
     return dict(env=env, batch=batch, steps=steps,
                 wall_contact_states=None if wall is None else int(wall.sum()),
-                one_step_vs_c={impl: summary(c_gap[impl]) for impl in IMPLS},
+                one_step_vs_c={impl: summary(g) for impl, g in c_gap.items()},
                 one_step_qpos_gap_max=float(step_gap["warp"].max()),
                 one_step_qpos_gap_median=float(np.median(step_gap["warp"])),
                 one_step_jax_refresh_gap_max=float(step_gap["jax"].max()),

@@ -96,3 +96,13 @@ def test_c_one_step_is_where_mjx_jax_steps_to(env):
     assert np.abs(c - j).max() < 1e-4                                  # float32 MJX: the same
     # a wrong action is another step: the comparison can tell
     assert np.abs(bench_warp.c_one_step(env, q, v, -a) - j).max() > 1e-3
+
+
+@pytest.mark.long
+def test_parity_reports_each_step_against_c_mujoco_with_and_without_c_frames():
+    pytest.importorskip("mujoco_warp")
+    r = bench_warp.parity("hopper", batch=2, steps=5)
+    vs_c = r["one_step_vs_c"]
+    assert set(vs_c) == {"jax", "warp", bench_warp.JAX_C_FRAMES}
+    assert all(g["max"] < 1e-3 and "max_touching_wall" not in g for g in vs_c.values())
+    assert r["wall_contact_states"] is None
