@@ -17,10 +17,12 @@ fresh data, which drops the solver's warm start). A maze's worlds start 1 m from
 the ant touches one. ``one_step_vs_c``: each implementation's one step against C MuJoCo's
 (float64, every contact pair) from the same states (a maze: apart for those touching a
 wall), and that of MJX-JAX with C's plane-capsule contact frames (``jax_c_frames``: what
-``gym_mjx`` and AntMaze's envs step; raw ``mjx.step`` of either implementation has MJX's).
+``gym_mjx`` and AntMaze's envs step; raw ``mjx.step`` of either implementation has MJX's;
+a maze adds ``jax_c_frames_all_pairs``, the same without the ``max_geom_pairs`` filter).
 Speed: ``jit(lax.scan)`` of ``--steps`` env steps over a ``vmap`` of each ``--batch`` worlds,
-compile excluded, best of 3: env steps per second. Needs ``warp-lang`` and ``mujoco-warp`` (the registry has 1.19.0 and 4.0.0; not in
-the project's dependencies); without them ``--impls warp`` is refused in one line.
+compile excluded, best of 3: env steps per second. Needs ``warp-lang`` and ``mujoco-warp``
+(the registry has 1.19.0 and 4.0.0; not in the project's dependencies); without them
+``--impls warp`` is refused in one line.
 """
 
 from __future__ import annotations
@@ -56,10 +58,13 @@ def check_impls(impls) -> None:
                             "warp-lang==1.19.0 mujoco-warp==4.0.0") from None
 
 
-def _model(env: str):
+def _model(env: str, all_pairs: bool = False):
+    """(C model, frame skip); ``all_pairs``: a maze without its ``max_geom_pairs`` filter."""
     if env in MAZES:
         from qgdp_jax.envs import antmaze
-        return antmaze.mj_model(env.removeprefix("antmaze-")), antmaze.FRAME_SKIP
+        maze = env.removeprefix("antmaze-")
+        return (antmaze.mj_model(maze, None) if all_pairs else antmaze.mj_model(maze),
+                antmaze.FRAME_SKIP)
     from qgdp_jax.envs import gym_mjx
     return gym_mjx._mj_model(env), int(gym_mjx._DEFAULTS[env]["frame_skip"])
 
@@ -134,13 +139,14 @@ def _data(m, impl: str, batch: int):
     return mjx.make_data(m, impl=impl)
 
 
-def make_one_step(env: str, impl: str, batch: int):
+def make_one_step(env: str, impl: str, batch: int, all_pairs: bool = False):
     """jitted ``step(qpos, qvel, ctrl) -> qpos`` after one env step from each of ``batch``
-    given states (a fresh data with that qpos, qvel and ctrl: what the step reads)."""
+    given states (a fresh data with that qpos, qvel and ctrl: what the step reads);
+    ``all_pairs``: a maze's model without its ``max_geom_pairs`` filter."""
     import jax
     from mujoco import mjx
 
-    m, frame_skip = _model(env)
+    m, frame_skip = _model(env, all_pairs)
     mx = mjx.put_model(m, impl=impl)
     d0 = _data(m, impl, batch)
 
@@ -194,6 +200,7 @@ def make_rollout(env: str, impl: str, batch: int, steps: int, nudge: float = 0.0
 
 
 JAX_C_FRAMES = "jax_c_frames"   # one_step_vs_c's third entry: the envs' own MJX-JAX step
+JAX_C_FRAMES_ALL_PAIRS = "jax_c_frames_all_pairs"   # a maze's fourth: that, unfiltered
 NUDGE = 1e-6   # the chaos reference: the JAX rollout against itself from states this far off
 
 
@@ -229,6 +236,9 @@ def parity(env: str, batch: int, steps: int, seed: int = 0) -> dict:
     with _c_contact_frames():
         one[JAX_C_FRAMES] = np.asarray(make_one_step(env, "jax", steps * batch)(*flat),
                                        np.float64)
+        if env in MAZES:   # and without the max_geom_pairs filter: what the filter costs
+            one[JAX_C_FRAMES_ALL_PAIRS] = np.asarray(make_one_step(
+                env, "jax", steps * batch, all_pairs=True)(*flat), np.float64)
     # the same steps in C MuJoCo (float64, all pairs): which implementation is nearer to it,
     # in a maze apart for the states that touch a wall
     c_next = c_one_step(env, *flat)

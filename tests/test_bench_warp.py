@@ -106,3 +106,10 @@ def test_parity_reports_each_step_against_c_mujoco_with_and_without_c_frames():
     assert set(vs_c) == {"jax", "warp", bench_warp.JAX_C_FRAMES}
     assert all(g["max"] < 1e-3 and "max_touching_wall" not in g for g in vs_c.values())
     assert r["wall_contact_states"] is None
+
+
+def test_a_maze_without_its_filter_is_the_same_model_but_the_numeric():
+    m, _ = bench_warp._model("antmaze-umaze")
+    u, _ = bench_warp._model("antmaze-umaze", all_pairs=True)
+    assert (u.ngeom, u.nq, u.nu) == (m.ngeom, m.nq, m.nu)
+    assert m.numeric_data[0] == 16 and u.nnumeric == m.nnumeric - 1   # init_qpos stays
