@@ -13,10 +13,9 @@ from states 1e-6 apart (``chaos_qpos_gap``: contacts amplify any float differenc
 step's own disagreement: one env step of each implementation from every state of the JAX
 rollout (``one_step_qpos_gap_*``; ``one_step_jax_refresh_gap_max`` is JAX's own step from a
 fresh data, which drops the solver's warm start). A maze's worlds start 1 m from a wall
-(``MAZE_START_XY``), and ``wall_contact_states`` counts the JAX rollout's states in which
-the ant touches one. ``one_step_vs_c``: each implementation's one step against C MuJoCo's
-(float64, every contact pair) from the same states (a maze: apart for those touching a
-wall), and that of MJX-JAX with C's plane-capsule contact frames (``jax_c_frames``: what
+(``MAZE_START_XY``). ``one_step_vs_c``: each implementation's one step against C MuJoCo's
+(float64, every contact pair) from the same states (a maze: apart for the steps in which C's
+ant touches a wall, ``wall_contact_states`` of them), and that of MJX-JAX with C's plane-capsule contact frames (``jax_c_frames``: what
 ``gym_mjx`` and AntMaze's envs step; raw ``mjx.step`` of either implementation has MJX's;
 a maze adds ``jax_c_frames_all_pairs``, the same without the ``max_geom_pairs`` filter).
 Speed: ``jit(lax.scan)`` of ``--steps`` env steps over a ``vmap`` of each ``--batch`` worlds,
@@ -79,36 +78,17 @@ def start_qpos(env: str, m):
     return q
 
 
-def touches_wall(env: str, qpos):
-    """(N,) bool for the states ``qpos`` (..., nq): the ant in contact with a wall (a C MuJoCo
-    contact, margin included, between an ant geom and a ``block_i_j`` wall box); None for an
-    env without walls."""
-    if env not in MAZES:
-        return None
+def _wall_geoms(m) -> set:
     import mujoco
-    import numpy as np
-    m, _ = _model(env)
-    walls = {g for g in range(m.ngeom)
-             if (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or "").startswith("block_")}
-    d = mujoco.MjData(m)
-    out = []
-    for q in np.asarray(qpos, np.float64).reshape(-1, m.nq):
-        d.qpos[:] = q
-        mujoco.mj_forward(m, d)
-        out.append(any(int(c.geom[0]) in walls or int(c.geom[1]) in walls
-                       for c in d.contact[:d.ncon]))
-    return np.asarray(out, bool)
-
-
-def wall_contact_states(env: str, qpos) -> int | None:
-    """How many of the states ``qpos`` touch a wall (``touches_wall``); None without walls."""
-    t = touches_wall(env, qpos)
-    return None if t is None else int(t.sum())
+    return {g for g in range(m.ngeom)
+            if (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or "").startswith("block_")}
 
 
 def c_one_step(env: str, qpos, qvel, ctrl):
-    """(N, nq) float64: one env step of C MuJoCo (all contact pairs, float64) from each of the N
-    states, each from a fresh data as ``make_one_step``'s; RK4 models by
+    """One env step of C MuJoCo (all contact pairs, float64) from each of the N states, each
+    from a fresh data as ``make_one_step``'s: ((N, nq) next qpos, (N,) bool: the ant touched a
+    wall (a contact, margin included, with a ``block_i_j`` box) at the start of any of the
+    step's frames or at its end; None for an env without walls). RK4 models step by
     ``gym_mjx.classic_rk4_step`` (the RK4 MJX implements), the others by ``mj_step``."""
     import mujoco
     import numpy as np
@@ -116,17 +96,28 @@ def c_one_step(env: str, qpos, qvel, ctrl):
     m, frame_skip = _model(env)
     d = mujoco.MjData(m)
     rk4 = m.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4
-    out = []
+    walls = _wall_geoms(m) if env in MAZES else set()
+
+    def at_wall() -> bool:
+        mujoco.mj_forward(m, d)
+        return any(int(c.geom[0]) in walls or int(c.geom[1]) in walls
+                   for c in d.contact[:d.ncon])
+
+    nxt, touched = [], []
     for q, v, a in zip(*(np.asarray(x, np.float64) for x in (qpos, qvel, ctrl))):
         mujoco.mj_resetData(m, d)
         d.qpos[:], d.qvel[:] = q, v
-        if rk4:
-            classic_rk4_step(m, d, a, frame_skip)
-        else:
-            d.ctrl[:] = a
-            mujoco.mj_step(m, d, frame_skip)
-        out.append(d.qpos.copy())
-    return np.asarray(out)
+        hit = False
+        for _ in range(frame_skip):
+            hit = (bool(walls) and at_wall()) or hit
+            if rk4:
+                classic_rk4_step(m, d, a, 1)
+            else:
+                d.ctrl[:] = a
+                mujoco.mj_step(m, d)
+        touched.append((bool(walls) and at_wall()) or hit)
+        nxt.append(d.qpos.copy())
+    return np.asarray(nxt), (np.asarray(touched, bool) if env in MAZES else None)
 
 
 def _data(m, impl: str, batch: int):
@@ -241,9 +232,8 @@ def parity(env: str, batch: int, steps: int, seed: int = 0) -> dict:
                 env, "jax", steps * batch, all_pairs=True)(*flat), np.float64)
     # the same steps in C MuJoCo (float64, all pairs): which implementation is nearer to it,
     # in a maze apart for the states that touch a wall
-    c_next = c_one_step(env, *flat)
+    c_next, wall = c_one_step(env, *flat)
     c_gap = {impl: np.abs(x - c_next).max(axis=1) for impl, x in one.items()}
-    wall = touches_wall(env, flat[0])
 
     def summary(g):
         out = dict(max=float(g.max()), median=float(np.median(g)))
@@ -314,7 +304,7 @@ def main(argv=None) -> int:
                   f"{r['chaos_first_step_above_1e_3']})", flush=True)
             if r["wall_contact_states"] is not None:
                 print(f"{env}: {r['wall_contact_states']} of {a.parity_steps * a.parity_batch} "
-                      "states of the JAX rollout touch a wall", flush=True)
+                      "one-step states touch a wall within the step (C MuJoCo)", flush=True)
             for impl, g in r["one_step_vs_c"].items():
                 print(f"{env}: one env step against C MuJoCo, {impl}: max |qpos gap| "
                       + ", ".join(f"{k} {v:.3g}" for k, v in g.items() if v is not None),

@@ -63,7 +63,7 @@ def test_mazes_are_the_ant_in_walls_at_five_frames_and_not_a_default():
     assert bench_warp.main(["--envs", "antmaze-tiny", "--impls", "jax"]) == 2
 
 
-def test_maze_worlds_start_by_a_wall_and_touching_it_is_counted():
+def test_maze_worlds_start_by_a_wall_and_a_step_against_it_is_flagged():
     from qgdp_jax.envs import antmaze
     m, _ = bench_warp._model("antmaze-umaze")
     q = bench_warp.start_qpos("antmaze-umaze", m)
@@ -77,8 +77,15 @@ def test_maze_worlds_start_by_a_wall_and_touching_it_is_counted():
     far = np.array(m.qpos0, np.float64)
     near[1] = -2.0 + 0.25 + 0.05          # torso sphere (radius 0.25) 5 cm from the face
     near[2] = 0.3                         # low: the legs splay out into the wall
-    assert bench_warp.wall_contact_states("antmaze-umaze", np.stack([far, near, far])) == 1
-    assert bench_warp.wall_contact_states("ant", far) is None
+    states = np.stack([far, near, far])
+    still, act = np.zeros((3, m.nv)), np.zeros((3, m.nu))
+    nxt, touched = bench_warp.c_one_step("antmaze-umaze", states, still, act)
+    assert touched.tolist() == [False, True, False] and nxt.shape == (3, m.nq)
+    # the wall holds the torso off: the step ends no nearer to the face than it began
+    assert nxt[1, 1] >= near[1] - 1e-3
+    ant, _ = bench_warp._model("ant")
+    assert bench_warp.c_one_step("ant", ant.qpos0[None], np.zeros((1, ant.nv)),
+                                 np.zeros((1, ant.nu)))[1] is None
 
 
 @pytest.mark.long
@@ -90,12 +97,13 @@ def test_c_one_step_is_where_mjx_jax_steps_to(env):
     q = bench_warp.start_qpos(env, m) + 0.01 * rng.standard_normal((3, m.nq))
     v = 0.1 * rng.standard_normal((3, m.nv))
     a = rng.uniform(-1, 1, (3, m.nu))
-    c = bench_warp.c_one_step(env, q, v, a)
+    c, touched = bench_warp.c_one_step(env, q, v, a)
     j = np.asarray(bench_warp.make_one_step(env, "jax", 3)(q, v, a), np.float64)
     assert c.shape == (3, m.nq) and np.abs(c - q).max() > 1e-3        # the states did move
     assert np.abs(c - j).max() < 1e-4                                  # float32 MJX: the same
     # a wrong action is another step: the comparison can tell
-    assert np.abs(bench_warp.c_one_step(env, q, v, -a) - j).max() > 1e-3
+    assert np.abs(bench_warp.c_one_step(env, q, v, -a)[0] - j).max() > 1e-3
+    assert touched is None
 
 
 @pytest.mark.long
