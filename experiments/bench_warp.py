@@ -15,9 +15,10 @@ rollout (``one_step_qpos_gap_*``; ``one_step_jax_refresh_gap_max`` is JAX's own 
 fresh data, which drops the solver's warm start). A maze's worlds start 1 m from a wall
 (``MAZE_START_XY``). ``one_step_vs_c``: each implementation's one step against C MuJoCo's
 (float64, every contact pair) from the same states (a maze: apart for the steps in which C's
-ant touches a wall, ``wall_contact_states`` of them), and that of MJX-JAX with C's plane-capsule contact frames (``jax_c_frames``: what
-``gym_mjx`` and AntMaze's envs step; raw ``mjx.step`` of either implementation has MJX's;
-a maze adds ``jax_c_frames_all_pairs``, the same without the ``max_geom_pairs`` filter).
+ant touches a wall, ``wall_contact_states`` of them), and that of MJX-JAX with C's
+plane-capsule contact frames (``jax_c_frames``: what ``gym_mjx`` and AntMaze's envs step;
+raw ``mjx.step`` of either implementation has MJX's; a maze adds ``jax_c_frames_all_pairs``,
+the same without the ``max_geom_pairs`` filter).
 Speed: ``jit(lax.scan)`` of ``--steps`` env steps over a ``vmap`` of each ``--batch`` worlds,
 compile excluded, best of 3: env steps per second. Needs ``warp-lang`` and ``mujoco-warp``
 (the registry has 1.19.0 and 4.0.0; not in the project's dependencies); without them
