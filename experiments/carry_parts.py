@@ -27,7 +27,7 @@ import os
 import sys
 import tarfile
 
-from experiments.common import ArgumentParser, UserError, cli_main, exit_status
+from experiments.common import ArgumentParser, UserError, cli_main, exit_status, write_json
 
 MANIFEST = "manifest.json"
 MIB = 1 << 20
@@ -89,9 +89,7 @@ def pack(folder: str, out: str, max_mib: float) -> dict:
         parts.append({"name": part_name(i), "bytes": len(chunk), "sha256": _sha256(chunk)})
     manifest = {"format": "tar.xz in parts", "bytes": len(data), "sha256": _sha256(data),
                 "files": paths, "parts": parts}
-    with open(os.path.join(out, MANIFEST), "w") as fh:
-        json.dump(manifest, fh, indent=1)
-        fh.write("\n")
+    write_json(os.path.join(out, MANIFEST), manifest, indent=1)
     return manifest
 
 
