@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import typing
 from typing import Any, Callable, ClassVar, NamedTuple
 
 import flax.linen as nn
@@ -29,7 +30,7 @@ import optax
 from flax import struct
 
 from qgdp_jax.agent import dispatch_key
-from qgdp_jax.config import ConfigError
+from qgdp_jax.config import ConfigError, QGDPConfig
 from qgdp_jax.data import Dataset
 from qgdp_jax.networks import MLP
 
@@ -93,7 +94,8 @@ def positive_int(name: str, value) -> None:
         raise ConfigError(f"{name} must be an integer > 0, got {value!r}")
 
 
-MISH_BACKWARDS = ("autodiff", "recompute")
+# the settings of qGDP's own field (QGDPConfig.mish_backward), so the two cannot drift apart
+MISH_BACKWARDS = typing.get_args(typing.get_type_hints(QGDPConfig)["mish_backward"])
 
 
 def check_mish_backward(cfg) -> None:
