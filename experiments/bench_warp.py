@@ -79,12 +79,6 @@ def start_qpos(env: str, m):
     return q
 
 
-def _wall_geoms(m) -> set:
-    import mujoco
-    return {g for g in range(m.ngeom)
-            if (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or "").startswith("block_")}
-
-
 def c_one_step(env: str, qpos, qvel, ctrl):
     """One env step of C MuJoCo (all contact pairs, float64) from each of the N states, each
     from a fresh data as ``make_one_step``'s: ((N, nq) next qpos, (N,) bool: the ant touched a
@@ -97,7 +91,11 @@ def c_one_step(env: str, qpos, qvel, ctrl):
     m, frame_skip = _model(env)
     d = mujoco.MjData(m)
     rk4 = m.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4
-    walls = _wall_geoms(m) if env in MAZES else set()
+    if env in MAZES:
+        from qgdp_jax.envs import antmaze
+        walls = antmaze.wall_geom_ids(m)
+    else:
+        walls = frozenset()
 
     def at_wall() -> bool:
         mujoco.mj_forward(m, d)

@@ -46,6 +46,8 @@ def test_walls_exactly_where_the_map_says(maze):
             boxes[mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g)] = g
     want = {f"block_{i}_{j}" for i, r in enumerate(rows) for j, ch in enumerate(r) if ch == "1"}
     assert set(boxes) == want
+    assert antmaze.wall_geom_ids(m) == set(boxes.values())      # the walls, and only they
+    assert antmaze.wall_geom_ids(antmaze.mj_model(None)) == set()   # the bare ant: none
     for name, g in boxes.items():
         i, j = map(int, name.split("_")[1:])
         np.testing.assert_allclose(m.geom_pos[g], [4 * j - 4, 4 * i - 4, 1.0])
@@ -274,8 +276,7 @@ def _physics(out):
         dd.qpos[:] = np.asarray(s.pipeline_state.qpos)
         dd.qvel[:] = np.asarray(s.pipeline_state.qvel)
         mujoco.mj_forward(mm, dd)
-    walls = {g for g in range(m.ngeom)
-             if mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g).startswith("block_")}
+    walls = antmaze.wall_geom_ids(m)
     rng = np.random.default_rng(0)
     errs, wall_contacts, obs_err, flags, wall_effect = [], 0, [], [], []
     for _ in range(PHYS_STEPS):

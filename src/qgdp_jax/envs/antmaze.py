@@ -227,6 +227,14 @@ def mj_model(maze: str | None, max_geom_pairs: int | None = DEFAULT_MAX_GEOM_PAI
     return mujoco.MjModel.from_xml_string(maze_xml(maze, max_geom_pairs))
 
 
+def wall_geom_ids(model) -> frozenset:
+    """The geom ids of a maze model's wall boxes (``maze_xml``'s ``block_i_j``)."""
+    import mujoco
+    return frozenset(g for g in range(model.ngeom)
+                     if (mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g) or "")
+                     .startswith("block_"))
+
+
 # ------------------------------------------------------------------------------ goals, starts
 
 def goal_noise_xy(maze: str, cell, u1, u2):
