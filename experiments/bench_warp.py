@@ -222,8 +222,8 @@ def parity(env: str, batch: int, steps: int, seed: int = 0) -> dict:
                 .reshape(steps, batch) for impl in IMPLS}
     # and MJX-JAX with MuJoCo C's plane-capsule contact frames, as gym_mjx's and AntMaze's envs
     # step (the frames are JAX-only: traced while gym_mjx swaps them in)
-    from qgdp_jax.envs.gym_mjx import _c_contact_frames
-    with _c_contact_frames():
+    from qgdp_jax.envs.gym_mjx import c_plane_capsule_frames
+    with c_plane_capsule_frames():
         one[JAX_C_FRAMES] = np.asarray(make_one_step(env, "jax", steps * batch)(*flat),
                                        np.float64)
         if env in MAZES:   # and without the max_geom_pairs filter: what the filter costs

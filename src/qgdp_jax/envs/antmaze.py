@@ -389,8 +389,8 @@ class _AntPhysics:
         return "mjx-antmaze"
 
     def _frames(self):
-        from qgdp_jax.envs.gym_mjx import _c_contact_frames
-        return _c_contact_frames(self.c_contact_frames)
+        from qgdp_jax.envs.gym_mjx import c_plane_capsule_frames
+        return c_plane_capsule_frames(self.c_contact_frames)
 
     def pipeline_init(self, qpos, qvel):
         import jax.numpy as jnp

@@ -134,7 +134,11 @@ def _plane_capsule_c():
 
 
 @contextlib.contextmanager
-def _c_contact_frames(enabled: bool = True):
+def c_plane_capsule_frames(enabled: bool = True):
+    """Context: MJX programs traced inside it collide planes with capsules in MuJoCo C's
+    contact frames (``_plane_capsule_c``) instead of MJX's own; ``enabled=False`` is a no-op.
+    Only tracing is affected (a compiled program keeps the frames it was traced with); the
+    swap patches a module-level table, so it is not thread-safe against other tracing."""
     if not enabled:
         yield
         return
@@ -211,7 +215,7 @@ class GymMJXEnv:
         dtype = d.qpos.dtype
         qpos = jnp.asarray(qpos, dtype)
         d = d.replace(qpos=qpos, qvel=jnp.asarray(qvel, dtype))
-        with _c_contact_frames(self.c_contact_frames):
+        with c_plane_capsule_frames(self.c_contact_frames):
             d = mjx.forward(self.sys, d)   # Gymnasium's set_state: mj_forward, no rnePost
         # MJX's kinematics writes normalized free-joint quaternions back into qpos; MuJoCo's
         # mj_forward leaves qpos alone (ant's reset obs shows the raw noisy quaternion). The
@@ -326,7 +330,7 @@ class GymMJXEnv:
         action = jnp.asarray(action)
         xy_before = self._xy(d0)
         d = d0.replace(ctrl=action.astype(dtype))
-        with _c_contact_frames(self.c_contact_frames):
+        with c_plane_capsule_frames(self.c_contact_frames):
             d = jax.lax.fori_loop(0, self.frame_skip, lambda _, dd: mjx.step(self.sys, dd), d)
         if self.name == "ant":
             d = mjx.rne_postconstraint(self.sys, d)   # cfrc_ext, as Gymnasium does
