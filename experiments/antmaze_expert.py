@@ -4,8 +4,9 @@
     python -m experiments.antmaze_expert evaluate --out DIR [--mazes umaze medium large]
         [--episodes 100] [--noise 0.0] [--assets DIR]
 
-``train`` runs ``sac.make_sac`` on ``antmaze.AntDirectionEnv`` for ``--wall-seconds`` (the
-first chunk's compilation included; a final 1000-step evaluation of the deterministic policy
+``train`` runs ``sac.make_sac`` on ``antmaze.AntDirectionEnv`` for ``--wall-seconds`` (counted
+from the start of training: env build, init and compiles included; it stops before a chunk
+that would end past it, by the last chunk's time; a final 1000-step evaluation of the deterministic policy
 follows unless ``--eval-episodes 0``; ``--eval-groups K`` evaluates in the loop instead, at
 almost no cost, as the v2 behaviour runs do) and
 writes DIR/ant_expert.npz (float16 actor, the artefact ``antmaze.load_expert`` reads),
@@ -82,6 +83,7 @@ def _save_artefact(out: str, ts, hidden, result: dict) -> None:
 
 
 def train(a) -> dict:
+    t_start = time.time()   # --wall-seconds counts from here: env build, init, compiles
     import jax
     from qgdp_jax.envs import antmaze
     from qgdp_jax.data import behaviour_sac as sac
@@ -116,8 +118,10 @@ def train(a) -> dict:
     last_save = t0
     ret_sum = ret_cnt = 0.0
     while True:
+        t_chunk = time.time()
         ts, m = train_chunk(ts, a.chunk_iters)
         m = jax.device_get(m)
+        chunk_s = time.time() - t_chunk   # the next chunk's estimate (the first compiles too)
         ret_sum += float(m["ret_sum"])
         ret_cnt += float(m["ret_cnt"])
         wall = time.time() - t0
@@ -126,7 +130,10 @@ def train(a) -> dict:
                               eval_return=float(r.mean()), eval_std=float(r.std())))
             print(f"eval of step {frozen_at}: return {r.mean():.1f} +- {r.std():.1f} "
                   f"({len(r)} episodes, stochastic)", flush=True)
-        done = wall > a.wall_seconds or int(ts.env_steps) >= a.max_steps
+        # stop before a chunk that would end past --wall-seconds: a run killed mid-chunk
+        # loses everything since its last save
+        done = (time.time() - t_start + chunk_s > a.wall_seconds
+                or int(ts.env_steps) >= a.max_steps)
         if time.time() - last_save > a.save_every_s or done:
             curve.append(dict(env_steps=int(ts.env_steps), wall_s=round(wall_before + wall, 1),
                               train_return=ret_sum / max(ret_cnt, 1.0),
@@ -223,7 +230,9 @@ def main(argv=None) -> int:
     t = sub.add_parser("train")
     t.add_argument("--out", required=True)
     t.add_argument("--resume", action="store_true")
-    t.add_argument("--wall-seconds", type=float, default=500)
+    t.add_argument("--wall-seconds", type=float, default=500,
+                   help="this process's time budget, start-up and compiles included: no chunk "
+                        "is started that would end past it (estimated by the last chunk)")
     t.add_argument("--max-steps", type=int, default=100_000_000)
     t.add_argument("--save-every-s", type=float, default=60)
     t.add_argument("--num-envs", type=int, default=256)

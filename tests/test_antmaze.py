@@ -244,6 +244,45 @@ def test_expert_trains_with_in_loop_evals_and_resumes_on_more_envs(tmp_path, mon
     assert {r["num_envs"] for r in rec["curve"]} == {4, 8} and rec["env_steps"] == 300
 
 
+def test_expert_stops_before_a_chunk_that_would_end_past_its_wall_seconds(tmp_path, monkeypatch):
+    """On a clock that start-up moves by 5 s and each chunk by 10 s, --wall-seconds 40 trains
+    the chunks that end at 15, 25 and 35 s and stops: the next would end at 45 (counting from
+    after start-up, as before, it would train two more, the last ending at 55)."""
+    import types
+    from experiments import antmaze_expert
+    from qgdp_jax.data import behaviour_sac as sac
+    monkeypatch.setattr(antmaze, "make_direction_env",
+                        lambda cfg: _DirectionStandIn(cfg.episode_length))
+    clock, ends = [0.0], []
+    monkeypatch.setattr(antmaze_expert, "time", types.SimpleNamespace(time=lambda: clock[0]))
+    real_make_sac = sac.make_sac
+
+    def make_sac(*args, **kw):
+        init, chunk, actor = real_make_sac(*args, **kw)
+
+        def slow_init(key):
+            clock[0] += 5.0
+            return init(key)
+
+        def slow_chunk(ts, n):
+            out = chunk(ts, n)
+            clock[0] += 10.0
+            ends.append(clock[0])
+            return out
+        return slow_init, slow_chunk, actor
+
+    monkeypatch.setattr(sac, "make_sac", make_sac)
+    out = str(tmp_path)
+    assert antmaze_expert.main(["train", "--out", out, "--updates-per-iter", "1",
+                                "--batch-size", "8", "--warmup-steps", "8", "--hidden", "8",
+                                "8", "--chunk-iters", "5", "--episode-length", "10",
+                                "--eval-episodes", "0", "--num-envs", "4",
+                                "--wall-seconds", "40"]) == 0
+    assert ends == [15.0, 25.0, 35.0]
+    rec = json.load(open(os.path.join(out, "ant_expert.json")))
+    assert rec["env_steps"] == 3 * 5 * 4 and rec["curve"][-1]["env_steps"] == 60
+
+
 def test_expert_cli_bad_input_exits_2(tmp_path, capsys):
     from experiments import antmaze_expert
     out = str(tmp_path)
