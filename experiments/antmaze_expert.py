@@ -6,10 +6,10 @@
 
 ``train`` runs ``sac.make_sac`` on ``antmaze.AntDirectionEnv`` for ``--wall-seconds`` (counted
 from the start of training: env build, init and compiles included; it stops before a chunk
-that would end past it, by the last chunk's time; a final 1000-step evaluation of the deterministic policy
-follows unless ``--eval-episodes 0``; ``--eval-groups K`` evaluates in the loop instead, at
-almost no cost, as the v2 behaviour runs do) and
-writes DIR/ant_expert.npz (float16 actor, the artefact ``antmaze.load_expert`` reads),
+that would end past it, by the last chunk's time; a final 1000-step evaluation of the
+deterministic policy follows unless ``--eval-episodes 0``; ``--eval-groups K`` evaluates in
+the loop instead, at almost no cost, as the v2 behaviour runs do) and writes
+DIR/ant_expert.npz (float16 actor, the artefact ``antmaze.load_expert`` reads),
 DIR/ant_expert.json (curve, settings, device, timings) and DIR/ant_expert_state.npz (networks,
 optimizers, temperature, env-step count: ``--resume`` continues from it; the replay buffer is
 not saved, so a resumed run refills it with its current policy). Saves every
