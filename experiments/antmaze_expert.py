@@ -231,8 +231,8 @@ def main(argv=None) -> int:
     t.add_argument("--out", required=True)
     t.add_argument("--resume", action="store_true")
     t.add_argument("--wall-seconds", type=float, default=500,
-                   help="this process's time budget, start-up and compiles included: no chunk "
-                        "is started that would end past it (estimated by the last chunk)")
+                   help="the budget from the start of training (env build, init and compiles "
+                        "included): no chunk starts that would end past it (by the last chunk)")
     t.add_argument("--max-steps", type=int, default=100_000_000)
     t.add_argument("--save-every-s", type=float, default=60)
     t.add_argument("--num-envs", type=int, default=256)
