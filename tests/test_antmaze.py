@@ -198,6 +198,47 @@ def test_relabel_and_stats_constructed():
     assert antmaze_data._chunk_len(1001) == 91
 
 
+def test_collect_goes_on_from_the_groups_an_interrupted_build_saved(tmp_path, monkeypatch):
+    """5 episodes of 5 steps in groups of 2 (a stand-in for the maze rollout): a collect cut in
+    its third group leaves the first two saved, and the same tag rolls only the third and
+    returns the uncut rows exactly; another tag (another build) rolls all three again."""
+    runs = []
+
+    def collect_fn(task, num_envs, chunk, hidden, max_geom_pairs, action_noise):
+        def init(keys):
+            return jax.vmap(lambda k: jax.random.normal(k, (antmaze.OBS_DIM,)))(keys)
+
+        def run(params, s, keys, t0):
+            runs.append(t0)
+            steps = [s + i + 1.0 for i in range(chunk)]
+            obs = jnp.stack([s] + steps[:-1])
+            return steps[-1], dict(observations=obs, next_observations=jnp.stack(steps),
+                                   actions=obs[..., :antmaze.ACTION_DIM], goals=obs[..., :2])
+        return init, run
+
+    monkeypatch.setattr(antmaze_data, "_collect_fn", collect_fn)
+    kw = dict(task="antmaze-umaze", params=None, hidden=(8,), key=jax.random.PRNGKey(3),
+              transitions=23, num_envs=2, episode_steps=5)
+    full = antmaze_data.collect(**kw)
+    assert full["observations"].shape == (23, antmaze.OBS_DIM) and len(runs) == 3
+    part = str(tmp_path / "partial")
+
+    def cut(done):
+        if done > 20:   # the third group's rows
+            raise KeyboardInterrupt
+    with pytest.raises(KeyboardInterrupt):
+        antmaze_data.collect(**kw, progress=cut, partial=part, tag="a")
+    assert sorted(os.listdir(part)) == ["group_00000.npz", "group_00001.npz", "tag.txt"]
+    del runs[:]
+    again = antmaze_data.collect(**kw, partial=part, tag="a")
+    assert len(runs) == 1 and set(again) == set(full)
+    for k in full:
+        np.testing.assert_array_equal(again[k], full[k])
+    del runs[:]
+    antmaze_data.collect(**kw, partial=part, tag="b")
+    assert len(runs) == 3 and open(os.path.join(part, "tag.txt")).read() == "b"
+
+
 class _DirectionStandIn:
     """The direction task's shapes (29 obs, 8 actions), reward 1 per step, no termination."""
 

@@ -37,6 +37,7 @@ import numpy as np
 
 from qgdp_jax.envs import antmaze
 from qgdp_jax.data import DataError, Dataset, make_dataset
+from qgdp_jax.util.files import atomic_open, atomic_path
 
 GENERATOR_VERSION = 1
 EPISODE_STEPS = 1001
@@ -99,12 +100,35 @@ def _collect_fn(task: str, num_envs: int, chunk: int, hidden: tuple,
     return init, run
 
 
+def _saved_groups(partial: str | None, tag: str) -> str | None:
+    """``partial`` ready for this build's groups: a folder of another build (other ``tag``)
+    is emptied first."""
+    import shutil
+    if partial is None:
+        return None
+    tag_file = os.path.join(partial, "tag.txt")
+    if os.path.isdir(partial):
+        old = open(tag_file).read() if os.path.exists(tag_file) else None
+        if old != tag:
+            shutil.rmtree(partial)
+    if not os.path.isdir(partial):
+        os.makedirs(partial)
+        with atomic_open(tag_file) as f:
+            f.write(tag)
+    return partial
+
+
 def collect(task: str, params, hidden, key, transitions: int, num_envs: int,
             episode_steps: int = EPISODE_STEPS, max_geom_pairs: int | None =
             antmaze.DEFAULT_MAX_GEOM_PAIRS, action_noise: float = ACTION_NOISE,
-            progress=None) -> dict:
+            progress=None, partial: str | None = None, tag: str = "") -> dict:
     """Episode-major raw arrays (``transitions`` rows) of the collection protocol, unrelabelled:
-    observations, actions, next_observations, goals (the episode's navigation goal)."""
+    observations, actions, next_observations, goals (the episode's navigation goal).
+
+    ``partial``: a folder where each finished group of ``num_envs`` episodes is saved, and
+    from which a later call with the same ``tag`` (what identifies the build) takes the groups
+    already there instead of rolling them again (a group depends only on its episodes' keys,
+    so the rows are the same as an uncut build's)."""
     import jax
     if transitions < 1 or num_envs < 1 or episode_steps < 1:
         raise DataError("transitions, num_envs and episode_steps must be >= 1")
@@ -112,10 +136,18 @@ def collect(task: str, params, hidden, key, transitions: int, num_envs: int,
     chunk = _chunk_len(episode_steps)
     init, run = _collect_fn(antmaze.get_task(task).name, num_envs, chunk, tuple(hidden),
                             max_geom_pairs, float(action_noise))
+    partial = _saved_groups(partial, tag)
     parts = []
     for g in range(math.ceil(episodes / num_envs)):
         ids = g * num_envs + np.arange(num_envs)   # the last group is padded, then dropped
         keep = min(num_envs, episodes - g * num_envs)
+        saved = None if partial is None else os.path.join(partial, f"group_{g:05d}.npz")
+        if saved is not None and os.path.exists(saved):
+            with np.load(saved) as z:
+                parts.append({k: z[k] for k in z.files})
+            if progress:
+                progress((g * num_envs + keep) * episode_steps)
+            continue
         keys = jax.vmap(lambda e: jax.random.fold_in(key, e))(ids)
         s = init(keys)
         trs = []
@@ -128,6 +160,10 @@ def collect(task: str, params, hidden, key, transitions: int, num_envs: int,
         for k in trs[0]:
             x = np.concatenate([p[k] for p in trs], 0)[:, :keep]   # (T, keep, ...)
             group[k] = np.swapaxes(x, 0, 1).reshape((-1,) + x.shape[2:])   # episode-major
+        if saved is not None:
+            with atomic_path(saved) as tmp:
+                with open(tmp, "wb") as f:
+                    np.savez(f, **group)
         parts.append(group)
     out = {k: np.concatenate([p[k] for p in parts], 0)[:transitions] for k in parts[0]}
     return out
@@ -184,8 +220,21 @@ def build(task: str, seed: int = 0, root: str | None = None, *, force: bool = Fa
             print(f"{t.name}: {min(done, transitions)}/{transitions} transitions, "
                   f"{time.time() - t0:.0f}s", flush=True)
 
+    # an interrupted build goes on from its finished groups (same task, sizes, artefact,
+    # generator and platform: anything else starts afresh)
+    from qgdp_jax.data import recipes
+    tag = json.dumps(dict(task=t.name, seed=seed, transitions=transitions, num_envs=num_envs,
+                          episode_steps=episode_steps, max_geom_pairs=max_geom_pairs,
+                          action_noise=ACTION_NOISE, artefact=expert["sha256"],
+                          generator=GENERATOR_VERSION, platform=recipes.platform_key()),
+                     sort_keys=True)
+    partial = _saved_groups(partial_path(t.name, seed, root), tag)
+    resumed = sum(f.startswith("group_") for f in os.listdir(partial))
+    if resumed and verbose:
+        print(f"{t.name}: going on from {resumed} saved groups of {num_envs} episodes",
+              flush=True)
     raw = collect(t.name, expert["params"], expert["hidden"], key, transitions, num_envs,
-                  episode_steps, max_geom_pairs, ACTION_NOISE, progress)
+                  episode_steps, max_geom_pairs, ACTION_NOISE, progress, partial, tag)
     goal = relabel_goal(t.name, seed)
     arrays = relabel(raw, goal, episode_steps)
     arrays["infos/goal"] = arrays.pop("goals")
@@ -195,9 +244,17 @@ def build(task: str, seed: int = 0, root: str | None = None, *, force: bool = Fa
                               action_noise=ACTION_NOISE,
                               max_geom_pairs=-1 if max_geom_pairs is None else max_geom_pairs,
                               generator_version=GENERATOR_VERSION,
-                              seconds=round(time.time() - t0, 2),
+                              seconds=round(time.time() - t0, 2), resumed_groups=resumed,
                               device=str(jax.devices()[0])))
+    import shutil
+    shutil.rmtree(partial, ignore_errors=True)
     return path
+
+
+def partial_path(task: str, seed: int = 0, root: str | None = None) -> str:
+    """Where an interrupted build keeps its finished episode groups (outside the datasets)."""
+    from qgdp_jax.data.generated import data_dir
+    return os.path.join(data_dir(root), "partial", f"{antmaze.get_task(task).name}-seed{seed}")
 
 
 def load_arrays(task: str, seed: int = 0, root: str | None = None, *, build_missing: bool = True,

@@ -467,7 +467,8 @@ def build(task: str, seed: int = 0, root: str | None = None, *, force: bool = Fa
     return path
 
 
-_VOLATILE = ("seconds", "device")  # kept out of the hdf5 so its bytes (and sha256) are reproducible
+# kept out of the hdf5 (in its .build.json) so its bytes, and sha256, are reproducible
+_VOLATILE = ("seconds", "device", "resumed_groups")
 
 
 def _write(path: str, arrays: dict, attrs: dict) -> None:
