@@ -230,13 +230,14 @@ def test_collect_goes_on_from_the_groups_an_interrupted_build_saved(tmp_path, mo
         antmaze_data.collect(**kw, progress=cut, partial=part, tag="a")
     assert sorted(os.listdir(part)) == ["group_00000.npz", "group_00001.npz", "tag.txt"]
     del runs[:]
-    again = antmaze_data.collect(**kw, partial=part, tag="a")
-    assert len(runs) == 1 and set(again) == set(full)
+    found = []
+    again = antmaze_data.collect(**kw, partial=part, tag="a", on_resume=found.append)
+    assert len(runs) == 1 and found == [2] and set(again) == set(full)
     for k in full:
         np.testing.assert_array_equal(again[k], full[k])
     del runs[:]
-    antmaze_data.collect(**kw, partial=part, tag="b")
-    assert len(runs) == 3 and open(os.path.join(part, "tag.txt")).read() == "b"
+    antmaze_data.collect(**kw, partial=part, tag="b", on_resume=found.append)
+    assert len(runs) == 3 and found == [2] and open(os.path.join(part, "tag.txt")).read() == "b"
 
 
 class _DirectionStandIn:

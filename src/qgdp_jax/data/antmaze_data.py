@@ -31,6 +31,7 @@ import functools
 import json
 import math
 import os
+import shutil
 import time
 
 import numpy as np
@@ -103,12 +104,14 @@ def _collect_fn(task: str, num_envs: int, chunk: int, hidden: tuple,
 def _saved_groups(partial: str | None, tag: str) -> str | None:
     """``partial`` ready for this build's groups: a folder of another build (other ``tag``)
     is emptied first."""
-    import shutil
     if partial is None:
         return None
     tag_file = os.path.join(partial, "tag.txt")
     if os.path.isdir(partial):
-        old = open(tag_file).read() if os.path.exists(tag_file) else None
+        old = None
+        if os.path.exists(tag_file):
+            with open(tag_file) as f:
+                old = f.read()
         if old != tag:
             shutil.rmtree(partial)
     if not os.path.isdir(partial):
@@ -121,14 +124,16 @@ def _saved_groups(partial: str | None, tag: str) -> str | None:
 def collect(task: str, params, hidden, key, transitions: int, num_envs: int,
             episode_steps: int = EPISODE_STEPS, max_geom_pairs: int | None =
             antmaze.DEFAULT_MAX_GEOM_PAIRS, action_noise: float = ACTION_NOISE,
-            progress=None, partial: str | None = None, tag: str = "") -> dict:
+            progress=None, partial: str | None = None, tag: str = "",
+            on_resume=None) -> dict:
     """Episode-major raw arrays (``transitions`` rows) of the collection protocol, unrelabelled:
     observations, actions, next_observations, goals (the episode's navigation goal).
 
     ``partial``: a folder where each finished group of ``num_envs`` episodes is saved, and
     from which a later call with the same ``tag`` (what identifies the build) takes the groups
     already there instead of rolling them again (a group depends only on its episodes' keys,
-    so the rows are the same as an uncut build's)."""
+    so the rows are the same as an uncut build's); ``on_resume(groups)`` is called with how
+    many it found, when it found any."""
     import jax
     if transitions < 1 or num_envs < 1 or episode_steps < 1:
         raise DataError("transitions, num_envs and episode_steps must be >= 1")
@@ -137,6 +142,10 @@ def collect(task: str, params, hidden, key, transitions: int, num_envs: int,
     init, run = _collect_fn(antmaze.get_task(task).name, num_envs, chunk, tuple(hidden),
                             max_geom_pairs, float(action_noise))
     partial = _saved_groups(partial, tag)
+    if partial is not None and on_resume:
+        found = sum(f.startswith("group_") for f in os.listdir(partial))
+        if found:
+            on_resume(found)
     parts = []
     for g in range(math.ceil(episodes / num_envs)):
         ids = g * num_envs + np.arange(num_envs)   # the last group is padded, then dropped
@@ -228,13 +237,17 @@ def build(task: str, seed: int = 0, root: str | None = None, *, force: bool = Fa
                           action_noise=ACTION_NOISE, artefact=expert["sha256"],
                           generator=GENERATOR_VERSION, platform=recipes.platform_key()),
                      sort_keys=True)
-    partial = _saved_groups(partial_path(t.name, seed, root), tag)
-    resumed = sum(f.startswith("group_") for f in os.listdir(partial))
-    if resumed and verbose:
-        print(f"{t.name}: going on from {resumed} saved groups of {num_envs} episodes",
-              flush=True)
+    partial = partial_path(t.name, seed, root)
+    resumed = [0]
+
+    def on_resume(groups):
+        resumed[0] = groups
+        if verbose:
+            print(f"{t.name}: going on from {groups} saved groups of {num_envs} episodes",
+                  flush=True)
     raw = collect(t.name, expert["params"], expert["hidden"], key, transitions, num_envs,
-                  episode_steps, max_geom_pairs, ACTION_NOISE, progress, partial, tag)
+                  episode_steps, max_geom_pairs, ACTION_NOISE, progress, partial, tag,
+                  on_resume)
     goal = relabel_goal(t.name, seed)
     arrays = relabel(raw, goal, episode_steps)
     arrays["infos/goal"] = arrays.pop("goals")
@@ -244,9 +257,8 @@ def build(task: str, seed: int = 0, root: str | None = None, *, force: bool = Fa
                               action_noise=ACTION_NOISE,
                               max_geom_pairs=-1 if max_geom_pairs is None else max_geom_pairs,
                               generator_version=GENERATOR_VERSION,
-                              seconds=round(time.time() - t0, 2), resumed_groups=resumed,
+                              seconds=round(time.time() - t0, 2), resumed_groups=resumed[0],
                               device=str(jax.devices()[0])))
-    import shutil
     shutil.rmtree(partial, ignore_errors=True)
     return path
 
