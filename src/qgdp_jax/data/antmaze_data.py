@@ -237,7 +237,8 @@ def build(task: str, seed: int = 0, root: str | None = None, *, force: bool = Fa
                           action_noise=ACTION_NOISE, artefact=expert["sha256"],
                           generator=GENERATOR_VERSION, platform=recipes.platform_key()),
                      sort_keys=True)
-    partial = partial_path(t.name, seed, root)
+    from qgdp_jax.data.generated import partial_path
+    partial = partial_path(t.name, seed, root, suffix="")
     resumed = [0]
 
     def on_resume(groups):
@@ -261,12 +262,6 @@ def build(task: str, seed: int = 0, root: str | None = None, *, force: bool = Fa
                               device=str(jax.devices()[0])))
     shutil.rmtree(partial, ignore_errors=True)
     return path
-
-
-def partial_path(task: str, seed: int = 0, root: str | None = None) -> str:
-    """Where an interrupted build keeps its finished episode groups (outside the datasets)."""
-    from qgdp_jax.data.generated import data_dir
-    return os.path.join(data_dir(root), "partial", f"{antmaze.get_task(task).name}-seed{seed}")
 
 
 def load_arrays(task: str, seed: int = 0, root: str | None = None, *, build_missing: bool = True,

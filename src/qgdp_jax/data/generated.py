@@ -764,9 +764,11 @@ def _build_v2(task, seed, root, *, force, transitions, num_envs, episode_length,
     return folder
 
 
-def partial_path(task: str, seed: int = 0, root: str | None = None) -> str:
-    """Where an interrupted v2 build keeps its rollout so far (outside the Minari root)."""
-    return os.path.join(data_dir(root), "partial", f"{task}-seed{seed}-v2")
+def partial_path(task: str, seed: int = 0, root: str | None = None,
+                 suffix: str = "-v2") -> str:
+    """Where an interrupted build keeps its rollout so far: ``$QGDP_DATA_DIR/partial/``,
+    outside the datasets (``suffix`` "-v2" for the locomotion recipe, "" for AntMaze)."""
+    return os.path.join(data_dir(root), "partial", f"{task}-seed{seed}{suffix}")
 
 
 def _sidecar_v2(task, seed, root) -> dict:
