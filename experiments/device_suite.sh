@@ -22,9 +22,9 @@
 # qGDP runs (suite --shared), e.g. ALGOS=qgdp,iql,dql SHARED=diffusion_bc,idql_qgdp,iql_awr.
 # JOINT (default 1) runs the suite with --joint-eval: a task's baselines train first and are
 # scored in its qGDP run's rollout (JOINT=0: each run scored on its own).
-# Each spec's locomotion datasets are built first by the datasets CLI (cached: once per
-# machine; the recipe of a `--recipe R` in TRAIN_ARGS), which turns on XLA's deterministic GPU
-# ops, so the runs train on data whose digest the recipe can record (a build inside train would
+# Each spec's datasets are built first by the datasets CLI (cached: once per machine; for the
+# locomotion sets the recipe of a `--recipe R` in TRAIN_ARGS), which turns on XLA's
+# deterministic GPU ops, so the runs train on data whose digest the recipe can record (a build inside train would
 # run with train's own, faster, flags); their `info` comes back as $OUT/data_TASK.json.
 set -u
 budget=$1; shift
@@ -40,11 +40,14 @@ for spec in "$@"; do
     *) seed_args=(--seed-runs "$seeds") ;;
   esac
   tasks=$(python -c "import sys; from experiments import suite
-print(' '.join(t for t in suite._tasks(sys.argv[1]) if not t.startswith('antmaze-')))" \
-          "${spec%%:*}" 2>> "$out/suite_log.txt")
+print(' '.join(suite._tasks(sys.argv[1])))" "${spec%%:*}" 2>> "$out/suite_log.txt")
   for task in $tasks; do
+    case $task in   # AntMaze sets have one generator of their own, no recipe
+      antmaze-*) task_recipe=() ;;
+      *) task_recipe=(${recipe:+--recipe "$recipe"}) ;;
+    esac
     timeout -k 15 -s INT "$((end - SECONDS > 1 ? end - SECONDS : 1))" \
-      python -m experiments.datasets info "$task" ${recipe:+--recipe "$recipe"} \
+      python -m experiments.datasets info "$task" "${task_recipe[@]}" \
       --json-out "$out/data_${task}.json" \
       > /dev/null 2>> "$out/suite_log.txt" ||
       echo "[device_suite] $task: no dataset" >> "$out/suite_log.txt"

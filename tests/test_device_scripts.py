@@ -223,11 +223,12 @@ def test_runners_exit_with_the_trainers_status(tmp_path):
 
 def test_device_suite_builds_each_specs_datasets_with_the_datasets_cli_first(tmp_path):
     """device_suite.sh runs `experiments.datasets info TASK` (deterministic GPU builds) for
-    every locomotion task of a spec before its suite run, with the recipe TRAIN_ARGS names."""
+    every task of a spec before its suite run, with the recipe TRAIN_ARGS names (none for an
+    AntMaze task: its sets have no recipe)."""
     env = _stand_in_layout(tmp_path, ("device_env.sh", "device_suite.sh"))
     calls = tmp_path / "calls.txt"
     (tmp_path / "bin" / "python").write_text(
-        '#!/bin/sh\nif [ "$1" = -c ]; then echo hopper-medium walker2d-medium; exit 0; fi\n'
+        '#!/bin/sh\nif [ "$1" = -c ]; then echo hopper-medium walker2d-medium antmaze-umaze; exit 0; fi\n'
         f'echo "$@" >> {calls}\n')
     (tmp_path / "bin" / "python").chmod(0o755)
     for train_args, want in (("", []), ("--recipe v1 --no-progress", ["--recipe", "v1"])):
@@ -239,13 +240,15 @@ def test_device_suite_builds_each_specs_datasets_with_the_datasets_cli_first(tmp
                            env=dict(env, OUT=str(out), TRAIN_ARGS=train_args))
         assert p.returncode == 0, p.stderr
         lines = calls.read_text().splitlines()
-        assert [ln.split()[:4] for ln in lines[:2]] == [
-            ["-m", "experiments.datasets", "info", t] for t in ("hopper-medium",
-                                                                 "walker2d-medium")]
-        for ln in lines[:2]:
+        tasks = ("hopper-medium", "walker2d-medium", "antmaze-umaze")
+        assert [ln.split()[:4] for ln in lines[:3]] == [
+            ["-m", "experiments.datasets", "info", t] for t in tasks]
+        for ln, task in zip(lines[:3], tasks):
             words = ln.split()
-            assert words[4:4 + len(want)] == want and "--json-out" in words
-        assert lines[2].split()[:3] == ["-m", "experiments.suite", "run"] and len(lines) == 3
+            recipe = [] if task.startswith("antmaze-") else want
+            assert words[4:4 + len(recipe)] == recipe and "--json-out" in words
+            assert ("--recipe" in words) == bool(recipe)
+        assert lines[3].split()[:3] == ["-m", "experiments.suite", "run"] and len(lines) == 4
 
 
 def test_behaviour_runner_defers_scoring_on_request(tmp_path):
