@@ -50,18 +50,17 @@ def knob_member(name, policy, params, knob, grid, out_dir, info=None):
 
 def evaluate_jointly(members, task, *, profile, seed, backend, reference) -> list[dict]:
     """The ``GridMember``s' grids in one rollout (``grid.evaluate_grids``: a qGDP run and its
-    shared-parts baselines), each with the profile's episodes and steps, then re-scored on the
-    profile's final episodes where the task has them (AntMaze). Returns the grid.json dicts."""
+    shared-parts baselines), each with the profile's episodes and steps, then their selected
+    pairs re-scored together (one more rollout) on the profile's final episodes where the task
+    has them (AntMaze). Returns the grid.json dicts."""
     from qgdp_jax.envs import get_task
     from qgdp_jax.evaluation import grid as grid_eval
     from qgdp_jax.runs import training
     spec, steps = get_task(task, backend), training.eval_steps(profile, task)
     grids = grid_eval.evaluate_grids(members, spec, episodes=profile.eval_episodes,
                                      steps=steps, seed=seed, reference=reference)
-    return [grid_eval.with_final(g, m.agent, m.seed_params, spec,
-                                 training.final_episodes(profile, spec), steps=steps,
-                                 seed=seed, reference=reference, out_dir=m.out_dir)
-            for m, g in zip(members, grids)]
+    return grid_eval.with_finals(members, grids, spec, training.final_episodes(profile, spec),
+                                 steps=steps, seed=seed, reference=reference)
 
 
 def score_line(name: str, g: dict) -> str:

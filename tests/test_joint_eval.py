@@ -136,6 +136,61 @@ def test_evaluate_grids_cut_keeps_nothing_and_a_rerun_finishes(tmp_path, monkeyp
     assert [g["pairs"] for g in redone] == [g["pairs"] for g in whole]
 
 
+def _with_pairs(grid, oracle, held_out):
+    """``grid`` with its full-grid oracle and held-out pairs set to the (q, λ) given."""
+    sel = grid["selection"]["full_grid"]
+    return dict(grid, selection=dict(grid["selection"], full_grid=dict(
+        sel, oracle=dict(sel["oracle"], q=oracle[0], guidance=oracle[1]),
+        held_out=dict(sel["held_out"], q=held_out[0], guidance=held_out[1]))))
+
+
+def test_finals_of_several_members_roll_out_together(tmp_path, monkeypatch):
+    """with_finals over two members, the first with distinct oracle and held-out pairs, the
+    second with one pair for both (3 pairs in all): one compile, each final the numbers of a
+    1 x 1 grid at its pair on the fresh seed rolled alone (to float rounding), each grid.json
+    rewritten with its final; a rerun rolls nothing out."""
+    _patched_grid_eval(monkeypatch, 1)
+    agents, params, _, _ = _two_policies()
+    kw = dict(episodes=2, report_episodes=1, steps=12)
+    members = [grid_eval.GridMember(n, a, p, q, l, str(tmp_path / n), plots=False)
+               for n, a, p, (q, l) in zip(("one", "two"), agents, params,
+                                          (([0.5, 1.5], [0.3, 3.0]), ([1.0], [0.0, 1.0])))]
+    grids = grid_eval.evaluate_grids(members, FAKE_TASK, **kw)
+    grids = [_with_pairs(grids[0], (0.5, 3.0), (1.5, 0.3)),
+             _with_pairs(grids[1], (1.0, 1.0), (1.0, 1.0))]
+    made = []
+    real = evaluator.JointEvaluator.compile
+    monkeypatch.setattr(evaluator.JointEvaluator, "compile",
+                        lambda self, args: made.append(len(args)) or real(self, args))
+    out = grid_eval.with_finals(members, grids, FAKE_TASK, 3, steps=12, seed=0,
+                                reference="auto")
+    assert len(made) == 1
+    for m, g in zip(members, out):
+        assert set(g["final"]) == {"oracle", "held_out"}
+        for name in ("oracle", "held_out"):
+            f = g["final"][name]
+            assert f["episodes"] == 3
+            assert (f["q"], f["guidance"]) == (g["selection"]["full_grid"][name]["q"],
+                                               g["selection"]["full_grid"][name]["guidance"])
+            alone = grid_eval.evaluate_grid(m.agent, m.seed_params, FAKE_TASK, [f["q"]],
+                                            [f["guidance"]], episodes=3, report_episodes=0,
+                                            steps=12, seed=grid_eval.FRESH_SEED_OFFSET,
+                                            plots=False,
+                                            out_dir=str(tmp_path / "alone" / m.name / name))
+            p = alone["pairs"][0]["select"]
+            np.testing.assert_allclose([f["mean"], f["std"]], [p["mean"], p["std"]], atol=1e-4)
+            np.testing.assert_allclose(f["per_seed"], np.mean(p["scores"], axis=1), atol=1e-4)
+        with open(tmp_path / m.name / "grid.json") as fh:
+            assert json.load(fh)["final"] == g["final"]
+    one = out[0]["final"]
+    assert one["oracle"]["mean"] != one["held_out"]["mean"]   # two pairs, told apart
+    assert out[1]["final"]["oracle"] == out[1]["final"]["held_out"]
+    made.clear()
+    again = grid_eval.with_finals(members, grids, FAKE_TASK, 3, steps=12, seed=0,
+                                  reference="auto")
+    assert made == [] and [g["final"] for g in again] == [g["final"] for g in out]
+
+
 _SHARDED_JOINT = textwrap.dedent("""
     import json, sys, jax, numpy as np
     sys.path.insert(0, {tests!r})

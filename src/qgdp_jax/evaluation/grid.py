@@ -121,8 +121,8 @@ def evaluate_checkpoint(checkpoint: str, step: int | None = None,
                       report_episodes=report_episodes, steps=steps, seed=seed,
                       seeds_per_rollout=seeds_per_rollout, reference=reference,
                       out_dir=m.out_dir, plots=plots, info=m.info)
-    return with_final(g, m.agent, m.seed_params, spec, final_episodes, steps=steps, seed=seed,
-                      reference=reference, out_dir=m.out_dir)
+    return with_finals([m], [g], spec, final_episodes, steps=steps, seed=seed,
+                       reference=reference)[0]
 
 
 def checkpoint_member(checkpoint: str, step: int | None = None,
@@ -176,17 +176,30 @@ def with_final(grid: dict, agent, seed_params, spec: TaskSpec, final_episodes: i
                seed, reference, out_dir) -> dict:
     """``grid`` with ``"final"`` (``rescore_selected`` on ``final_episodes`` episodes) added and
     OUT/grid.json rewritten with it; ``grid`` as it is for ``final_episodes`` 0."""
+    member = GridMember("policy", agent, seed_params, None, None, out_dir)
+    return with_finals([member], [grid], spec, final_episodes, steps=steps, seed=seed,
+                       reference=reference)[0]
+
+
+def with_finals(members, grids, spec: TaskSpec, final_episodes: int, *, steps, seed,
+                reference) -> list[dict]:
+    """``with_final`` for each ``GridMember`` and its grid (an ``evaluate_grids`` result),
+    every member's re-scored pairs in one rollout (``rescore_jointly``), each grid.json
+    rewritten under its member's ``out_dir``."""
     if not final_episodes:
-        return grid
-    final = rescore_selected(agent, seed_params, spec, grid, episodes=int(final_episodes),
-                             steps=steps, seed=seed, reference=reference,
-                             out_dir=os.path.join(out_dir, "final"))
-    grid = dict(grid, final=final)
-    _write_json(os.path.join(out_dir, "grid.json"), grid, indent=1)
-    for name, r in final.items():
-        print(f"final {name} q={r['q']:g} λ={r['guidance']:g}: {r['mean']:.1f}±{r['std']:.1f} "
-              f"over {len(r['per_seed'])} seed(s) x {r['episodes']} fresh episodes", flush=True)
-    return grid
+        return list(grids)
+    finals = rescore_jointly(members, grids, spec, episodes=int(final_episodes), steps=steps,
+                             seed=seed, reference=reference)
+    out = []
+    for m, grid, final in zip(members, grids, finals):
+        grid = dict(grid, final=final)
+        _write_json(os.path.join(m.out_dir, "grid.json"), grid, indent=1)
+        for name, r in final.items():
+            print(f"final {m.name} {name} q={r['q']:g} λ={r['guidance']:g}: {r['mean']:.1f}±"
+                  f"{r['std']:.1f} over {len(r['per_seed'])} seed(s) x {r['episodes']} fresh "
+                  "episodes", flush=True)
+        out.append(grid)
+    return out
 
 
 FRESH_SEED_OFFSET = 1_000_003   # evaluation seed of the re-scored pairs: no grid episode again
@@ -199,27 +212,48 @@ def rescore_selected(agent, seed_params, task: str | TaskSpec, grid: dict, *, ep
     setting on 100): ``evaluate_grid`` on a 1 x 1 grid per pair, evaluation seed
     ``seed + FRESH_SEED_OFFSET``, written under ``out_dir/{oracle,held_out}/``. Returns
     ``{name: {q, guidance, episodes, mean, std, per_seed}}`` (mean, std over seeds x episodes,
-    per_seed: each seed's mean); a held-out pair equal to the oracle's is rolled out once."""
+    per_seed: each seed's mean); a held-out pair equal to the oracle's is rolled out once, two
+    distinct pairs in one rollout (``rescore_jointly``)."""
+    spec = get_task(task, backend)
+    out_dir = out_dir or os.path.join("runs", "grid_eval", spec.name, "final")
+    member = GridMember("policy", agent, seed_params, None, None, os.path.dirname(out_dir))
+    return rescore_jointly([member], [grid], spec, episodes=episodes, steps=steps, seed=seed,
+                           reference=reference, final_dirs=[out_dir])[0]
+
+
+def rescore_jointly(members, grids, spec: TaskSpec, *, episodes: int, steps=1000, seed=0,
+                    reference="auto", final_dirs=None) -> list[dict]:
+    """``rescore_selected`` of each ``GridMember`` and its grid, with all their distinct
+    (oracle, held-out) pairs in ONE ``evaluate_grids`` rollout (a qGDP run and its baselines'
+    pairs: one compile and one physics pass instead of one per pair). Each pair is a 1 x 1
+    member written under ``final_dirs[i]/{oracle,held_out}/`` (default: the member's
+    ``out_dir/final``), so a cut call rolls out again only the pairs it had not saved.
+    Returns each member's ``{name: {q, guidance, episodes, mean, std, per_seed}}``."""
     import numpy as np
 
-    sel = grid["selection"]["full_grid"]
-    out_dir = out_dir or os.path.join("runs", "grid_eval", get_task(task, backend).name, "final")
-    out, seen = {}, {}
-    for name in ("oracle", "held_out"):
-        pair = sel.get(name)
-        if pair is None:
-            continue
-        key = (pair["q"], pair["guidance"])
-        if key not in seen:
-            g = evaluate_grid(agent, seed_params, task, [pair["q"]], [pair["guidance"]],
-                              episodes=episodes, report_episodes=0, steps=steps,
-                              seed=seed + FRESH_SEED_OFFSET, reference=reference,
-                              out_dir=os.path.join(out_dir, name), plots=False, backend=backend)
-            p = g["pairs"][0]["select"]
-            seen[key] = {"q": pair["q"], "guidance": pair["guidance"], "episodes": int(episodes),
-                         "mean": p["mean"], "std": p["std"],
-                         "per_seed": [float(np.mean(x)) for x in p["scores"]]}
-        out[name] = seen[key]
+    final_dirs = final_dirs or [os.path.join(m.out_dir, "final") for m in members]
+    pairs, slots = [], []   # one 1 x 1 member per distinct pair of each member
+    for i, (m, grid, fdir) in enumerate(zip(members, grids, final_dirs)):
+        sel, seen = grid["selection"]["full_grid"], {}
+        for name in ("oracle", "held_out"):
+            pair = sel.get(name)
+            if pair is None:
+                continue
+            key = (pair["q"], pair["guidance"])
+            if key not in seen:
+                seen[key] = len(pairs)
+                pairs.append(GridMember(f"{m.name}/{name}", m.agent, m.seed_params,
+                                        [pair["q"]], [pair["guidance"]],
+                                        os.path.join(fdir, name), plots=False))
+            slots.append((i, name, pair, seen[key]))
+    rescored = evaluate_grids(pairs, spec, episodes=episodes, report_episodes=0, steps=steps,
+                              seed=seed + FRESH_SEED_OFFSET, reference=reference) if pairs else []
+    out = [{} for _ in members]
+    for i, name, pair, k in slots:
+        p = rescored[k]["pairs"][0]["select"]
+        out[i][name] = {"q": pair["q"], "guidance": pair["guidance"], "episodes": int(episodes),
+                        "mean": p["mean"], "std": p["std"],
+                        "per_seed": [float(np.mean(x)) for x in p["scores"]]}
     return out
 
 
