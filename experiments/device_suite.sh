@@ -24,8 +24,9 @@
 # scored in its qGDP run's rollout (JOINT=0: each run scored on its own).
 # Each spec's datasets are built first by the datasets CLI (cached: once per machine; for the
 # locomotion sets the recipe of a `--recipe R` in TRAIN_ARGS), which turns on XLA's
-# deterministic GPU ops, so the runs train on data whose digest the recipe can record (a build inside train would
-# run with train's own, faster, flags); their `info` comes back as $OUT/data_TASK.json.
+# deterministic GPU ops, so the runs train on data whose digest the recipe can record (a build
+# inside train would run with train's own, faster, flags); their `info` comes back as
+# $OUT/data_TASK.json.
 set -u
 budget=$1; shift
 . "$(dirname "$0")/device_env.sh"   # wheels, PYTHONPATH, caches, $out, card.txt

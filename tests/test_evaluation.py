@@ -536,10 +536,10 @@ def test_grid_eval_seeds_in_one_rollout_equal_seeds_one_by_one(tmp_path, monkeyp
                                 seeds_per_rollout=0, **kw)
 
 
-def test_rescore_selected_scores_the_chosen_pairs_again_on_fresh_episodes(tmp_path, monkeypatch):
+def test_with_finals_scores_the_chosen_pairs_again_on_fresh_episodes(tmp_path, monkeypatch):
     """The grid's oracle and held-out pairs rolled out again on 3 fresh episodes per seed: the
     same numbers as a 1 x 1 grid at that pair with the offset evaluation seed, one rollout per
-    distinct pair, kept in grid.json by with_final."""
+    distinct pair (several distinct pairs: test_joint_eval), kept in grid.json by with_finals."""
     from qgdp_jax.evaluation import grid as grid_eval
 
     agent, params, made, _ = _patched_grid_eval(monkeypatch, 2)
@@ -548,8 +548,9 @@ def test_rescore_selected_scores_the_chosen_pairs_again_on_fresh_episodes(tmp_pa
                                 out_dir=str(tmp_path / "grid"), **kw)
     sel = g["selection"]["full_grid"]
     before = len(made)
-    g2 = grid_eval.with_final(g, agent, params, FAKE_TASK, 3, steps=12, seed=0,
-                              reference="auto", out_dir=str(tmp_path / "grid"))
+    member = grid_eval.GridMember("policy", agent, params, None, None, str(tmp_path / "grid"))
+    g2, = grid_eval.with_finals([member], [g], FAKE_TASK, 3, steps=12, seed=0,
+                                reference="auto")
     distinct = {(sel[n]["q"], sel[n]["guidance"]) for n in ("oracle", "held_out")}
     assert len(made) - before == len(distinct)
     with open(tmp_path / "grid" / "grid.json") as f:
@@ -568,5 +569,5 @@ def test_rescore_selected_scores_the_chosen_pairs_again_on_fresh_episodes(tmp_pa
         i = [(q["q"], q["guidance"]) for q in g["pairs"]].index((f["q"], f["guidance"]))
         assert np.asarray(g["pairs"][i]["select"]["returns"])[:, :2].tolist() != \
             np.asarray(p["returns"])[:, :2].tolist()
-    assert grid_eval.with_final(g, agent, params, FAKE_TASK, 0, steps=12, seed=0,
-                                reference="auto", out_dir=str(tmp_path / "grid")) is g
+    assert grid_eval.with_finals([member], [g], FAKE_TASK, 0, steps=12, seed=0,
+                                 reference="auto")[0] is g

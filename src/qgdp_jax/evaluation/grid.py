@@ -113,7 +113,7 @@ def evaluate_checkpoint(checkpoint: str, step: int | None = None,
     extra.backend, else brax) with ``reference`` (``"auto"``: its extra.reference, else the
     spec's default): ``checkpoint_member``'s policy. ``final_episodes`` > 0: the oracle and
     held-out pairs are scored again on that many fresh episodes per seed
-    (``rescore_selected``), kept as ``"final"`` in grid.json."""
+    (``with_finals``), kept as ``"final"`` in grid.json."""
     m, spec, reference = checkpoint_member(checkpoint, step, task, q_axis, l_axis,
                                            reference=reference, backend=backend,
                                            out_dir=out_dir)
@@ -172,20 +172,12 @@ def checkpoint_member(checkpoint: str, step: int | None = None,
             spec, reference)
 
 
-def with_final(grid: dict, agent, seed_params, spec: TaskSpec, final_episodes: int, *, steps,
-               seed, reference, out_dir) -> dict:
-    """``grid`` with ``"final"`` (``rescore_selected`` on ``final_episodes`` episodes) added and
-    OUT/grid.json rewritten with it; ``grid`` as it is for ``final_episodes`` 0."""
-    member = GridMember("policy", agent, seed_params, None, None, out_dir)
-    return with_finals([member], [grid], spec, final_episodes, steps=steps, seed=seed,
-                       reference=reference)[0]
-
-
 def with_finals(members, grids, spec: TaskSpec, final_episodes: int, *, steps, seed,
                 reference) -> list[dict]:
-    """``with_final`` for each ``GridMember`` and its grid (an ``evaluate_grids`` result),
-    every member's re-scored pairs in one rollout (``rescore_jointly``), each grid.json
-    rewritten under its member's ``out_dir``."""
+    """Each ``GridMember``'s grid (an ``evaluate_grids`` result) with ``"final"`` added: its
+    oracle and held-out pairs scored again on ``final_episodes`` fresh episodes per seed, every
+    member's pairs in one rollout (``rescore_jointly``); each OUT/grid.json rewritten with it.
+    The grids as they are for ``final_episodes`` 0."""
     if not final_episodes:
         return list(grids)
     finals = rescore_jointly(members, grids, spec, episodes=int(final_episodes), steps=steps,
@@ -205,35 +197,22 @@ def with_finals(members, grids, spec: TaskSpec, final_episodes: int, *, steps, s
 FRESH_SEED_OFFSET = 1_000_003   # evaluation seed of the re-scored pairs: no grid episode again
 
 
-def rescore_selected(agent, seed_params, task: str | TaskSpec, grid: dict, *, episodes: int,
-                     steps=1000, seed=0, reference="auto", out_dir=None, backend=None) -> dict:
-    """The full grid's oracle and held-out pairs of ``grid`` (an ``evaluate_grid`` result)
-    scored again on ``episodes`` fresh episodes per seed (AntMaze's protocol scores the reported
-    setting on 100): ``evaluate_grid`` on a 1 x 1 grid per pair, evaluation seed
-    ``seed + FRESH_SEED_OFFSET``, written under ``out_dir/{oracle,held_out}/``. Returns
-    ``{name: {q, guidance, episodes, mean, std, per_seed}}`` (mean, std over seeds x episodes,
-    per_seed: each seed's mean); a held-out pair equal to the oracle's is rolled out once, two
-    distinct pairs in one rollout (``rescore_jointly``)."""
-    spec = get_task(task, backend)
-    out_dir = out_dir or os.path.join("runs", "grid_eval", spec.name, "final")
-    member = GridMember("policy", agent, seed_params, None, None, os.path.dirname(out_dir))
-    return rescore_jointly([member], [grid], spec, episodes=episodes, steps=steps, seed=seed,
-                           reference=reference, final_dirs=[out_dir])[0]
-
-
 def rescore_jointly(members, grids, spec: TaskSpec, *, episodes: int, steps=1000, seed=0,
-                    reference="auto", final_dirs=None) -> list[dict]:
-    """``rescore_selected`` of each ``GridMember`` and its grid, with all their distinct
-    (oracle, held-out) pairs in ONE ``evaluate_grids`` rollout (a qGDP run and its baselines'
-    pairs: one compile and one physics pass instead of one per pair). Each pair is a 1 x 1
-    member written under ``final_dirs[i]/{oracle,held_out}/`` (default: the member's
-    ``out_dir/final``), so a cut call rolls out again only the pairs it had not saved.
-    Returns each member's ``{name: {q, guidance, episodes, mean, std, per_seed}}``."""
+                    reference="auto") -> list[dict]:
+    """The full-grid oracle and held-out pairs of each ``GridMember``'s grid scored again on
+    ``episodes`` fresh episodes per seed (AntMaze's protocol scores the reported setting on
+    100), evaluation seed ``seed + FRESH_SEED_OFFSET``, all members' distinct pairs in ONE
+    ``evaluate_grids`` rollout (a qGDP run and its baselines: one compile and one physics pass
+    instead of one per pair; a held-out pair equal to the oracle's is rolled once). Each pair
+    is a 1 x 1 member written under the member's ``out_dir/final/{oracle,held_out}/``, so a cut
+    call rolls out again only the pairs it had not saved. Returns each member's
+    ``{name: {q, guidance, episodes, mean, std, per_seed}}`` (mean, std over seeds x episodes,
+    per_seed: each seed's mean)."""
     import numpy as np
 
-    final_dirs = final_dirs or [os.path.join(m.out_dir, "final") for m in members]
     pairs, slots = [], []   # one 1 x 1 member per distinct pair of each member
-    for i, (m, grid, fdir) in enumerate(zip(members, grids, final_dirs)):
+    for i, (m, grid) in enumerate(zip(members, grids)):
+        fdir = os.path.join(m.out_dir, "final")
         sel, seen = grid["selection"]["full_grid"], {}
         for name in ("oracle", "held_out"):
             pair = sel.get(name)
