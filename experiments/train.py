@@ -281,10 +281,6 @@ def check_scorable(args, data: LoadedData) -> None:
     scorer(envs.get_task(args.task, data.backend), data.reference)
 
 
-def _device_kind() -> str:
-    import jax
-    d = jax.devices()[0]
-    return f"{len(jax.devices())}x {d.device_kind}"
 
 
 def run(args) -> dict:
@@ -353,7 +349,9 @@ def run(args) -> dict:
                "dispatch_seconds": training.dispatch_seconds(result.metrics_rows),
                "config": cfg.to_dict(), "behaviour_score": data.behaviour, "data_seconds": data_s,
                **{f"dataset_{k}": v for k, v in data.provenance.items()},
-               "device_kind": _device_kind(),
+               # where it trained (all its processes), and where this process evaluates
+               "device_kind": training.train_devices(result.metrics_rows)
+               or training.device_label(), "eval_device_kind": training.device_label(),
                "final": {ph: {k: v for k, v in r.items() if k not in ("per_seed",)}
                          for ph in training.PHASES
                          for r in [x for x in result.metrics_rows if x["phase"] == ph][-1:]}}

@@ -123,6 +123,13 @@ def test_runtime_times_a_resumed_run_by_its_dispatches():
     no_eval = {k: v for k, v in resumed.items() if k != "eval_seconds"}
     assert "– (resumed) | – |" in report.runtime([report.run_row(no_eval)])
     assert "walker2d-medium" not in lines
+    # trained on a GPU, its grid evaluated on a CPU (a run finished from its checkpoint): the
+    # card column says both; evaluated where it trained, the card alone
+    elsewhere = dict(fresh, eval_device_kind="1x cpu")
+    assert ("| 1 | 1x NVIDIA H100 80GB HBM3 (evaluated on 1x cpu) | packed / autodiff |"
+            in report.runtime([report.run_row(elsewhere)]))
+    same = dict(fresh, eval_device_kind=fresh["device_kind"])
+    assert "| 1 | 1x NVIDIA H100 80GB HBM3 | packed" in report.runtime([report.run_row(same)])
 
 
 def test_a_provenance_file_supplies_the_recipe_of_an_older_summary(tmp_path):

@@ -79,6 +79,11 @@ def test_interrupted_run_resumes_to_the_same_result(hopper_fixture, uninterrupte
     # interrupted after 3 of 8 dispatches: checkpoints exist at dispatch 2 (every 2)
     assert train_cli.main(base + ["--run-dir", part, "--stop-after", "3"]) == 0
     assert checkpoint.latest_step(os.path.join(part, "checkpoints")) == 2
+    # as if the first process had run on a GPU: the summary names both devices
+    rows = _rows(part)
+    assert {r["device"] for r in rows} == {"1x cpu"}
+    with open(os.path.join(part, "metrics.jsonl"), "w") as f:
+        f.writelines(json.dumps(dict(r, device="1x H100")) + "\n" for r in rows)
     assert train_cli.main(base + ["--run-dir", part]) == 0  # the same command again resumes
     a, b = _rows(full), _rows(part)
     assert [r["chunk"] for r in b] == list(range(8))
@@ -91,6 +96,9 @@ def test_interrupted_run_resumes_to_the_same_result(hopper_fixture, uninterrupte
         np.testing.assert_array_equal(x, y)
     summary = json.load(open(os.path.join(part, "summary.json")))
     assert summary["resumed_from_dispatch"] == 2
+    assert summary["device_kind"] == "1x H100, 1x cpu"   # dispatches 0-1 there, 2-7 here
+    assert summary["eval_device_kind"] == "1x cpu"
+    assert training.train_devices([{"device": "a"}, {}]) is None   # a row from before the field
     assert os.path.exists(os.path.join(part, "losses.png"))
     # the report's phase times cover both invocations (the dispatches' own times), not the rerun's
     wall = [l for l in open(os.path.join(part, "report.md")) if l.startswith("- wall time")]

@@ -105,6 +105,7 @@ def run_row(summary: dict, run_dir: str = "") -> dict:
                       for p in per],
         behaviour_score=summary.get("behaviour_score"),
         devices=g.get("devices"), device_kind=summary.get("device_kind"),
+        eval_device_kind=summary.get("eval_device_kind"),
         critic_s=phase_s.get("critic"), actor_s=phase_s.get("actor"),
         eval_s=summary.get("eval_seconds"), eval_run_s=float(np.sum(g.get("run_s", [0.0]))),
         eval_compile_s=g.get("compile_s"), data_s=summary.get("data_seconds"),
@@ -289,6 +290,8 @@ def runtime(rows: list[dict], paper_rt: dict | None = None) -> str:
         c = 1e3 * r["critic_s"] / r["critic_steps"]
         a = 1e3 * r["actor_s"] / r["actor_steps"]
         dev = r.get("device_kind") or ",".join(r["devices"] or [])
+        if r.get("eval_device_kind") and r["eval_device_kind"] != dev:  # evaluated elsewhere
+            dev += f" (evaluated on {r['eval_device_kind']})"
         tot, mark = r["total_s"], ""
         if tot is None and r.get("compute_s") is not None:
             tot, mark = r["compute_s"], " ‡"

@@ -261,8 +261,8 @@ def _drive(chunks, start: int, state, dispatch: Callable, save: Callable, *, row
            label: Callable, where: Callable):
     """The dispatch loop of ``train_seeds`` and ``train_baseline_seeds``: runs ``chunks[start:]``
     ((phase, chunk, steps) each) through ``dispatch(phase, chunk, steps, state) -> (state,
-    metrics)``, records a metrics row per dispatch (its wall time, per-seed values), stops on a
-    non-finite metric, calls ``save(dispatches_done, state)`` every ``checkpoint_every``
+    metrics)``, records a metrics row per dispatch (its wall time, device, per-seed values),
+    stops on a non-finite metric, calls ``save(dispatches_done, state)`` every ``checkpoint_every``
     dispatches and at the end of each phase, one progress bar per phase (``label(phase)``).
     On Ctrl-C it saves the newest recorded state first. Returns (state, seconds per phase,
     steps per phase)."""
@@ -276,6 +276,7 @@ def _drive(chunks, start: int, state, dispatch: Callable, save: Callable, *, row
     # the newest state whose metrics are recorded, and its dispatch count: what Ctrl-C saves
     recorded, recorded_g = state, start
     t_mark = time.perf_counter()  # when the previous dispatch was recorded (or the phase began)
+    device = device_label()   # in every row: a run resumed on another card names both
 
     def finish(g: int, st, m) -> None:
         """Wait for dispatch ``g``'s metrics, check and record them, checkpoint if due."""
@@ -296,7 +297,7 @@ def _drive(chunks, start: int, state, dispatch: Callable, save: Callable, *, row
         # seconds: this dispatch's wall time (with its compile, if first in the process), so
         # the rows of a run resumed across processes still sum to its whole training time
         row = {"phase": phase, "chunk": g, "phase_step": c * steps_per_dispatch + n,
-               "seconds": dt,
+               "seconds": dt, "device": device,
                **{k: short_floats(np.mean(v)) for k, v in m.items()},
                "per_seed": {k: short_floats(v) for k, v in m.items()}}
         rows.append(row)
@@ -420,6 +421,21 @@ def train_baseline_seeds(cfg, dataset: Dataset, *, num_seeds: int, seed: int, ch
     seconds, steps_done = seconds[BASELINE_PHASE], steps_done[BASELINE_PHASE]
     sps = {BASELINE_PHASE: steps_done / seconds if seconds > 0 else None}
     return RunResult(state, rows, {BASELINE_PHASE: seconds}, sps, done)
+
+
+def device_label() -> str:
+    """The devices this process computes on, e.g. ``1x NVIDIA H100 80GB HBM3`` or ``1x cpu``."""
+    d = jax.devices()[0]
+    return f"{len(jax.devices())}x {d.device_kind}"
+
+
+def train_devices(rows: list) -> str | None:
+    """The devices a run's dispatches ran on (metrics rows' ``device``), distinct ones in order
+    of first use and joined by ", " (a run resumed on another card names both); None when a row
+    predates that field."""
+    if not rows or any("device" not in r for r in rows):
+        return None
+    return ", ".join(dict.fromkeys(r["device"] for r in rows))
 
 
 def dispatch_seconds(rows: list) -> dict | None:
