@@ -129,8 +129,8 @@ def run(args, cfg, run_dir: str, profile, data, ds, data_s: float, t0: float) ->
                "dispatch_seconds": training.dispatch_seconds(result.metrics_rows),
                "config": cfg.to_dict(), "behaviour_score": data.behaviour, "data_seconds": data_s,
                **{f"dataset_{k}": v for k, v in data.provenance.items()},
-               "device_kind": training.train_devices(result.metrics_rows)
-               or training.device_label(), "eval_device_kind": training.device_label(),
+               "device_kind": training.train_devices(result.metrics_rows, result.resumed_from),
+               "eval_device_kind": training.device_label(),
                "final": {"train": {k: v for k, v in last.items() if k != "per_seed"}}}
     print(f"{args.algo} training done: "
           + ", ".join(f"{k} {v:.4g}" for k, v in last.items() if k.endswith("loss")), flush=True)

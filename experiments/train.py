@@ -350,8 +350,8 @@ def run(args) -> dict:
                "config": cfg.to_dict(), "behaviour_score": data.behaviour, "data_seconds": data_s,
                **{f"dataset_{k}": v for k, v in data.provenance.items()},
                # where it trained (all its processes), and where this process evaluates
-               "device_kind": training.train_devices(result.metrics_rows)
-               or training.device_label(), "eval_device_kind": training.device_label(),
+               "device_kind": training.train_devices(result.metrics_rows, result.resumed_from),
+               "eval_device_kind": training.device_label(),
                "final": {ph: {k: v for k, v in r.items() if k not in ("per_seed",)}
                          for ph in training.PHASES
                          for r in [x for x in result.metrics_rows if x["phase"] == ph][-1:]}}

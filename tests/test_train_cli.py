@@ -98,7 +98,9 @@ def test_interrupted_run_resumes_to_the_same_result(hopper_fixture, uninterrupte
     assert summary["resumed_from_dispatch"] == 2
     assert summary["device_kind"] == "1x H100, 1x cpu"   # dispatches 0-1 there, 2-7 here
     assert summary["eval_device_kind"] == "1x cpu"
-    assert training.train_devices([{"device": "a"}, {}]) is None   # a row from before the field
+    # a row from before the field: unknown if an earlier process trained part of the run
+    assert training.train_devices([{"device": "a"}, {}], resumed_from=2) is None
+    assert training.train_devices([{"device": "a"}, {}]) == "1x cpu"
     assert os.path.exists(os.path.join(part, "losses.png"))
     # the report's phase times cover both invocations (the dispatches' own times), not the rerun's
     wall = [l for l in open(os.path.join(part, "report.md")) if l.startswith("- wall time")]

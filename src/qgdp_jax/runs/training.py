@@ -429,13 +429,14 @@ def device_label() -> str:
     return f"{len(jax.devices())}x {d.device_kind}"
 
 
-def train_devices(rows: list) -> str | None:
+def train_devices(rows: list, resumed_from: int | None = None) -> str | None:
     """The devices a run's dispatches ran on (metrics rows' ``device``), distinct ones in order
-    of first use and joined by ", " (a run resumed on another card names both); None when a row
-    predates that field."""
-    if not rows or any("device" not in r for r in rows):
-        return None
-    return ", ".join(dict.fromkeys(r["device"] for r in rows))
+    of first use and joined by ", " (a run resumed on another card names both). Rows from
+    before that field: this process's device if it ran the whole training (``resumed_from``
+    None), else None (unknown)."""
+    if rows and all("device" in r for r in rows):
+        return ", ".join(dict.fromkeys(r["device"] for r in rows))
+    return device_label() if resumed_from is None else None
 
 
 def dispatch_seconds(rows: list) -> dict | None:
