@@ -281,8 +281,6 @@ def check_scorable(args, data: LoadedData) -> None:
     scorer(envs.get_task(args.task, data.backend), data.reference)
 
 
-
-
 def run(args) -> dict:
     from qgdp_jax import envs
     from qgdp_jax.runs import training
