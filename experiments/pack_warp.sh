@@ -7,8 +7,9 @@
 # Both wheels are pure Python plus prebuilt libraries (py3-none-*), so a --target install made
 # here is what pip would make there. Left out: warp's and mujoco-warp's examples, tests and test
 # models (never imported). MAX_MIB (11) per part: a call carries the tracked tree (~40 MiB)
-# beside the parts, 64 MiB in all: two parts a call, one beside .whl (~11 MiB) in a fresh
-# machine's first call; 94 MiB of parts in all (9 parts, 5 calls).
+# beside the parts, 64 MiB in all: two parts a call; beside .whl (14 MiB), in a fresh
+# machine's first call, only the last, short part (part008, 5.6 MiB: 59.9 MiB with the tree;
+# a full part would make 65.3); 94 MiB of parts in all (9 parts, 5 calls).
 set -euo pipefail
 max_mib=${1:-11}
 python=${PYTHON:-.venv/bin/python}
