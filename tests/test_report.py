@@ -130,6 +130,9 @@ def test_runtime_times_a_resumed_run_by_its_dispatches():
             in report.runtime([report.run_row(elsewhere)]))
     same = dict(fresh, eval_device_kind=fresh["device_kind"])
     assert "| 1 | 1x NVIDIA H100 80GB HBM3 | packed" in report.runtime([report.run_row(same)])
+    # an older run resumed with the new code: where it trained is unknown, not the grid's devices
+    unknown = dict(elsewhere, device_kind=None, grid=dict(fresh["grid"], devices=["cuda:0"]))
+    assert "| 1 | – (evaluated on 1x cpu) | packed" in report.runtime([report.run_row(unknown)])
 
 
 def test_a_provenance_file_supplies_the_recipe_of_an_older_summary(tmp_path):

@@ -289,9 +289,12 @@ def runtime(rows: list[dict], paper_rt: dict | None = None) -> str:
             continue  # an older resumed run: no times for the whole run
         c = 1e3 * r["critic_s"] / r["critic_steps"]
         a = 1e3 * r["actor_s"] / r["actor_steps"]
-        dev = r.get("device_kind") or ",".join(r["devices"] or [])
-        if r.get("eval_device_kind") and r["eval_device_kind"] != dev:  # evaluated elsewhere
-            dev += f" (evaluated on {r['eval_device_kind']})"
+        ev = r.get("eval_device_kind")
+        # a summary with eval_device_kind names the training devices apart: null is unknown,
+        # not the grid's devices; an older one has only those
+        dev = r.get("device_kind") or ("–" if ev else ",".join(r["devices"] or []))
+        if ev and ev != dev:  # evaluated elsewhere
+            dev += f" (evaluated on {ev})"
         tot, mark = r["total_s"], ""
         if tot is None and r.get("compute_s") is not None:
             tot, mark = r["compute_s"], " ‡"
